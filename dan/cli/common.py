@@ -1,0 +1,68 @@
+"""Helpers shared by CLI modules: argument parsing and safe output."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dan.errors import DanError
+
+
+def check_writable(path: Path) -> Path:
+    """Fail early (before any work) when ``path`` cannot be written."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise DanError(f"output path {path} is a directory")
+    if not parent.is_dir():
+        raise DanError(f"output directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise DanError(f"output directory {parent} is not writable")
+    return path
+
+
+def write_image(path: Path, image_bgr: np.ndarray) -> None:
+    """Encode by extension and publish atomically (temp file + rename): never half-written."""
+    path = check_writable(path)
+    ext = path.suffix.lower() or ".png"
+    if ext not in (".png", ".jpg", ".jpeg"):
+        raise DanError(f"unsupported image extension {ext!r}; use .png or .jpg")
+    ok, buf = cv2.imencode(ext, image_bgr)
+    if not ok:
+        raise DanError(f"could not encode image as {ext}")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def parse_state(text: str) -> tuple[int, int, int]:
+    """'x,y,θ' with θ an int 0..3 or one of E N W S."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise DanError(f"state {text!r} must be x,y,theta (e.g. 3,5,E)")
+    try:
+        x, y = int(parts[0]), int(parts[1])
+    except ValueError:
+        raise DanError(f"state {text!r}: x and y must be integers") from None
+    t = parts[2].upper()
+    theta = "ENWS".index(t) if t in ("E", "N", "W", "S") else (int(t) if t.lstrip("-").isdigit() else -1)
+    if theta not in range(4):
+        raise DanError(f"state {text!r}: theta must be 0..3 or one of E, N, W, S")
+    return x, y, theta
+
+
+def parse_states(text: str) -> list[tuple[int, int, int]]:
+    """'x,y,θ x,y,θ ...' (spaces or semicolons between states)."""
+    items = [s for s in text.replace(";", " ").split() if s]
+    if not items:
+        raise DanError("empty state list")
+    return [parse_state(s) for s in items]

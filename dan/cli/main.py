@@ -1,0 +1,33 @@
+"""``danctl`` entry point: registers each stage's sub-commands and turns DanError into exit 2."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from dan.errors import DanError
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                  help="Differentiable Algorithm Networks: generate datasets, train, evaluate.")
+
+
+def _register() -> None:
+    # Each stage module owns a typer sub-app or commands; registering here keeps main thin.
+    from dan.cli import show
+    app.add_typer(show.app, name="show")
+
+
+_register()
+
+
+def main() -> None:
+    try:
+        app()
+    except DanError as e:
+        print(f"danctl: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
