@@ -1,0 +1,58 @@
+"""``danctl show``: pictures a person can judge (top-down maps; camera views are in show_render)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from dan.cli.common import check_writable, parse_states, write_image
+from dan.errors import DanError
+
+app = typer.Typer(no_args_is_help=True, help="Draw environments and views as pictures.")
+
+SplitOpt = Annotated[str, typer.Option(help="train | val | test500")]
+IndexOpt = Annotated[int, typer.Option(help="environment index within the split")]
+SeedOpt = Annotated[int, typer.Option(help="root seed of the train/val streams (test500 is fixed)")]
+
+
+@app.command("env")
+def show_env(
+    output: Annotated[Path, typer.Option("-o", "--output", help="picture to write (.png or .jpg)")],
+    split: SplitOpt = "test500",
+    index: IndexOpt = 0,
+    seed: SeedOpt = 0,
+    belief: Annotated[str, typer.Option(help="initial belief to draw: none | all | subset")] = "subset",
+    belief_seed: Annotated[int, typer.Option(help="seed of the drawn initial belief")] = 0,
+    trajectory: Annotated[str, typer.Option(help="states to overlay, e.g. '1,1,E 2,1,E 2,1,N'")] = "",
+    scale: Annotated[int, typer.Option(help="pixels per cell")] = 36,
+) -> None:
+    """Top-down picture: maze, furniture by type, goal, initial-belief states, trajectory."""
+    from dan.rng import make_rng
+    from dan.sim import NavPOMDP, sample_initial_belief
+    from dan.worldgen import split_seed, world_for
+    from dan.worldgen.draw import draw_world
+
+    check_writable(output)
+    if belief not in ("none", "all", "subset"):
+        raise DanError(f"unknown belief {belief!r}; choose none, all or subset")
+    if not 8 <= scale <= 200:
+        raise DanError(f"scale must be in 8..200 pixels per cell, got {scale}")
+    if belief_seed < 0:
+        raise DanError(f"belief seed must be non-negative, got {belief_seed}")
+    world = world_for(split, index, seed)
+    pomdp = NavPOMDP.from_world(world)
+    mask = None
+    if belief != "none":
+        mask, _ = sample_initial_belief(make_rng([*split_seed(split, index, seed), belief_seed]), pomdp, kind=belief)
+    path = None
+    if trajectory:
+        path = np.array(parse_states(trajectory))
+        n = world.walls.shape[0]
+        if (path[:, :2] < 0).any() or (path[:, :2] >= n).any():
+            raise DanError(f"trajectory leaves the {n} x {n} grid")
+    write_image(output, draw_world(world, belief=mask, trajectory=path, scale=scale))
+    print(f"wrote {output}: {split}[{index}] world {world.fingerprint()}, {len(world.furniture)} pieces of furniture, "
+          f"goal {world.goal}")

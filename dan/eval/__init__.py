@@ -1,0 +1,1 @@
+"""dan.eval (see README: Layout)."""

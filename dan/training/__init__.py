@@ -1,0 +1,1 @@
+"""dan.training (see README: Layout)."""

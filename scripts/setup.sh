@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Set up a bare machine: system GL libraries for off-screen MuJoCo, a virtual environment,
+# and the package with its test extras. Safe to rerun: each step is skipped when done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_pkgs=()
+ldconfig -p | grep -q 'libEGL.so.1' || need_pkgs+=(libegl1)
+ldconfig -p | grep -q 'libOSMesa.so' || need_pkgs+=(libosmesa6)
+[ -e /usr/lib/x86_64-linux-gnu/dri/swrast_dri.so ] || [ -e /usr/lib/aarch64-linux-gnu/dri/swrast_dri.so ] \
+    || ls /usr/lib/*/dri/*swrast* >/dev/null 2>&1 || need_pkgs+=(libgl1-mesa-dri)
+if [ ${#need_pkgs[@]} -gt 0 ]; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "setup: installing ${need_pkgs[*]} for off-screen MuJoCo" >&2
+        apt-get update -qq >/dev/null
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_pkgs[@]}" >/dev/null
+    else
+        echo "setup: off-screen MuJoCo needs system libraries; run:" >&2
+        echo "    sudo apt-get install -y ${need_pkgs[*]}" >&2
+        exit 1
+    fi
+fi
+
+PY=${PYTHON:-python3}
+"$PY" -c 'import sys; assert sys.version_info >= (3, 11), sys.version' \
+    || { echo "setup: Python >= 3.11 is required (set PYTHON=...)" >&2; exit 1; }
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+stamp=.venv/.danctl-installed
+want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+    echo "setup: installing danctl and its dependencies into .venv" >&2
+    # torch is pinned to 2.13.0 in pyproject.toml: the CPU wheel, not a multi-GB CUDA build.
+    .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" 2>&1 \
+        | grep -v "^WARNING: Location" >&2 || true
+    .venv/bin/python -c "import dan, torch, mujoco, zarr" \
+        || { echo "setup: installation failed" >&2; exit 1; }
+    echo "$want" > "$stamp"
+fi

@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+
+from dan.errors import DanError
+from dan.rng import make_rng
+from dan.sim import (FORWARD, LEFT, N_ACTIONS, R_COLLISION, R_GOAL, R_STEP, RIGHT, STAY, BeliefConfig,
+                     NavBatch, NavPOMDP, pack_bits, sample_initial_belief, state_index, state_xyt)
+from dan.worldgen import world_for
+
+
+@pytest.fixture(scope="module")
+def worlds():
+    return [world_for("train", i) for i in range(20)]
+
+
+@pytest.fixture(scope="module")
+def pomdps(worlds):
+    return [NavPOMDP.from_world(w) for w in worlds]
+
+
+def test_state_count_and_indexing(pomdps):
+    p = pomdps[0]
+    assert p.n_states == 1444 == 19 * 19 * 4
+    s = np.arange(1444)
+    assert np.array_equal(state_index(*state_xyt(s)), s)
+    assert state_index(3, 5, 2) == 2 * 361 + 5 * 19 + 3
+
+
+def _box_hits(world, cx, cy):
+    """Brute force: does the 0.8 x 0.8 box centred in cell (cx, cy) meet a wall square or a footprint?"""
+    n = world.walls.shape[0]
+    if not (0 <= cx < n and 0 <= cy < n):
+        return True
+    bx0, by0, bx1, by1 = cx + 0.1, cy + 0.1, cx + 0.9, cy + 0.9
+    for wy, wx in np.argwhere(world.walls):
+        if wx < bx1 and wx + 1 > bx0 and wy < by1 and wy + 1 > by0:
+            return True
+    return any(x0 < bx1 and x1 > bx0 and y0 < by1 and y1 > by0 for f in world.furniture for x0, y0, x1, y1 in f.rects)
+
+
+def test_bits_equal_geometric_check(worlds, pomdps):
+    for w, p in list(zip(worlds, pomdps))[:3]:
+        rng = make_rng(0)
+        for s in rng.choice(np.flatnonzero(p.valid), 60, replace=False):
+            x, y, t = (int(v) for v in state_xyt(s))
+            ang = t * np.pi / 2
+            fwd = np.array([np.cos(ang), np.sin(ang)]).round().astype(int)
+            left = np.array([np.cos(ang + np.pi / 2), np.sin(ang + np.pi / 2)]).round().astype(int)
+            expect = []
+            for lat in (1, 0, -1):  # front-left, front, front-right
+                cx, cy = np.array([x, y]) + fwd + lat * left
+                expect.append(_box_hits(w, cx, cy))
+            assert list(p.bits_all[s]) == [int(e) for e in expect], (w.seed, x, y, t)
+            walls_expect = [bool(w.walls[cy, cx]) for cx, cy in
+                            (np.array([x, y]) + fwd + lat * left for lat in (1, 0, -1))]
+            assert list(p.bits_walls[s]) == [int(e) for e in walls_expect]
+    assert pack_bits(np.array([1, 0, 1])) == 5
+
+
+def test_forward_into_obstacle_collides_and_stays(pomdps):
+    for p in pomdps:
+        s = np.flatnonzero(p.start_states)
+        x, y, t = state_xyt(s)
+        front_blocked = p.bits_all[s, 1] == 1
+        assert np.array_equal(p.collision[s, FORWARD], front_blocked)
+        assert np.array_equal(p.next_state[s[front_blocked], FORWARD], s[front_blocked])
+        assert (p.reward[s[front_blocked], FORWARD] == R_COLLISION).all()
+        moved = p.next_state[s[~front_blocked], FORWARD]
+        mx, my, mt = state_xyt(moved)
+        assert (np.abs(mx - x[~front_blocked]) + np.abs(my - y[~front_blocked]) == 1).all()
+        assert p.valid[moved].all() and (mt == t[~front_blocked]).all()
+
+
+def test_turns_never_collide(pomdps):
+    for p in pomdps:
+        assert not p.collision[:, [LEFT, RIGHT, STAY]].any()
+        s = np.flatnonzero(p.start_states)
+        x, y, t = state_xyt(s)
+        assert np.array_equal(p.next_state[s, LEFT], state_index(x, y, (t + 1) % 4))
+        assert np.array_equal(p.next_state[s, RIGHT], state_index(x, y, (t + 3) % 4))
+        assert np.array_equal(p.next_state[s, STAY], s)
+
+
+def test_reward_table(pomdps):
+    for p in pomdps:
+        live = p.start_states
+        assert set(np.unique(p.reward[live])) <= {R_GOAL, R_COLLISION, R_STEP}
+        into_goal = p.is_goal[p.next_state] & live[:, None]
+        assert np.array_equal(p.reward[live] == R_GOAL, into_goal[live])
+        assert into_goal.any()
+        assert (p.reward[p.is_goal] == 0).all() and (p.next_state[p.is_goal] == np.flatnonzero(p.is_goal)[:, None]).all()
+        assert (p.reward[live, STAY] == R_STEP).all()
+
+
+def test_dense_and_sparse_tables(pomdps):
+    p = pomdps[0]
+    T = p.transition_dense()
+    assert T.shape == (N_ACTIONS, 1444, 1444) and np.allclose(T.sum(-1), 1)
+    a, s, s2, prob = p.transition_sparse()
+    assert np.array_equal(np.argwhere(T > 0), np.stack([a, s, s2], 1)[np.lexsort((s2, s, a))])
+    Z = p.observation_dense("walls")
+    assert Z.shape == (1444, 8) and np.array_equal(Z.argmax(1), p.obs("walls"))
+    assert np.array_equal(p.reward_dense(), p.reward)
+
+
+def test_batched_step_matches_single(pomdps):
+    batch = NavBatch(pomdps)
+    rng = make_rng(1)
+    states = np.array([rng.choice(np.flatnonzero(p.start_states)) for p in pomdps])
+    for _ in range(30):
+        actions = rng.integers(0, 4, len(pomdps))
+        res = batch.step(states, actions)
+        for e, p in enumerate(pomdps):
+            assert res.state[e] == p.next_state[states[e], actions[e]]
+            assert res.reward[e] == p.reward[states[e], actions[e]]
+            assert res.collided[e] == p.collision[states[e], actions[e]]
+            assert res.done[e] == p.is_goal[res.state[e]]
+        assert np.array_equal(batch.bits(res.state), np.stack([p.bits_all[s] for p, s in zip(pomdps, res.state)]))
+        states = res.state
+
+
+def test_initial_belief(pomdps):
+    p = pomdps[0]
+    for k in range(50):
+        mask, start = sample_initial_belief(make_rng([7, k]), p)
+        assert mask[start] and not (mask & ~p.start_states).any()
+    full, _ = sample_initial_belief(make_rng(0), p, kind="all")
+    assert np.array_equal(full, p.start_states)
+    sub, start = sample_initial_belief(make_rng(0), p, BeliefConfig(subset_min=3, subset_max_frac=0.01), kind="subset")
+    assert 3 <= sub.sum() <= max(3, int(0.01 * p.start_states.sum())) and sub[start]
+    a = sample_initial_belief(make_rng(5), p)
+    b = sample_initial_belief(make_rng(5), p)
+    assert np.array_equal(a[0], b[0]) and a[1] == b[1]
+    with pytest.raises(DanError):
+        sample_initial_belief(make_rng(0), p, BeliefConfig(p_all=2.0))
