@@ -9,6 +9,7 @@ without blocking it (the robot box leaves a 0.1 margin at each side of a cell).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -61,8 +62,12 @@ TYPE_NAMES: tuple[str, ...] = tuple(t.name for t in CATALOG)
 assert len(CATALOG) == 23 and len(set(TYPE_NAMES)) == 23
 
 
+@lru_cache(maxsize=None)  # 23 types x 4 turns; placement asks thousands of times per second
 def rotated_rects(ftype: FurnitureType, quarter_turns: int) -> np.ndarray:
-    """The footprint rotated by 90° * quarter_turns about the origin, shifted back to start at 0."""
+    """The footprint rotated by 90° * quarter_turns about the origin, shifted back to start at 0.
+
+    The result is cached and read-only: copy before modifying in place.
+    """
     r = np.asarray(ftype.rects, dtype=np.float64)
     corners = np.stack([r[:, [0, 1]], r[:, [2, 3]]], axis=1)  # (k, 2, 2)
     for _ in range(quarter_turns % 4):
@@ -71,4 +76,5 @@ def rotated_rects(ftype: FurnitureType, quarter_turns: int) -> np.ndarray:
     out = np.concatenate([lo, hi], axis=1)
     out[:, [0, 2]] -= out[:, 0].min()
     out[:, [1, 3]] -= out[:, 1].min()
+    out.flags.writeable = False
     return out
