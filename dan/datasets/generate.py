@@ -1,0 +1,265 @@
+"""``generate(cfg)``: build (or resume) a dataset with a spawn-safe process pool.
+
+Determinism: a shard is a pure function of (config identity, split, shard index): its worlds
+come from ``world_for(split, index, seed)``, its beliefs and starts from the stream
+``(root, split code, index, 1)``, and nothing depends on which process builds it or when.
+So the bytes are identical whatever ``--workers`` is (tested).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import resource
+import shutil
+import time
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import dan
+from dan.datasets.config import GenConfig, shard_plan
+from dan.datasets.index import write_index
+from dan.datasets.records import EnvData, jsonable, shard_arrays
+from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PATH, LOCK_PATH, SCHEMA_VERSION,
+                                 SHARD_DIR, TMP_PREFIX, TRAJ_KINDS, done_path, env_features, shard_path,
+                                 step_features)
+from dan.datasets.writer import publish_shard, write_json_atomic
+from dan.errors import DanError
+from dan.rng import make_rng
+from dan.sim import NavPOMDP, sample_initial_belief
+from dan.worldgen import CATALOG, SPLITS, world_for
+from dan.worldgen.splits import TEST_ROOT_SEED
+
+# The per-process renderer (one GL context per worker), created on first use in that process.
+_RENDERER = None
+
+
+def _renderer():
+    global _RENDERER
+    if _RENDERER is None:
+        from dan.render import CameraRenderer
+        _RENDERER = CameraRenderer()
+    return _RENDERER
+
+
+def padding(cfg: GenConfig) -> tuple[int, int]:
+    """(max furniture pieces, max rectangles per piece) that the env arrays are padded to."""
+    return cfg.world.furniture_max, max(len(t.rects) for t in CATALOG)
+
+
+def trajectory_rng(cfg: GenConfig, split: str, index: int) -> np.random.Generator:
+    """Initial beliefs and starts of env ``index``: fixed for test500, else from --seed."""
+    root = TEST_ROOT_SEED if split == "test500" else cfg.seed
+    return make_rng([root, SPLITS[split], index, 1])
+
+
+def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
+    """World, beliefs, the three kinds of expert trajectories, and their images, of one env."""
+    from dan.expert import expert_trajectory  # the expert is the layer below datasets
+
+    world = world_for(split, index, cfg.seed, cfg.world)
+    pomdp = NavPOMDP.from_world(world)
+    rng = trajectory_rng(cfg, split, index)
+    draws = [sample_initial_belief(rng, pomdp, cfg.belief) for _ in range(cfg.traj_per_env)]
+    beliefs = np.stack([b for b, _ in draws])
+    starts = np.array([s for _, s in draws], np.int64)
+    trajs = {kind: [expert_trajectory(world, kind, b, int(s), expert=cfg.expert, max_steps=cfg.max_steps)
+                    for b, s in zip(beliefs, starts)] for kind in TRAJ_KINDS}
+    images = None
+    if cfg.images:
+        # An image is a function of (world, state): render each distinct state once.
+        seen = np.unique(np.concatenate([np.asarray(t.states[:-1]) for k in IMAGE_KINDS for t in trajs[k]]))
+        r = _renderer()
+        r.set_world(world)
+        views = r.render(seen)
+        images = {k: [views[np.searchsorted(seen, np.asarray(t.states[:-1]))] for t in trajs[k]] for k in IMAGE_KINDS}
+    return EnvData(split=split, index=index, world=world, beliefs=beliefs, starts=starts, trajs=trajs, images=images)
+
+
+def build_shard(identity: dict, root: str, split: str, shard: int, start: int, stop: int) -> dict:
+    """Build, verify and publish one shard; returns its done marker. Runs in a worker process."""
+    cfg = GenConfig.from_identity(identity, out=Path(root))
+    t0 = time.perf_counter()
+    envs = [build_env(cfg, split, i) for i in range(start, stop)]
+    t_build = time.perf_counter() - t0
+    arrays, attrs, episodes, env_rows = shard_arrays(envs, cfg.traj_per_env, cfg.images, split, shard, *padding(cfg))
+    n_steps = {k: int(arrays[f"{k}/meta/episode_ends"][-1]) for k in TRAJ_KINDS}
+    n_frames = sum(len(arrays[f"{k}/data/image"]) for k in IMAGE_KINDS if f"{k}/data/image" in arrays)
+    marker = {"config_hash": cfg.identity_hash(), "env_start": start, "env_stop": stop, "n_steps": n_steps,
+              "n_frames": n_frames, "episodes": episodes, "envs": env_rows}
+    marker = publish_shard(Path(root), split, shard, arrays, attrs, marker)
+    marker["stats"] = {"build_s": t_build, "total_s": time.perf_counter() - t0,
+                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                       "solve_s": float(sum(e["solve_time"] for e in episodes))}
+    return marker
+
+
+# --- directory management -----------------------------------------------------------------
+
+def _prepare_dir(cfg: GenConfig) -> Path:
+    """Create a new dataset dir or accept one made by the same config; refuse anything else."""
+    root = Path(cfg.out)
+    if root.exists() and not root.is_dir():
+        raise DanError(f"{root} exists and is not a directory; choose another --out")
+    cfg_file = root / CONFIG_PATH
+    if root.is_dir() and any(root.iterdir()):
+        if not cfg_file.is_file():
+            raise DanError(f"{root} is not empty and is not a danctl dataset (no {CONFIG_PATH}); choose another --out")
+        try:
+            old = json.loads(cfg_file.read_text())["identity"]
+        except (ValueError, KeyError, OSError):
+            raise DanError(f"{root}/{CONFIG_PATH} is damaged; delete {root} or choose another --out") from None
+        new = jsonable(cfg.identity())
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise DanError(f"{root} holds a dataset generated with a different config (differs in: "
+                           f"{', '.join(diff)}); use the same options to resume, or another --out")
+        return root
+    try:
+        (root / "meta").mkdir(parents=True, exist_ok=True)
+        write_json_atomic(cfg_file, {"format": FORMAT_NAME, "schema_version": list(SCHEMA_VERSION),
+                                     "identity": jsonable(cfg.identity()), "identity_hash": cfg.identity_hash()})
+    except OSError as e:
+        raise DanError(f"cannot create dataset directory {root}: {e.strerror}") from None
+    return root
+
+
+def _marker_ok(root: Path, split: str, shard: int, cfg_hash: str) -> dict | None:
+    """The shard's marker if it is finished (marker present, same config, files as recorded)."""
+    mpath = root / done_path(split, shard)
+    try:
+        marker = json.loads(mpath.read_text())
+    except (OSError, ValueError):
+        return None
+    d = root / shard_path(split, shard)
+    if marker.get("config_hash") != cfg_hash or not d.is_dir():
+        return None
+    files = [p for p in d.rglob("*") if p.is_file()]
+    if len(files) != marker.get("files") or sum(p.stat().st_size for p in files) != marker.get("bytes"):
+        return None
+    return marker
+
+
+def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> dict[tuple[str, int], dict]:
+    """Remove temp dirs and unmarked shards; return the markers of finished shards."""
+    for split in cfg.split_sizes():
+        d = root / SHARD_DIR.format(split=split)
+        d.mkdir(parents=True, exist_ok=True)
+        for p in d.iterdir():
+            if p.name.startswith(TMP_PREFIX):
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+    done = {}
+    h = cfg.identity_hash()
+    for split, shard, _, _ in plan:
+        m = _marker_ok(root, split, shard, h)
+        if m is not None:
+            done[(split, shard)] = m
+        else:
+            (root / done_path(split, shard)).unlink(missing_ok=True)
+            shutil.rmtree(root / shard_path(split, shard), ignore_errors=True)
+    return done
+
+
+def _run(cfg: GenConfig, root: Path, todo, done: dict, on_done) -> None:
+    identity = cfg.identity()
+    workers = min(cfg.n_workers(), max(1, len(todo)))
+    if workers == 1:
+        for split, shard, a, b in todo:
+            on_done(build_shard(identity, str(root), split, shard, a, b))
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(build_shard, identity, str(root), *job) for job in todo}
+        try:
+            while futures:
+                finished, futures = wait(futures, return_when=FIRST_EXCEPTION)
+                for f in finished:
+                    on_done(f.result())  # re-raises a worker's error here
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def generate(cfg: GenConfig) -> dict:
+    """Build (or resume) the dataset of ``cfg`` under ``cfg.out``; returns the manifest."""
+    cfg.validate()
+    root = _prepare_dir(cfg)
+    lock = open(root / LOCK_PATH, "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise DanError(f"another `danctl gen` is writing {root}; wait for it to finish") from None
+    try:
+        return _generate_locked(cfg, root)
+    finally:
+        lock.close()
+
+
+def _generate_locked(cfg: GenConfig, root: Path) -> dict:
+    t0 = time.perf_counter()
+    plan = shard_plan(cfg)
+    done = _clean_unfinished(root, cfg, plan)
+    todo = [job for job in plan if (job[0], job[1]) not in done]
+    total_envs = sum(b - a for _, _, a, b in plan)
+    resumed = sum(b - a for s, i, a, b in plan if (s, i) in done)
+    frames = 0
+    bar = tqdm(total=total_envs, initial=resumed, unit="env", desc=f"gen {root.name}", dynamic_ncols=True)
+    stats = []
+
+    def on_done(marker: dict) -> None:
+        nonlocal frames
+        done[(marker["split"], marker["shard"])] = marker
+        stats.append(marker.get("stats", {}))
+        frames += marker["n_frames"]
+        bar.update(marker["env_stop"] - marker["env_start"])
+        el = max(1e-9, time.perf_counter() - t0)
+        bar.set_postfix(frames_per_s=f"{frames / el:.0f}", shards=f"{len(done)}/{len(plan)}")
+
+    try:
+        _run(cfg, root, todo, done, on_done)
+    finally:
+        bar.close()
+    markers = [done[(s, i)] for s, i, _, _ in plan]
+    return finalize(cfg, root, markers, {
+        "wall_s_last_run": time.perf_counter() - t0, "envs_built_last_run": total_envs - resumed,
+        "frames_built_last_run": frames,
+        "peak_rss_mb_max": max((s.get("peak_rss_mb", 0.0) for s in stats), default=None)})
+
+
+def finalize(cfg: GenConfig, root: Path, markers: list[dict], stats: dict | None = None) -> dict:
+    """Publish the index, then the manifest (last: its presence means the dataset is complete)."""
+    write_index(root, markers)
+    info = manifest(cfg, markers)
+    info["stats"] = stats or {}
+    write_json_atomic(Path(root) / INFO_PATH, info)
+    return info
+
+
+def manifest(cfg: GenConfig, markers: list[dict]) -> dict:
+    """meta/info.json: schema, config, package version, features, shards with checksums."""
+    n = cfg.world.size
+    mf, mr = padding(cfg)
+    features = {f"envs/{k}": {"dtype": f.dtype, "shape": list(f.shape), "doc": f.doc}
+                for k, f in env_features(n, cfg.traj_per_env, mf, mr).items()}
+    for k, f in step_features(n).items():
+        features[f"{{kind}}/data/{k}"] = {"dtype": f.dtype, "shape": list(f.shape), "doc": f.doc}
+    if cfg.images:
+        features["{BC,D}/data/image"] = {"dtype": "uint8", "shape": [40, 80, 3], "doc": "80 x 40 RGB at s_t"}
+    splits = {}
+    for split, n_envs in cfg.split_sizes().items():
+        ms = [m for m in markers if m["split"] == split]
+        splits[split] = {"n_envs": n_envs, "n_shards": len(ms),
+                         "n_steps": {k: sum(m["n_steps"][k] for m in ms) for k in TRAJ_KINDS},
+                         "n_frames": sum(m["n_frames"] for m in ms)}
+    shards = [{k: m[k] for k in ("split", "shard", "path", "env_start", "env_stop", "sha256", "bytes", "files",
+                                 "n_steps", "n_frames")} for m in markers]
+    return {"format": FORMAT_NAME, "schema_version": list(SCHEMA_VERSION), "package_version": dan.__version__,
+            "config": jsonable(cfg.identity()), "config_hash": cfg.identity_hash(),
+            "images": cfg.images, "image_kinds": list(IMAGE_KINDS) if cfg.images else [],
+            "traj_kinds": list(TRAJ_KINDS), "grid": n, "n_states": 4 * n * n, "traj_per_env": cfg.traj_per_env,
+            "splits": splits, "features": features, "shards": shards}

@@ -1,0 +1,121 @@
+"""Writing and publishing whole shards: temp dir -> write -> verify -> checksum -> rename -> marker.
+
+Only one process ever writes a given shard, and only into its own temp directory, so no two
+writers touch one zarr shard file. A shard counts as finished exactly when its done marker
+exists; the marker is written (atomically) after the verified directory has been renamed into
+place, so a kill at any moment leaves at worst an unmarked directory, which resume redoes.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from dan.datasets.schema import (EPISODE_META, IMAGE_FEATURE, SCHEMA_VERSION, TMP_PREFIX, Feature, chunk_rows,
+                                 done_path, env_features, shard_path, step_features)
+from dan.errors import DanError
+
+
+def feature_for(path: str, n: int) -> Feature:
+    """The schema entry of an array path inside a shard group."""
+    name = path.rsplit("/", 1)[-1]
+    if path.startswith("envs/"):
+        return env_features(n, 1, 1, 1)[name]  # only dtype and codec are read from it
+    if name == "image":
+        return IMAGE_FEATURE
+    if "/meta/" in path:
+        return EPISODE_META[name]
+    return step_features(n)[name]
+
+
+def _write_array(group: zarr.Group, path: str, data: np.ndarray, feature: Feature) -> None:
+    rows = chunk_rows(Feature(str(data.dtype), data.shape[1:], ""), max(1, data.shape[0]))
+    chunks = (rows, *data.shape[1:])
+    shard_rows = -(-max(1, data.shape[0]) // rows) * rows  # one shard file holds the whole array
+    arr = group.create_array(path, shape=data.shape, dtype=data.dtype, chunks=chunks,
+                             shards=(shard_rows, *data.shape[1:]),
+                             compressors=BloscCodec(cname="zstd", clevel=feature.clevel, shuffle=feature.shuffle),
+                             fill_value=0)
+    arr[...] = data
+
+
+def tree_checksum(root: Path) -> tuple[str, int, int]:
+    """(sha256 hex, total bytes, file count) over every file under ``root``, in sorted order."""
+    h = hashlib.sha256()
+    total = count = 0
+    files = sorted(p for p in Path(root).rglob("*") if p.is_file())
+    for p in files:
+        rel = p.relative_to(root).as_posix().encode()
+        data = p.read_bytes()
+        h.update(len(rel).to_bytes(8, "little") + rel + len(data).to_bytes(8, "little"))
+        h.update(data)
+        total += len(data)
+        count += 1
+    return h.hexdigest(), total, count
+
+
+def write_json_atomic(path: Path, obj: dict) -> None:
+    """Temp file + fsync + rename: readers see the old file or the whole new one."""
+    path = Path(path)
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _fsync_tree(root: Path) -> None:
+    for p in sorted(Path(root).rglob("*")):
+        if p.is_file():
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+
+def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarray], attrs: dict,
+                  marker: dict) -> dict:
+    """Write one shard whole, verify it reads back equal, then publish it. Returns the marker."""
+    root = Path(root)
+    final = root / shard_path(split, index)
+    tmp = final.with_name(f"{TMP_PREFIX}{final.stem}-{os.getpid()}.zarr")
+    n = int(attrs["grid"])
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        group = zarr.open_group(str(tmp), mode="w", zarr_format=3, attributes=attrs)
+        for path in sorted(arrays):
+            _write_array(group, path, arrays[path], feature_for(path, n))
+        # Verify before publishing: a fresh read of every array equals what we meant to write.
+        check = zarr.open_group(str(tmp), mode="r")
+        for path in sorted(arrays):
+            back = check[path][...]
+            if back.dtype != arrays[path].dtype or not np.array_equal(back, arrays[path], equal_nan=back.dtype.kind == "f"):
+                raise RuntimeError(f"shard {split}/{index}: array {path} did not read back equal")
+        digest, nbytes, nfiles = tree_checksum(tmp)
+        _fsync_tree(tmp)
+        if final.exists():  # an unmarked leftover of a killed run
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+        marker = {**marker, "schema_version": list(SCHEMA_VERSION), "split": split, "shard": index,
+                  "path": final.relative_to(root).as_posix(), "sha256": digest, "bytes": nbytes, "files": nfiles}
+        write_json_atomic(root / done_path(split, index), marker)
+        return marker
+    except OSError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if e.errno == errno.ENOSPC:
+            raise DanError(f"disk full while writing shard {split}/{index} under {root}; free space and rerun "
+                           f"the same command to resume") from None
+        raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -1,0 +1,70 @@
+"""Shared test factories (keep them small: a few real worlds, short real rollouts)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from dan.rng import make_rng
+from dan.sim import GAMMA, NavPOMDP, sample_initial_belief
+from dan.worldgen import world_for
+
+
+@dataclass
+class SimTrajectory:
+    """A real rollout through ``dan.sim``'s tables under a random policy (storage-layer test data)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    collided: np.ndarray
+    action_values: np.ndarray
+    unexpected: np.ndarray
+    success: bool
+    discounted_return: float
+    lower_bound: float = float("nan")
+    upper_bound: float = float("nan")
+    solve_time: float = 0.0
+
+
+def sim_rollout(pomdp: NavPOMDP, start: int, rng: np.random.Generator, max_steps: int = 30) -> SimTrajectory:
+    states, actions, rewards, collided = [start], [], [], []
+    s = start
+    for _ in range(max_steps):
+        a = int(rng.choice(4, p=[0.55, 0.2, 0.2, 0.05]))
+        actions.append(a)
+        rewards.append(pomdp.reward[s, a])
+        collided.append(pomdp.collision[s, a])
+        s = int(pomdp.next_state[s, a])
+        states.append(s)
+        if pomdp.is_goal[s]:
+            break
+    T = len(actions)
+    r = np.asarray(rewards, np.float32)
+    return SimTrajectory(states=np.asarray(states, np.int64), actions=np.asarray(actions, np.int64), rewards=r,
+                         collided=np.asarray(collided, bool), action_values=rng.normal(size=(T, 4)).astype(np.float32),
+                         unexpected=rng.random(T) < 0.1, success=bool(pomdp.is_goal[s]),
+                         discounted_return=float(np.sum(r * GAMMA ** np.arange(T))))
+
+
+def sim_env_data(split: str, index: int, n_traj: int = 2, seed: int = 0, max_steps: int = 30):
+    """An EnvData of a real world with real rollouts (no images) for every trajectory kind."""
+    from dan.datasets.records import EnvData
+    from dan.datasets.schema import TRAJ_KINDS
+
+    world = world_for(split, index, seed)
+    pomdp = NavPOMDP.from_world(world)
+    rng = make_rng([seed, 7, index])
+    draws = [sample_initial_belief(rng, pomdp) for _ in range(n_traj)]
+    beliefs = np.stack([b for b, _ in draws])
+    starts = np.array([s for _, s in draws])
+    trajs = {k: [sim_rollout(pomdp, int(s), rng, max_steps) for s in starts] for k in TRAJ_KINDS}
+    return EnvData(split=split, index=index, world=world, beliefs=beliefs, starts=starts, trajs=trajs, images=None)
+
+
+@pytest.fixture
+def sim_envs():
+    """Factory: ``sim_envs(split, start, stop)`` -> list of EnvData."""
+    return lambda split="train", start=0, stop=3, **kw: [sim_env_data(split, i, **kw) for i in range(start, stop)]
