@@ -1,0 +1,251 @@
+"""PyTorch datasets over a danctl dataset (SPEC §5).
+
+``TrajectorySegments`` (e2e regime): each item is a batch of whole trajectories of one task,
+padded to a multiple of the BPTT segment length; :func:`segments` cuts it into consecutive
+segments from each trajectory's first step (only the first carries the initial belief).
+One item holds every segment of its batch, so ``DataLoader(num_workers>0)`` can never
+interleave segments of different batches.
+
+``IndependentTuples`` (independent regime): batches of labelled per-step tuples —
+``vision`` (image -> bits), ``Z`` (state, bits, map), ``T`` (s, a, s', map), ``R`` (s, a, r, map).
+
+Both read lazily and chunk-aware: shards are split among DataLoader workers, each worker
+decodes a few whole shards at a time (its chunk cache) and draws its batches from them, so
+every compressed chunk is decoded once per epoch instead of once per sample. Use
+``DataLoader(ds, batch_size=None, num_workers=k)``; call ``set_epoch(e)`` before each epoch.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from dan.datasets.reader import DatasetReader
+from dan.datasets.schema import TASK_TO_KIND
+from dan.errors import DanError
+
+STEP_KEYS = ("state", "action", "reward", "collided", "next_state", "bits_all", "bits_walls", "action_values",
+             "unexpected")
+DEFAULT_SEGMENT = {"A": 4, "B": 4, "C": 4, "D": 8}  # SPEC §5 (A: ours)
+
+
+class _ShardCache:
+    """Per-process LRU of decoded shard blocks: (split, shard, kind) -> arrays."""
+
+    def __init__(self, reader: DatasetReader, capacity: int):
+        self.reader, self.capacity = reader, max(1, capacity)
+        self._lru: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
+
+    def get(self, split: str, shard: int, kind: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+        key = (split, shard, kind, keys)
+        if key in self._lru:
+            self._lru.move_to_end(key)
+            return self._lru[key]
+        r = self.reader
+        block = {k: r.read(split, shard, f"{kind}/data/{k}") for k in keys}
+        block["episode_ends"] = r.read(split, shard, f"{kind}/meta/episode_ends")
+        block["episode_env"] = r.read(split, shard, f"{kind}/meta/episode_env")
+        block["episode_traj"] = r.read(split, shard, f"{kind}/meta/episode_traj")
+        for k in ("occupied", "walls", "goal", "init_belief", "env_index"):
+            block[f"env_{k}"] = r.read(split, shard, f"envs/{k}")
+        self._lru[key] = block
+        while len(self._lru) > self.capacity:
+            self._lru.popitem(last=False)
+        return block
+
+
+class _ShardStream(IterableDataset):
+    """Common machinery: this worker's shards, in an epoch-seeded order, a few at a time."""
+
+    def __init__(self, root: str | Path, split: str, task: str, batch_size: int, shuffle: bool, seed: int,
+                 shards_in_memory: int, verify: bool):
+        if batch_size < 1:
+            raise DanError(f"batch_size must be >= 1, got {batch_size}")
+        self.reader = DatasetReader(root, verify=verify)
+        self.rows = self.reader.episode_rows(split, task)  # validates split and task
+        self.split, self.task, self.kind = split, task, TASK_TO_KIND[task]
+        self.batch_size, self.shuffle, self.seed = batch_size, shuffle, seed
+        self.shards_in_memory, self.epoch = shards_in_memory, 0
+        self.shards = self.reader.shards_of(split)
+        if not self.shards:
+            raise DanError(f"{self.reader.root}: split {split!r} has no shards")
+        self._cache: _ShardCache | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _rng(self, worker: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch, worker])
+
+    def _my_shards(self) -> tuple[list[int], int]:
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        order = list(self.shards)
+        if self.shuffle:
+            order = list(np.random.default_rng([self.seed, self.epoch]).permutation(order))
+        return [int(s) for s in order[wid::nw]], wid
+
+    def _cache_get(self, shard: int, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+        if self._cache is None:
+            self._cache = _ShardCache(self.reader, self.shards_in_memory)
+        return self._cache.get(self.split, shard, self.kind, keys)
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_cache"] = None
+        return d
+
+
+class TrajectorySegments(_ShardStream):
+    """Batches of whole trajectories of ``task`` (A, B, C or D) for truncated BPTT."""
+
+    def __init__(self, root: str | Path, split: str = "train", task: str = "B", batch_size: int = 100,
+                 segment_len: int | None = None, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
+                 shards_in_memory: int = 2, verify: bool = True):
+        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
+        self.segment_len = segment_len or DEFAULT_SEGMENT[task]
+        if self.segment_len < 1:
+            raise DanError(f"segment_len must be >= 1, got {segment_len}")
+        self.drop_last = drop_last
+        self.with_image = task in ("C", "D")
+        if self.with_image and not self.reader.has_images(self.kind):
+            raise DanError(f"{self.reader.root} has no images (generated with --no-images); task {task} needs them")
+        self.keys = STEP_KEYS + (("image",) if self.with_image else ())
+
+    def __len__(self) -> int:
+        n = len(self.rows)
+        return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        shards, wid = self._my_shards()
+        rng = self._rng(wid)
+        pending: list[dict] = []  # episodes as views into decoded shard blocks
+        for i in range(0, len(shards), self.shards_in_memory):
+            for s in shards[i:i + self.shards_in_memory]:
+                pending += self._episodes(self._cache_get(s, self.keys))
+            if self.shuffle:
+                pending = [pending[j] for j in rng.permutation(len(pending))]
+            while len(pending) >= self.batch_size:
+                yield self._collate(pending[:self.batch_size])
+                pending = pending[self.batch_size:]
+        if pending and not self.drop_last:
+            yield self._collate(pending)
+
+    def _episodes(self, b: dict[str, np.ndarray]) -> list[dict]:
+        out, a = [], 0
+        for e, z in enumerate(b["episode_ends"]):
+            j, k = int(b["episode_env"][e]), int(b["episode_traj"][e])
+            ep = {key: b[key][a:int(z)] for key in self.keys}
+            ep.update(init_belief=b["env_init_belief"][j, k], occupied=b["env_occupied"][j], walls=b["env_walls"][j],
+                      goal=b["env_goal"][j], env=b["env_env_index"][j], traj=np.int64(k))
+            out.append(ep)
+            a = int(z)
+        return out
+
+    def _collate(self, eps: list[dict]) -> dict[str, torch.Tensor]:
+        L = self.segment_len
+        lengths = np.array([len(ep["action"]) for ep in eps])
+        T = int(-(-lengths.max() // L) * L)  # padded to whole segments
+        out: dict[str, torch.Tensor] = {}
+        for k in self.keys:
+            ref = eps[0][k]
+            arr = np.zeros((len(eps), T, *ref.shape[1:]), dtype=ref.dtype)
+            for j, ep in enumerate(eps):
+                arr[j, :len(ep[k])] = ep[k]
+            out[k] = torch.from_numpy(arr.astype(np.int64) if k in ("state", "next_state", "action") else arr)
+        out["mask"] = torch.from_numpy(np.arange(T)[None, :] < lengths[:, None])
+        out["length"] = torch.from_numpy(lengths)
+        for k in ("init_belief", "occupied", "walls", "goal", "env", "traj"):
+            out[k] = torch.from_numpy(np.stack([ep[k] for ep in eps]))
+        # The map the robot is given: full for A/B/C, walls only for D (SPEC §1).
+        out["map"] = out["walls"] if self.task == "D" else out["occupied"]
+        out["segment_len"] = torch.tensor(L)
+        return out
+
+
+def segments(batch: dict[str, torch.Tensor]) -> Iterator[dict[str, torch.Tensor]]:
+    """Consecutive BPTT segments of a :class:`TrajectorySegments` batch, from the first step.
+
+    Step tensors become (B, L, ...); ``first`` is True only for segment 0, which alone carries
+    ``init_belief``; ``mask`` is False on padding after a trajectory's end. The trainer
+    carries (detached) belief and LSTM state from one segment to the next.
+    """
+    L = int(batch["segment_len"])
+    T = batch["mask"].shape[1]
+    per_traj = ("occupied", "walls", "map", "goal", "env", "traj", "length")
+    step_keys = [k for k, v in batch.items() if k not in per_traj + ("init_belief", "segment_len")]
+    for i, t0 in enumerate(range(0, T, L)):
+        seg = {k: batch[k][:, t0:t0 + L] for k in step_keys}
+        seg.update({k: batch[k] for k in per_traj})
+        seg["first"] = i == 0
+        seg["t0"] = t0
+        if i == 0:
+            seg["init_belief"] = batch["init_belief"]
+        yield seg
+
+
+TUPLE_KINDS = {
+    "vision": ("image", "bits_all", "bits_walls"),
+    "Z": ("state", "bits_all", "bits_walls"),
+    "T": ("state", "action", "next_state"),
+    "R": ("state", "action", "reward"),
+}
+
+
+class IndependentTuples(_ShardStream):
+    """Shuffled batches of per-step labelled tuples for the independent regime (SPEC §5).
+
+    ``kind``: "vision" -> image, bits_all, bits_walls; "Z" -> state, bits, maps; "T" -> s, a,
+    s', maps; "R" -> s, a, r, maps and goal. Maps are the env's ``occupied`` and ``walls``.
+    ``task`` picks which trajectories supply the tuples (default B/C's; vision needs C or D).
+    """
+
+    def __init__(self, root: str | Path, kind: str, split: str = "train", task: str | None = None,
+                 batch_size: int = 256, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
+                 shards_in_memory: int = 2, verify: bool = True):
+        if kind not in TUPLE_KINDS:
+            raise DanError(f"unknown tuple kind {kind!r}; choose one of {', '.join(TUPLE_KINDS)}")
+        task = task or ("C" if kind == "vision" else "B")
+        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
+        if kind == "vision" and not self.reader.has_images(self.kind):
+            raise DanError(f"{self.reader.root} has no images for task {task} (generated with --no-images?)")
+        self.tuple_kind, self.drop_last = kind, drop_last
+        self.keys = TUPLE_KINDS[kind]
+
+    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
+        shards, wid = self._my_shards()
+        rng = self._rng(wid)
+        carry: dict[str, np.ndarray] | None = None
+        for i in range(0, len(shards), self.shards_in_memory):
+            parts = []
+            for s in shards[i:i + self.shards_in_memory]:
+                b = self._cache_get(s, self.keys)
+                ends = b["episode_ends"]
+                env_of_step = np.repeat(b["episode_env"], np.diff(np.concatenate([[0], ends])))
+                part = {k: b[k] for k in self.keys}
+                if self.tuple_kind != "vision":
+                    part["occupied"] = b["env_occupied"][env_of_step]
+                    part["walls"] = b["env_walls"][env_of_step]
+                    part["goal"] = b["env_goal"][env_of_step]
+                parts.append(part)
+            if carry is not None:
+                parts.append(carry)
+            pool = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            n = len(pool[self.keys[0]])
+            order = rng.permutation(n) if self.shuffle else np.arange(n)
+            full = n // self.batch_size * self.batch_size
+            for j in range(0, full, self.batch_size):
+                yield self._to_torch({k: v[order[j:j + self.batch_size]] for k, v in pool.items()})
+            carry = {k: v[order[full:]] for k, v in pool.items()} if full < n else None
+        if carry is not None and not self.drop_last:
+            yield self._to_torch(carry)
+
+    @staticmethod
+    def _to_torch(d: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(v.astype(np.int64) if k in ("state", "next_state", "action") else v)
+                for k, v in d.items()}

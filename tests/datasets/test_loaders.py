@@ -1,0 +1,111 @@
+"""Torch datasets: segment shapes, order and masks; independent tuples; workers; refusal of damage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from dan.datasets import DatasetReader
+from dan.datasets.loaders import IndependentTuples, TrajectorySegments, segments
+from dan.errors import DanError
+from dan.sim import NavPOMDP
+
+
+def _episode_lookup(root, split, task):
+    """(env, traj) -> stored action sequence, read independently of the loaders."""
+    ds = DatasetReader(root)
+    ep = ds.episodes
+    kind = {"A": "A", "B": "BC", "C": "BC", "D": "D"}[task]
+    out = {}
+    for r in np.flatnonzero((ep["split"] == split) & (ep["task"] == kind)):
+        a = ds.read(split, int(ep["shard"][r]), f"{kind}/data/action")
+        out[(int(ep["env"][r]), int(ep["traj"][r]))] = a[ep["offset"][r]:ep["offset"][r] + ep["length"][r]]
+    return out
+
+
+@pytest.mark.parametrize("task,L", [("B", 4), ("A", 3), ("D", 8)])
+def test_segments_shapes_order_masks(sim_dataset, task, L):
+    if task == "D":
+        with pytest.raises(DanError, match="no images"):
+            TrajectorySegments(sim_dataset, "train", task)
+        return
+    ds = TrajectorySegments(sim_dataset, "train", task, batch_size=4, segment_len=L, seed=1)
+    truth = _episode_lookup(sim_dataset, "train", task)
+    seen = []
+    for batch in ds:
+        B, T = batch["mask"].shape
+        assert T % L == 0 and T >= batch["length"].max() > T - L
+        assert batch["init_belief"].shape == (B, 1444) and batch["map"].shape == (B, 19, 19)
+        segs = list(segments(batch))
+        assert len(segs) == T // L
+        got = torch.cat([s["action"] for s in segs], 1)  # consecutive segments rebuild the trajectory
+        for j in range(B):
+            n = int(batch["length"][j])
+            key = (int(batch["env"][j]), int(batch["traj"][j]))
+            assert np.array_equal(got[j, :n].numpy(), truth[key])
+            assert batch["mask"][j, :n].all() and not batch["mask"][j, n:].any()
+            assert (got[j, n:] == 0).all()
+            s0 = int(batch["state"][j, 0])
+            assert batch["init_belief"][j, s0], "the initial belief contains the true start"
+            seen.append(key)
+        assert segs[0]["first"] and "init_belief" in segs[0]
+        assert all(not s["first"] and "init_belief" not in s for s in segs[1:])
+        assert all(s["action"].shape == (B, L) and s["mask"].shape == (B, L) for s in segs)
+    assert sorted(seen) == sorted(truth), "every trajectory exactly once per epoch"
+
+
+def test_segments_with_dataloader_workers(sim_dataset):
+    ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=2)
+    keys = []
+    for batch in DataLoader(ds, batch_size=None, num_workers=2):
+        keys += list(zip(batch["env"].tolist(), batch["traj"].tolist()))
+    assert sorted(keys) == sorted(_episode_lookup(sim_dataset, "train", "B"))
+
+
+def test_epochs_reshuffle(sim_dataset):
+    ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=6, seed=0)
+    order = lambda: [tuple(b["env"].tolist()) + tuple(b["traj"].tolist()) for b in ds]  # noqa: E731
+    first = order()
+    assert first == order()
+    ds.set_epoch(1)
+    assert order() != first
+
+
+@pytest.mark.parametrize("kind", ["Z", "T", "R"])
+def test_independent_tuples_are_consistent_with_the_model(sim_dataset, kind):
+    ds = IndependentTuples(sim_dataset, kind, "train", batch_size=16)
+    n = 0
+    for b in ds:
+        for j in range(len(b["state"])):
+            p = NavPOMDP.from_maps(b["occupied"][j].numpy(), b["walls"][j].numpy(), tuple(b["goal"][j].tolist()))
+            s = int(b["state"][j])
+            if kind == "Z":
+                assert np.array_equal(p.bits_all[s], b["bits_all"][j].numpy())
+                assert np.array_equal(p.bits_walls[s], b["bits_walls"][j].numpy())
+            elif kind == "T":
+                assert p.next_state[s, int(b["action"][j])] == int(b["next_state"][j])
+            else:
+                assert np.isclose(p.reward[s, int(b["action"][j])], float(b["reward"][j]))
+        n += len(b["state"])
+    ep = DatasetReader(sim_dataset).episodes
+    assert n == ep["length"][(ep["split"] == "train") & (ep["task"] == "BC")].sum()
+
+
+def test_loaders_refuse_bad_input_and_damage(sim_dataset):
+    with pytest.raises(DanError, match="unknown task"):
+        TrajectorySegments(sim_dataset, "train", "E")
+    with pytest.raises(DanError, match="unknown split"):
+        TrajectorySegments(sim_dataset, "nope", "B")
+    with pytest.raises(DanError, match="unknown tuple kind"):
+        IndependentTuples(sim_dataset, "Q")
+    with pytest.raises(DanError, match="no images"):
+        IndependentTuples(sim_dataset, "vision")
+    victim = [p for p in (sim_dataset / "shards/train/shard-00001.zarr/BC/data/state").rglob("*")
+              if p.is_file() and p.name != "zarr.json"][0]
+    raw = bytearray(victim.read_bytes())
+    raw[-5] ^= 0x40
+    victim.write_bytes(bytes(raw))
+    with pytest.raises(DanError, match="corrupted"):
+        list(TrajectorySegments(sim_dataset, "train", "B", batch_size=2))
