@@ -1,0 +1,87 @@
+"""The process's one off-screen OpenGL context: backend choice and lazy creation.
+
+Backend: ``MUJOCO_GL`` if the user set it (``egl`` or ``osmesa``), else ``egl`` then
+``osmesa``. MuJoCo's own ``mujoco.Renderer`` reads ``MUJOCO_GL`` once, when ``mujoco`` is first
+imported, so ``dan.render`` sets ``os.environ.setdefault("MUJOCO_GL", "egl")`` before it imports
+``mujoco`` (see ``dan/render/__init__.py``); our renderer does not depend on that: it imports
+``mujoco.egl`` / ``mujoco.osmesa`` itself, so it works whatever was imported first.
+
+One context per process, created on first use and shared by every ``CameraRenderer`` of the
+process (a context is per process: worker processes started with ``spawn`` each make their own).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from typing import Any
+
+from dan.errors import DanError
+
+# Set beside MUJOCO_GL when dan (not the user) chose it, so that spawned children, which
+# inherit both, still fall back from egl to osmesa.
+_DEFAULT_MARK = "DAN_MUJOCO_GL_DEFAULT"
+# What the user asked for, read before dan.render sets its default (see set_default_backend).
+USER_GL: str | None = (None if os.environ.get(_DEFAULT_MARK) == os.environ.get("MUJOCO_GL")
+                       else os.environ.get("MUJOCO_GL"))
+PACKAGES = {"egl": "libegl1 libgl1-mesa-dri", "osmesa": "libosmesa6"}
+_CONTEXT: dict[str, Any] = {}  # the process's context: {"backend": str, "ctx": GLContext}
+
+
+def set_default_backend() -> None:
+    """Default MUJOCO_GL to egl for code that reads it at ``import mujoco`` (mujoco.Renderer)."""
+    if "MUJOCO_GL" not in os.environ:
+        os.environ["MUJOCO_GL"] = os.environ[_DEFAULT_MARK] = "egl"
+
+
+def backend_order() -> tuple[str, ...]:
+    """Backends to try, in order; raises DanError for a MUJOCO_GL we cannot use."""
+    if USER_GL is None or USER_GL.strip() == "":
+        return ("egl", "osmesa")
+    want = USER_GL.strip().lower()
+    if want not in PACKAGES:
+        raise DanError(f"MUJOCO_GL={USER_GL!r} cannot render off-screen; set it to egl or osmesa (or unset it)")
+    return (want,)
+
+
+def _try_backend(name: str) -> Any:
+    """A fresh GLContext of backend ``name``; raises whatever the backend raises."""
+    if name == "osmesa" and os.environ.get("PYOPENGL_PLATFORM", "").lower() == "egl" and \
+            "mujoco.egl" not in sys.modules:
+        os.environ.pop("PYOPENGL_PLATFORM")  # a failed egl import left its platform choice behind
+    if name == "osmesa" and "mujoco.egl" in sys.modules and "OpenGL.platform" in sys.modules:
+        # PyOpenGL fixes its platform at first import; drop a half-loaded egl one before osmesa.
+        for mod in [m for m in sys.modules if m == "OpenGL" or m.startswith("OpenGL.") or m.startswith("mujoco.egl")]:
+            del sys.modules[mod]
+        os.environ.pop("PYOPENGL_PLATFORM", None)
+    module = importlib.import_module(f"mujoco.{name}")
+    ctx = module.GLContext(64, 64)  # the size is unused: we render into MuJoCo's own FBO
+    ctx.make_current()
+    return ctx
+
+
+def gl_context() -> tuple[str, Any]:
+    """(backend, context) of this process, made current; created on the first call."""
+    if "ctx" in _CONTEXT:
+        _CONTEXT["ctx"].make_current()
+        return _CONTEXT["backend"], _CONTEXT["ctx"]
+    errors = []
+    for name in backend_order():
+        try:
+            ctx = _try_backend(name)
+        except Exception as e:  # noqa: BLE001 - any failure means "this backend does not work here"
+            errors.append(f"{name}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}".rstrip(": "))
+            continue
+        _CONTEXT.update(backend=name, ctx=ctx)
+        if USER_GL is None:  # spawned children inherit the choice that worked
+            os.environ["MUJOCO_GL"] = os.environ[_DEFAULT_MARK] = name
+        return name, ctx
+    need = " or ".join(f"{PACKAGES[n]} (for {n})" for n in backend_order())
+    raise DanError(f"no off-screen OpenGL backend works ({'; '.join(errors)}); "
+                   f"install the Debian packages {need}, or set MUJOCO_GL")
+
+
+def gl_backend() -> str | None:
+    """The backend of this process's context, or None before the first render."""
+    return _CONTEXT.get("backend")

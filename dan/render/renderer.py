@@ -1,0 +1,224 @@
+"""``CameraRenderer``: many 80 x 40 robot-camera images of one world per GL pass.
+
+How it is fast (Mesa llvmpipe, see docs/render.md): the world's scene is compiled and turned
+into an ``mjvScene`` once per world (``set_world``); for each image only the scene's GL camera
+is moved. Many 80 x 40 viewports are tiled into one large off-screen buffer (``mjr_render`` per
+viewport) and read back with one ``mjr_readPixels``. Lights are fixed in the world, except the
+headlight, which follows the camera and is moved with it.
+
+Use one renderer per process (they share the process's one GL context) and close it, or use
+it as a context manager: OSMesa raises at garbage collection otherwise.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from dan.errors import DanError
+from dan.render.camera import CAMERA, CameraSpec, camera_pose
+from dan.render.gl import gl_context
+from dan.render.scene import SceneOptions, build_scene
+from dan.worldgen import World
+
+_OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX,
+              mujoco.mjtRndFlag.mjRND_HAZE, mujoco.mjtRndFlag.mjRND_FOG)
+
+
+def as_states(world: World, states) -> np.ndarray:
+    """(N, 3) int (x, y, θ) from flat state indices (N,) or an (N, 3) array; DanError if any is bad."""
+    n = world.walls.shape[0]
+    a = np.asarray(states)
+    if a.dtype.kind not in "iu" and not (a.dtype.kind == "f" and np.all(a == np.round(a))):
+        raise DanError("states must be integers (flat indices or x, y, theta)")
+    a = a.astype(np.int64)
+    if a.ndim == 0:
+        a = a[None]
+    if a.ndim == 1:
+        if a.size and (a.min() < 0 or a.max() >= 4 * n * n):
+            raise DanError(f"state index out of range 0..{4 * n * n - 1}: {int(a[(a < 0) | (a >= 4 * n * n)][0])}")
+        a = np.stack([a % n, (a // n) % n, a // (n * n)], axis=1)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise DanError(f"states must be flat indices (N,) or (N, 3) rows x, y, theta; got shape {a.shape}")
+    x, y, t = a[:, 0], a[:, 1], a[:, 2]
+    bad = (x < 0) | (x >= n) | (y < 0) | (y >= n) | (t < 0) | (t > 3)
+    if bad.any():
+        bx, by, bt = a[np.argmax(bad)]
+        raise DanError(f"state ({bx}, {by}, {bt}) is outside the {n} x {n} grid (or theta not in 0..3)")
+    blocked = world.occupied[y, x]
+    if blocked.any():
+        bx, by, bt = a[np.argmax(blocked)]
+        what = "a wall" if world.walls[by, bx] else "a cell occupied by furniture"
+        raise DanError(f"state ({bx}, {by}, {bt}) is inside {what}; the robot cannot stand there")
+    return a
+
+
+class CameraRenderer:
+    """Renders robot-camera images (and top-down views) of one world at a time.
+
+    >>> with CameraRenderer() as r:
+    ...     r.set_world(world)
+    ...     images = r.render(states)          # uint8 (N, 40, 80, 3)
+    """
+
+    def __init__(self, camera: CameraSpec = CAMERA, options: SceneOptions = SceneOptions()):
+        options.validate()
+        if camera.width > options.offwidth or camera.image_height > options.offheight:
+            raise DanError("the off-screen buffer is smaller than one camera image")
+        self.camera, self.options = camera, options
+        self.backend, self._gl = gl_context()
+        self._world: World | None = None
+        self._model = self._data = self._con = self._scene = None
+        self._cols = options.offwidth // camera.width
+        self._rows = options.offheight // camera.image_height
+        self._buf = np.empty((self._rows * camera.image_height, self._cols * camera.width, 3), np.uint8)
+        self._closed = False
+
+    # ---- lifecycle ----
+    def __enter__(self) -> CameraRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Free the GL resources of the current world (the process's context stays, for reuse)."""
+        if self._con is not None:
+            self._gl.make_current()
+            self._con.free()
+        self._con = self._scene = self._model = self._data = None
+        self._world = None
+        self._closed = True
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown: GL may be gone already
+            pass
+
+    @property
+    def model(self) -> mujoco.MjModel | None:
+        return self._model
+
+    @property
+    def tiles_per_pass(self) -> int:
+        return self._cols * self._rows
+
+    # ---- world ----
+    def set_world(self, world: World) -> None:
+        """Compile ``world``'s scene (once; the same world object again is a no-op)."""
+        if self._closed:
+            raise DanError("this CameraRenderer is closed")
+        if world is self._world:
+            return
+        self._load(build_scene(world, self.options), world)
+
+    def _load(self, spec: mujoco.MjSpec, world: World) -> None:
+        """Compile ``spec`` (the scene of ``world``, possibly with extra geoms) and make it current."""
+        self._gl.make_current()
+        if self._con is not None:
+            self._con.free()
+            self._con = None
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, con)
+        if con.currentBuffer != mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value:
+            raise DanError("the OpenGL context has no off-screen framebuffer")
+        scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 16)
+        opt = mujoco.MjvOption()
+        cam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(model, cam)
+        mujoco.mjv_updateScene(model, data, opt, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value, scene)
+        for flag in _OFF_FLAGS:
+            scene.flags[flag] = 0
+        self._model, self._data, self._con, self._scene, self._world = model, data, con, scene, world
+        self._headlight = [i for i in range(scene.nlight) if scene.lights[i].headlight]
+
+    def _need_world(self, world: World | None) -> World:
+        if world is not None:
+            self.set_world(world)
+        if self._world is None:
+            raise DanError("no world set: call set_world(world) first")
+        return self._world
+
+    def _place_camera(self, pos: np.ndarray, fwd: np.ndarray, up: np.ndarray, ortho_half: float | None = None) -> None:
+        cam = self.camera
+        for gc in (self._scene.camera[0], self._scene.camera[1]):
+            gc.pos, gc.forward, gc.up = pos, fwd, up
+            gc.frustum_center = 0.0
+            if ortho_half is None:
+                top = cam.znear * np.tan(np.deg2rad(cam.fovy_deg) / 2)
+                gc.orthographic, gc.frustum_near, gc.frustum_far = 0, cam.znear, cam.zfar
+            else:
+                top = ortho_half
+                gc.orthographic, gc.frustum_near, gc.frustum_far = 1, 0.1, 20.0
+            gc.frustum_bottom, gc.frustum_top = -top, top
+            gc.frustum_width = 0.0  # nonzero overrides the orthographic width; left/right follow the aspect
+        for i in self._headlight:  # the headlight sits at the camera, shining along it
+            self._scene.lights[i].pos = pos
+            self._scene.lights[i].dir = fwd
+
+    # ---- rendering ----
+    def render(self, states, world: World | None = None) -> np.ndarray:
+        """uint8 (N, 40, 80, 3) images of ``states``: flat indices (N,) or (N, 3) rows (x, y, θ)."""
+        w = self._need_world(world)
+        xyt = as_states(w, states)
+        cw, ch = self.camera.width, self.camera.image_height
+        out = np.empty((len(xyt), ch, cw, 3), np.uint8)
+        self._gl.make_current()
+        per = self.tiles_per_pass
+        for start in range(0, len(xyt), per):
+            chunk = xyt[start:start + per]
+            for k, (x, y, t) in enumerate(chunk):
+                self._place_camera(*camera_pose(x, y, t, self.camera))
+                r, c = divmod(k, self._cols)
+                mujoco.mjr_render(mujoco.MjrRect(c * cw, r * ch, cw, ch), self._scene, self._con)
+            rows = -(-len(chunk) // self._cols)
+            buf = self._buf[:rows * ch]
+            mujoco.mjr_readPixels(buf, None, mujoco.MjrRect(0, 0, self._cols * cw, rows * ch), self._con)
+            # GL rows run bottom-up: tile (r, c) is at buffer rows [r*ch, (r+1)*ch) counted from the bottom.
+            tiles = buf.reshape(rows, ch, self._cols, cw, 3)[:, ::-1].transpose(0, 2, 1, 3, 4)
+            out[start:start + len(chunk)] = tiles.reshape(rows * self._cols, ch, cw, 3)[:len(chunk)]
+        return out
+
+    def segment(self, states, world: World | None = None) -> np.ndarray:
+        """int32 (N, 40, 80): the model geom id seen at each pixel (-1: nothing), for tests and
+        debugging (which object is where in an image)."""
+        seg, idc = mujoco.mjtRndFlag.mjRND_SEGMENT, mujoco.mjtRndFlag.mjRND_IDCOLOR
+        self._need_world(world)
+        self._scene.flags[seg] = self._scene.flags[idc] = 1
+        try:
+            rgb = self.render(states).astype(np.int64)
+        finally:
+            self._scene.flags[seg] = self._scene.flags[idc] = 0
+        segid = rgb[..., 0] + (rgb[..., 1] << 8) + (rgb[..., 2] << 16)  # segid + 1; 0 = background
+        lut = np.full(self._scene.ngeom + 1, -1, np.int32)
+        for i in range(self._scene.ngeom):
+            g = self._scene.geoms[i]
+            if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and 0 <= g.segid < self._scene.ngeom:
+                lut[g.segid + 1] = g.objid
+        return lut[np.clip(segid, 0, self._scene.ngeom)]
+
+    def top_down(self, size: int = 380, world: World | None = None) -> np.ndarray:
+        """uint8 (size, size, 3) orthographic view from above, north up, the grid filling it."""
+        w = self._need_world(world)
+        if not 16 <= size <= min(self.options.offwidth, self.options.offheight):
+            raise DanError(f"top-down size must be in 16..{min(self.options.offwidth, self.options.offheight)}")
+        n_y, n_x = w.walls.shape
+        self._gl.make_current()
+        self._place_camera(np.array([n_x / 2, n_y / 2, 10.0]), np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0]),
+                           ortho_half=max(n_x, n_y) / 2)
+        rect = mujoco.MjrRect(0, 0, size, size)
+        mujoco.mjr_render(rect, self._scene, self._con)
+        img = np.empty((size, size, 3), np.uint8)
+        mujoco.mjr_readPixels(img, None, rect, self._con)
+        return img[::-1].copy()
+
+
+def render_views(world: World, states) -> np.ndarray:
+    """uint8 (N, 40, 80, 3): a one-off ``CameraRenderer`` for ``world`` (create, render, close)."""
+    with CameraRenderer() as r:
+        r.set_world(world)
+        return r.render(states)
