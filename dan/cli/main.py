@@ -16,6 +16,12 @@ def _register() -> None:
     # Each stage module owns a typer sub-app or commands; registering here keeps main thin.
     from dan.cli import show
     app.add_typer(show.app, name="show")
+    from dan.cli import data as data_cli
+    from dan.cli import gen as gen_cli
+    app.command("gen")(gen_cli.gen)
+    app.command("check")(data_cli.check)
+    app.command("info")(data_cli.info)
+    app.command("export")(data_cli.export)
 
 
 _register()

@@ -1,0 +1,45 @@
+"""``danctl gen``: build (or resume) a dataset. Thin: config -> ``dan.datasets.generate`` -> one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dan.errors import DanError
+
+
+def _workers(text: str) -> int | str:
+    if text == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise DanError(f"--workers must be a positive integer or 'auto', got {text!r}") from None
+
+
+def gen(
+    envs: Annotated[int, typer.Option(help="train environments")] = 10000,
+    val: Annotated[int | None, typer.Option(help="val environments (default envs/10, at least 1)")] = None,
+    test: Annotated[int, typer.Option(help="keep the first K of the 500 fixed test500 worlds")] = 500,
+    traj_per_env: Annotated[int, typer.Option(help="trajectories per environment")] = 5,
+    out: Annotated[Path, typer.Option(help="dataset directory (resumed if it holds the same config)")] = Path("data/dan"),
+    workers: Annotated[str, typer.Option(help="worker processes, or auto (= core count)")] = "auto",
+    expert: Annotated[str, typer.Option(help="expert for Tasks B/C and D: pomdp | qmdp")] = "pomdp",
+    images: Annotated[bool, typer.Option("--images/--no-images", help="render Task C/D images")] = True,
+    seed: Annotated[int, typer.Option(help="root seed of train/val worlds and beliefs (test500 is fixed)")] = 0,
+    shard_envs: Annotated[int, typer.Option(help="environments per shard")] = 50,
+) -> None:
+    """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""
+    from dan.datasets import GenConfig, generate
+
+    cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=out, workers=_workers(workers),
+                    expert=expert, images=images, seed=seed, shard_envs=shard_envs)
+    info = generate(cfg)
+    splits = ", ".join(f"{k} {v['n_envs']}" for k, v in info["splits"].items())
+    steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())
+    frames = sum(v["n_frames"] for v in info["splits"].values())
+    mib = sum(s["bytes"] for s in info["shards"]) / 2**20
+    print(f"wrote {out}: envs {splits}; {steps} steps, {frames} frames, {len(info['shards'])} shards, "
+          f"{mib:.1f} MiB in {info['stats']['wall_s_last_run']:.1f} s")

@@ -1,0 +1,120 @@
+"""``danctl export --format hdf5``: one task's trajectories in robomimic's HDF5 layout.
+
+robomimic layout (https://robomimic.github.io/docs/datasets/overview.html)::
+
+    data                      attrs: total (steps), env_args (JSON)
+    data/demo_N               attrs: num_samples, + ours: split, env, traj, task, success
+    data/demo_N/obs/<key>     (T, ...) observations at s_t: state (T, 1), state_xyt (T, 3),
+                              bits_all (T, 3), bits_walls (T, 3), image (T, 40, 80, 3) for C/D
+    data/demo_N/next_obs/<key>  the same at s_{t+1} (image: the next step's, last one repeated)
+    data/demo_N/actions       (T, 4) float32, one-hot of the discrete action (robomimic wants floats)
+    data/demo_N/rewards       (T,) float32
+    data/demo_N/dones         (T,) uint8, 1 where s_{t+1} is the goal
+    data/demo_N/states        (T, 1) int64 true state (the simulator state robomimic resets to)
+    data/demo_N/env/...       ours: occupied, walls, goal, init_belief (robomimic ignores it)
+    mask/<split>              names of the demos of that split
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from dan.datasets.reader import DatasetReader
+from dan.datasets.schema import TASK_TO_KIND, TMP_PREFIX
+from dan.errors import DanError
+
+FORMATS = ("hdf5",)
+
+
+def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tuple[str, ...] = ("train", "val"),
+                limit: int | None = None, progress: bool = True) -> dict:
+    """Write ``out`` (atomically); returns {"demos", "steps"}."""
+    ds = DatasetReader(root)
+    out = Path(out)
+    if out.is_dir():
+        raise DanError(f"output path {out} is a directory; give a file name like out.hdf5")
+    if not out.parent.is_dir():
+        raise DanError(f"output directory {out.parent} does not exist")
+    if limit is not None and limit < 1:
+        raise DanError(f"--limit must be a positive integer, got {limit}")
+    kind = TASK_TO_KIND.get(task)
+    rows = np.concatenate([ds.episode_rows(s, task) for s in splits])
+    if limit is not None:
+        rows = rows[:limit]
+    with_image = task in ("C", "D") and ds.has_images(kind)
+    if task in ("C", "D") and not with_image:
+        raise DanError(f"{ds.root} has no images (generated with --no-images); export task B or A instead")
+    ep = ds.episodes
+    tmp = out.with_name(f"{TMP_PREFIX}{out.name}.{os.getpid()}")
+    total = 0
+    masks: dict[str, list[bytes]] = {}
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            cache: dict[tuple[str, int], dict[str, np.ndarray]] = {}
+            for n, r in enumerate(tqdm(rows, desc="export", unit="demo", disable=not progress)):
+                split, shard = str(ep["split"][r]), int(ep["shard"][r])
+                if (split, shard) not in cache:
+                    cache.clear()  # rows come shard by shard: keep one decoded shard
+                    keys = ["state", "next_state", "action", "reward", "bits_all", "bits_walls"]
+                    keys += ["image"] if with_image else []
+                    block = {k: ds.read(split, shard, f"{kind}/data/{k}") for k in keys}
+                    for k in ("occupied", "walls", "goal", "init_belief"):
+                        block[f"env_{k}"] = ds.read(split, shard, f"envs/{k}")
+                    cache[(split, shard)] = block
+                b = cache[(split, shard)]
+                a, T = int(ep["offset"][r]), int(ep["length"][r])
+                sl = slice(a, a + T)
+                s, s1 = b["state"][sl].astype(np.int64), b["next_state"][sl].astype(np.int64)
+                n_grid = ds.info["grid"]
+                demo = data.create_group(f"demo_{n}")
+                obs, nobs = demo.create_group("obs"), demo.create_group("next_obs")
+                for g, st in ((obs, s), (nobs, s1)):
+                    g["state"] = st[:, None]
+                    g["state_xyt"] = np.stack([st % n_grid, (st // n_grid) % n_grid, st // n_grid**2], 1)
+                # Bits and images exist at stored steps; the next step's are the following row's.
+                for k in ("bits_all", "bits_walls") + (("image",) if with_image else ()):
+                    v = b[k][sl]
+                    obs.create_dataset(k, data=v, compression="gzip" if k == "image" else None)
+                    nxt = np.concatenate([v[1:], v[-1:]])
+                    nobs.create_dataset(k, data=nxt, compression="gzip" if k == "image" else None)
+                acts = np.zeros((T, 4), np.float32)
+                acts[np.arange(T), b["action"][sl].astype(np.int64)] = 1
+                demo["actions"] = acts
+                demo["rewards"] = b["reward"][sl].astype(np.float32)
+                local = int(ep["local"][r])
+                goal = b["env_goal"][local]
+                demo["dones"] = (((s1 % n_grid) == goal[0]) & (((s1 // n_grid) % n_grid) == goal[1])).astype(np.uint8)
+                demo["states"] = s[:, None]
+                env = demo.create_group("env")
+                env["occupied"] = b["env_occupied"][local]
+                env["walls"] = b["env_walls"][local]
+                env["goal"] = goal
+                env["init_belief"] = b["env_init_belief"][local, int(ep["traj"][r])]
+                demo.attrs.update({"num_samples": T, "split": split, "env": int(ep["env"][r]),
+                                   "traj": int(ep["traj"][r]), "task": task, "success": bool(ep["success"][r])})
+                masks.setdefault(split, []).append(f"demo_{n}".encode())
+                total += T
+            data.attrs["total"] = total
+            data.attrs["env_args"] = json.dumps({
+                "env_name": f"danctl-nav-task{task}", "type": 0,
+                "env_kwargs": {"grid": ds.info["grid"], "task": task, "expert": ds.info["config"]["expert"],
+                               "seed": ds.info["config"]["seed"], "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay",
+                               "source": str(ds.root), "schema_version": ds.info["schema_version"]}})
+            mask = f.create_group("mask")
+            for split, names in masks.items():
+                mask.create_dataset(split, data=np.array(names, dtype="S"))
+        os.replace(tmp, out)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise DanError(f"cannot write {out}: {e.strerror or e}") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return {"demos": len(rows), "steps": total, "path": str(out)}
