@@ -1,0 +1,248 @@
+"""Expert trajectories for the three dataset kinds (SPEC §2): Task A, Tasks B/C, Task D.
+
+- Task A: exact value iteration on the full map; the state is observed, so the greedy policy
+  is optimal (what SARSOP would also return).
+- Tasks B/C ("BC"): the clairvoyant set-belief expert of :mod:`dan.expert.setbelief` on the full
+  map, acting on ground-truth all-obstacle bits. Its trajectory is read off the same exact
+  evaluation that produces the bounds, so what it does and what it reports always agree.
+- Task D: the replanning expert (our reading of the paper). It starts from the walls-only map,
+  sees the true all-obstacle bits, inserts every obstacle those bits reveal at the cell implied
+  by the robot's *true* pose, recomputes its set-belief from the whole history under the
+  updated map and replans. Replanning is incremental: the map's MDP is re-solved only when a
+  new obstacle appears (a few times per episode, ~5 ms each); otherwise the belief is updated
+  in place. A step is "unexpected" when the action differs from what the expert would have
+  done at that step had the new obstacle(s) not been there (its old map, and the observation
+  that map predicted at the true pose). ``full_map=True`` gives the Task B/C expert instead:
+  an option that is *not* the paper's Task D expert.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from dan.errors import DanError
+from dan.expert.mdp import MDPSolution, solve_mdp
+from dan.expert.setbelief import (SetModel, base_chooser, check_belief, choose_one, evaluate_traced,
+                                  lookahead_chooser, qmdp_chooser, root_classes)
+from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, front_cells, state_xyt
+from dan.worldgen import World
+
+Task = Literal["A", "BC", "D"]
+Expert = Literal["pomdp", "qmdp"]
+TASKS = ("A", "BC", "D")
+EXPERTS = ("pomdp", "qmdp")
+
+
+@dataclass
+class ExpertTrajectory:
+    """One expert episode. Step t: the robot is in ``states[t]``, sees its bits, takes ``actions[t]``."""
+
+    states: np.ndarray        # (T+1,) int64, states[0] = start
+    actions: np.ndarray       # (T,) int64
+    rewards: np.ndarray       # (T,) float32
+    collided: np.ndarray      # (T,) bool
+    action_values: np.ndarray  # (T, 4) float32: the expert's per-member mean value of each action
+    unexpected: np.ndarray    # (T,) bool: Task D "unexpected obstacle" steps (all False otherwise)
+    success: bool             # reached the goal within max_steps
+    discounted_return: float
+    lower_bound: float        # value of the expert's policy at b0 (exact for the policy it runs)
+    upper_bound: float        # a proven upper bound on the optimal value at b0
+    solve_time: float         # seconds spent solving at b0
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class ExpertCache:
+    """Per-world tables an expert reuses across trajectories (build once per world)."""
+
+    world: World
+    pomdp: NavPOMDP = field(init=False)
+    _mdp: MDPSolution | None = field(default=None, init=False)
+    _model: SetModel | None = field(default=None, init=False)
+    _walls: SetModel | None = field(default=None, init=False)
+    mdp_time: float = field(default=0.0, init=False)
+
+    def __post_init__(self) -> None:
+        self.pomdp = NavPOMDP.from_world(self.world)
+
+    @property
+    def mdp(self) -> MDPSolution:
+        if self._mdp is None:
+            t0 = time.perf_counter()
+            self._mdp = solve_mdp(self.pomdp)
+            self.mdp_time = time.perf_counter() - t0
+        return self._mdp
+
+    @property
+    def model(self) -> SetModel:
+        """The full-map set-belief model (all-obstacle bits)."""
+        if self._model is None:
+            self._model = SetModel.build(self.pomdp, "all", self.mdp)
+        return self._model
+
+    @property
+    def walls_model(self) -> SetModel:
+        """The walls-only map's model, as the Task D expert first sees the world."""
+        if self._walls is None:
+            self._walls = _map_model(self.world.walls, self.world)
+        return self._walls
+
+
+def _map_model(occupied: np.ndarray, world: World) -> SetModel:
+    return SetModel.build(NavPOMDP.from_maps(occupied, world.walls, world.goal), "all")
+
+
+def expert_trajectory(world: World, task: Task, belief: np.ndarray, start: int, expert: Expert = "pomdp",
+                      max_steps: int = MAX_STEPS, *, full_map: bool = False, depth: int = 1,
+                      bounds: bool = True, cache: ExpertCache | None = None) -> ExpertTrajectory:
+    """The expert's episode from ``start`` with initial belief ``belief`` ((S,) bool, holds start).
+
+    ``expert`` "pomdp" (default) or "qmdp" (fast, weak baseline); for task A both mean exact VI.
+    ``depth`` is the expert's lookahead over set-beliefs before its base policy's exact value.
+    ``bounds=False`` skips the Task D expert's solve at b0 (bounds NaN). Deterministic.
+    """
+    if task not in TASKS:
+        raise DanError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    if expert not in EXPERTS:
+        raise DanError(f"unknown expert {expert!r}; choose pomdp or qmdp")
+    if max_steps < 1:
+        raise DanError(f"max_steps must be >= 1, got {max_steps}")
+    if depth < 1:
+        raise DanError(f"lookahead depth must be >= 1, got {depth}")
+    cache = cache if cache is not None and cache.world is world else ExpertCache(world)
+    members = check_belief(cache.pomdp, belief, start)
+    if task == "A":
+        return _task_a(cache, start, max_steps)
+    if task == "BC" or full_map:
+        return _task_bc(cache, members, start, expert, max_steps, depth)
+    return _task_d(cache, members, start, expert, max_steps, depth, bounds)
+
+
+def _finish(pomdp: NavPOMDP, states: list[int], actions: list[int], values: list[np.ndarray],
+            unexpected: list[bool], lb: float, ub: float, solve_time: float) -> ExpertTrajectory:
+    s = np.asarray(states, np.int64)
+    a = np.asarray(actions, np.int64)
+    r = pomdp.reward[s[:-1], a]
+    disc = GAMMA ** np.arange(len(a))
+    return ExpertTrajectory(
+        states=s, actions=a, rewards=r.astype(np.float32), collided=pomdp.collision[s[:-1], a],
+        action_values=np.asarray(values, np.float32).reshape(len(a), 4),
+        unexpected=np.asarray(unexpected, bool).reshape(len(a)), success=bool(pomdp.is_goal[s[-1]]),
+        discounted_return=float((disc * r).sum()), lower_bound=lb, upper_bound=ub, solve_time=solve_time)
+
+
+def _greedy_tail(pomdp: NavPOMDP, mdp: MDPSolution, states: list[int], actions: list[int],
+                 values: list[np.ndarray], max_steps: int) -> None:
+    """Extend a path with the MDP-optimal policy (the state is known) until goal or max_steps."""
+    s = states[-1]
+    while len(actions) < max_steps and not pomdp.is_goal[s]:
+        a = int(mdp.best[s])
+        actions.append(a)
+        values.append(mdp.Q[s])
+        s = int(pomdp.next_state[s, a])
+        states.append(s)
+
+
+def _task_a(cache: ExpertCache, start: int, max_steps: int) -> ExpertTrajectory:
+    mdp = cache.mdp
+    states, actions, values = [int(start)], [], []
+    _greedy_tail(cache.pomdp, mdp, states, actions, values, max_steps)
+    v = float(mdp.V[start])
+    return _finish(cache.pomdp, states, actions, values, [False] * len(actions), v, v, cache.mdp_time)
+
+
+def _task_bc(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert, max_steps: int,
+             depth: int) -> ExpertTrajectory:
+    m = cache.model
+    t0 = time.perf_counter()
+    cls, K = root_classes(m, members)
+    track = int(np.flatnonzero(members == start)[0])
+    chooser = lookahead_chooser(depth) if expert == "pomdp" else qmdp_chooser
+    # QMDP may wait forever: cut its evaluation at the episode length (worst case beyond).
+    horizon = 4 * cache.pomdp.n_states if expert == "pomdp" else max_steps
+    L, U, tr = evaluate_traced(m, members, cls, chooser, K, horizon=horizon, track=track)
+    solve_time = time.perf_counter() - t0 + cache.mdp_time
+    states, actions, values = [int(start)], [], []
+    for s, a, q in zip(tr.states, tr.actions, tr.values):
+        if len(actions) == max_steps:
+            break
+        assert s == states[-1], "traced path left the true state"
+        actions.append(a)
+        values.append(q)
+        states.append(int(m.next_state[s, a]))
+    if not m.is_goal[states[-1]]:
+        _greedy_tail(cache.pomdp, cache.mdp, states, actions, values, max_steps)
+    n = len(members)
+    return _finish(cache.pomdp, states, actions, values, [False] * len(actions), float(L.sum() / n),
+                   float(U.sum() / n), solve_time)
+
+
+def _replay(m: SetModel, members: np.ndarray, actions: list[int], observations: list[int]) -> np.ndarray:
+    """The set-belief after the history under model ``m``'s map (members that reached the goal drop)."""
+    b = members[m.pomdp.valid[members]]
+    b = b[m.obs[b] == observations[0]]
+    for a, o in zip(actions, observations[1:]):
+        b = m.next_state[b, a]
+        b = b[~m.is_goal[b] & (m.obs[b] == o)]
+    return b
+
+
+def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert, max_steps: int,
+            depth: int, bounds: bool) -> ExpertTrajectory:
+    world, truth = cache.world, cache.pomdp
+    true_obs = truth.obs("all")
+    m = cache.walls_model
+    lb = ub = solve_time = float("nan")
+    if bounds:
+        t0 = time.perf_counter()
+        cls, K = root_classes(m, members)
+        chooser = lookahead_chooser(depth) if expert == "pomdp" else qmdp_chooser
+        L, U, _ = evaluate_traced(m, members, cls, chooser, K,
+                                  horizon=4 * truth.n_states if expert == "pomdp" else max_steps)
+        lb, ub = float(L.sum() / len(members)), float(U.sum() / len(members))
+        solve_time = time.perf_counter() - t0
+    known = world.walls.copy()
+    n = world.walls.shape[0]
+    states, actions, values, unexpected, observations = [int(start)], [], [], [], []
+    belief = np.empty(0, np.int64)
+    while len(actions) < max_steps and not truth.is_goal[states[-1]]:
+        s = states[-1]
+        o = int(true_obs[s])
+        x, y, th = (int(v) for v in state_xyt(s, n))
+        cells = front_cells(x, y, th)
+        bits = truth.bits_all[s]
+        new = [(cx, cy) for (cx, cy), b in zip(cells.tolist(), bits) if b and 0 <= cx < n and 0 <= cy < n
+               and not known[cy, cx]]
+        if new:
+            # What the expert would have done had the new obstacles not been there.
+            old_b = belief if not actions else _advance(m, belief, actions[-1], int(m.obs[s]))
+            if not actions:
+                old_b = members[m.obs[members] == m.obs[s]]
+            a_old, _ = choose_one(m, old_b, expert, depth)
+            for cx, cy in new:
+                known[cy, cx] = True
+            m = _map_model(known, world)
+            belief = _replay(m, members, actions, observations + [o])
+        else:
+            a_old = None
+            belief = members[m.obs[members] == o] if not actions else _advance(m, belief, actions[-1], o)
+        assert s in belief, "the true state left the expert's belief"
+        a, q = choose_one(m, belief, expert, depth)
+        unexpected.append(a_old is not None and a != a_old)
+        observations.append(o)
+        actions.append(a)
+        values.append(q)
+        states.append(int(truth.next_state[s, a]))
+    return _finish(truth, states, actions, values, unexpected, lb, ub, solve_time)
+
+
+def _advance(m: SetModel, belief: np.ndarray, a: int, o: int) -> np.ndarray:
+    b = m.next_state[belief, a]
+    return b[~m.is_goal[b] & (m.obs[b] == o)]

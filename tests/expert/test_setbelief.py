@@ -1,0 +1,144 @@
+"""The clairvoyant set-belief expert: bounds are valid, the policy is safe and complete."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dan.errors import DanError
+from dan.expert import SetModel, check_belief, solve_mdp, solve_set_belief
+from dan.expert.setbelief import (base_chooser, choose_one, evaluate_traced, lookahead_chooser, qmdp_chooser,
+                                  root_classes)
+from dan.rng import make_rng
+from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, sample_initial_belief
+from dan.worldgen import world_for
+
+ENVS = [0, 1, 2, 3]
+
+
+def _model(i: int) -> SetModel:
+    return SetModel.build(NavPOMDP.from_world(world_for("test500", i)))
+
+
+def _belief(m: SetModel, i: int, kind: str) -> np.ndarray:
+    mask, _ = sample_initial_belief(make_rng([i, 11]), m.pomdp, kind=kind)
+    return np.flatnonzero(mask)
+
+
+@pytest.mark.parametrize("kind", ["all", "subset"])
+def test_expert_reaches_goal_from_every_start_without_collisions(kind):
+    for i in ENVS[:3]:
+        m = _model(i)
+        members = _belief(m, i, kind)
+        cls, K = root_classes(m, members)
+        L, U, tr = evaluate_traced(m, members, cls, lookahead_chooser(1), K)
+        assert tr.collisions == 0
+        assert np.all(tr.arrival > 0) and tr.arrival.max() <= MAX_STEPS, (i, tr.arrival.max())
+        assert L.sum() <= U.sum() + 1e-9
+
+
+def test_expert_beats_qmdp():
+    better = []
+    for i in ENVS:
+        m = _model(i)
+        for kind in ("all", "subset"):
+            members = _belief(m, i, kind)
+            ours = solve_set_belief(m, members, "pomdp")
+            cls, K = root_classes(m, members)
+            Lq, _, _ = evaluate_traced(m, members, cls, qmdp_chooser, K, horizon=MAX_STEPS)
+            q = Lq.sum() / len(members)
+            assert ours.lower_bound >= q - 1e-9, (i, kind)
+            assert ours.lower_bound <= ours.upper_bound + 1e-9 <= ours.qmdp_bound + 2e-9
+            if ours.lower_bound > q + 1e-6:
+                better.append((i, kind, round(ours.lower_bound, 3), round(q, 3)))
+    print("expert strictly better than QMDP on (env, belief, ours, qmdp):", better)
+    assert better
+
+
+def test_lower_bound_is_the_exact_value_of_the_policy():
+    """Rolling out each member alone, deciding online at its own set-belief, gives the same mean."""
+    m = _model(1)
+    members = _belief(m, 1, "subset")[:40]
+    res = solve_set_belief(m, members, "pomdp")
+    returns = []
+    for start in members:
+        s, t, ret = int(start), 0, 0.0
+        b = members[m.obs[members] == m.obs[s]]
+        while not m.is_goal[s]:
+            a, _ = choose_one(m, b, "pomdp")
+            ret += GAMMA ** t * m.reward[s, a]
+            s = int(m.next_state[s, a])
+            b = m.next_state[b, a]
+            b = b[~m.is_goal[b] & (m.obs[b] == m.obs[s])]
+            t += 1
+            assert t < 1000
+        returns.append(ret)
+    assert np.mean(returns) == pytest.approx(res.lower_bound, abs=1e-9)
+
+
+def _exact_optimum(m: SetModel, members: np.ndarray) -> float:
+    """Value iteration over every reachable set-belief (tiny maps only)."""
+    nodes, edges, todo = {}, {}, []
+    for o in np.unique(m.obs[members]):
+        todo.append(frozenset(members[m.obs[members] == o].tolist()))
+    roots = list(todo)
+    while todo:
+        b = todo.pop()
+        if b in nodes:
+            continue
+        nodes[b] = 0.0
+        arr = np.array(sorted(b))
+        out = []
+        for a in range(4):
+            nxt = m.next_state[arr, a]
+            r = float(m.reward[arr, a].sum())
+            kids = []
+            alive = nxt[~m.is_goal[nxt]]
+            for o in np.unique(m.obs[alive]):
+                kid = frozenset(alive[m.obs[alive] == o].tolist())
+                kids.append(kid)
+                todo.append(kid)
+            out.append((r, kids))
+        edges[b] = out
+    for _ in range(5000):
+        delta = 0.0
+        for b, out in edges.items():
+            v = max(r + GAMMA * sum(nodes[k] for k in kids) for r, kids in out)
+            delta = max(delta, abs(v - nodes[b]))
+            nodes[b] = v
+        if delta < 1e-11:
+            break
+    return sum(nodes[r] for r in roots) / len(members)
+
+
+def test_bounds_bracket_the_exact_optimum_on_a_tiny_map():
+    # A 7 x 7 map with a loop and dead ends: several poses look alike.
+    occ = np.ones((7, 7), bool)
+    occ[1, 1:6] = occ[3, 1:6] = occ[5, 1:6] = False
+    occ[1:6, 1] = occ[1:6, 5] = False
+    occ[2, 3] = False
+    p = NavPOMDP.from_maps(occ, occ, (5, 5))
+    m = SetModel.build(p)
+    members = np.flatnonzero(p.start_states)
+    opt = _exact_optimum(m, members)
+    res = solve_set_belief(m, members, "pomdp")
+    base = solve_set_belief(m, members, "base")
+    assert base.lower_bound - 1e-9 <= res.lower_bound <= opt + 1e-9 <= res.upper_bound + 2e-9
+    assert res.upper_bound <= res.qmdp_bound + 1e-9
+    print(f"tiny map: lower {res.lower_bound:.4f} <= optimum {opt:.4f} <= upper {res.upper_bound:.4f}")
+
+
+def test_check_belief_rejects_bad_beliefs():
+    m = _model(0)
+    p = m.pomdp
+    with pytest.raises(DanError, match="bool mask"):
+        check_belief(p, np.ones(5, bool))
+    with pytest.raises(DanError, match="empty"):
+        check_belief(p, np.zeros(p.n_states, bool))
+    bad = np.zeros(p.n_states, bool)
+    bad[np.flatnonzero(~p.valid)[0]] = True
+    with pytest.raises(DanError, match="outside the free"):
+        check_belief(p, bad)
+    ok = p.start_states.copy()
+    with pytest.raises(DanError, match="not in the initial belief"):
+        check_belief(p, ok & (np.arange(p.n_states) != 400), start=400 if ok[400] else int(np.flatnonzero(~ok)[0]))
