@@ -1,0 +1,106 @@
+"""Expert trajectories: the datasets contract, Tasks A, B/C and D, determinism, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dan.errors import DanError
+from dan.expert import ExpertCache, expert_trajectory
+from dan.rng import make_rng
+from dan.sim import GAMMA, MAX_STEPS, sample_initial_belief
+from dan.worldgen import world_for
+
+
+def _check_consistent(tr, cache):
+    p = cache.pomdp
+    T = tr.length
+    assert tr.states.shape == (T + 1,) and tr.actions.shape == (T,)
+    assert tr.rewards.dtype == np.float32 and tr.action_values.shape == (T, 4)
+    assert tr.unexpected.shape == (T,) and tr.collided.shape == (T,)
+    np.testing.assert_array_equal(p.next_state[tr.states[:-1], tr.actions], tr.states[1:])
+    np.testing.assert_allclose(tr.rewards, p.reward[tr.states[:-1], tr.actions])
+    assert tr.discounted_return == pytest.approx(float((GAMMA ** np.arange(T) * p.reward[tr.states[:-1], tr.actions]).sum()))
+    assert T <= MAX_STEPS
+    assert tr.success == bool(p.is_goal[tr.states[-1]])
+    assert not p.is_goal[tr.states[:-1]].any()           # the episode ends at the goal
+
+
+def _sample(i, kind, seed=3):
+    w = world_for("test500", i)
+    cache = ExpertCache(w)
+    mask, start = sample_initial_belief(make_rng([i, seed]), cache.pomdp, kind=kind)
+    return w, cache, mask, start
+
+
+@pytest.mark.parametrize("kind", ["all", "subset"])
+def test_tasks_a_bc_d(kind):
+    for i in (0, 1):
+        w, cache, mask, start = _sample(i, kind)
+        a = expert_trajectory(w, "A", mask, start, cache=cache)
+        bc = expert_trajectory(w, "BC", mask, start, cache=cache)
+        d = expert_trajectory(w, "D", mask, start, cache=cache)
+        for tr in (a, bc, d):
+            _check_consistent(tr, cache)
+            assert tr.success and not tr.collided.any()
+        # Task A is the optimum from a known start; the others can only take longer.
+        assert a.lower_bound == a.upper_bound == pytest.approx(a.discounted_return)
+        assert bc.length >= a.length and d.length >= a.length
+        assert not bc.unexpected.any()
+        assert bc.lower_bound <= bc.upper_bound
+        # Action values: the chosen action is the best one the expert scored.
+        for tr in (a, bc):
+            best = tr.action_values.max(1)
+            chosen = tr.action_values[np.arange(tr.length), tr.actions]
+            np.testing.assert_allclose(chosen, best, rtol=1e-5, atol=1e-4)
+
+
+def test_task_d_sees_unexpected_obstacles_and_full_map_option():
+    found = 0
+    for i in range(4):
+        w, cache, mask, start = _sample(i, "subset", seed=5)
+        d = expert_trajectory(w, "D", mask, start, cache=cache, bounds=False)
+        _check_consistent(d, cache)
+        assert d.success and not d.collided.any()
+        assert np.isnan(d.lower_bound)
+        found += int(d.unexpected.sum())
+        full = expert_trajectory(w, "D", mask, start, cache=cache, full_map=True)
+        bc = expert_trajectory(w, "BC", mask, start, cache=cache)
+        np.testing.assert_array_equal(full.actions, bc.actions)
+        assert not full.unexpected.any()
+    assert found > 0
+
+
+def test_task_d_reaches_goal_from_many_starts():
+    w, cache, mask, _ = _sample(2, "subset", seed=9)
+    starts = np.flatnonzero(mask)[::3][:12]
+    collisions = 0
+    for s in starts:
+        d = expert_trajectory(w, "D", mask, int(s), cache=cache, bounds=False)
+        assert d.success, int(s)
+        collisions += int(d.collided.sum())
+    print(f"Task D expert: {len(starts)} starts, {collisions} collisions")
+    assert collisions == 0
+
+
+def test_qmdp_expert_waits_and_deterministic():
+    w, cache, mask, start = _sample(0, "all")
+    q = expert_trajectory(w, "BC", mask, start, expert="qmdp", cache=cache)
+    _check_consistent(q, cache)
+    assert not q.success and (q.actions == 3).any()      # QMDP stops and waits
+    t1 = expert_trajectory(w, "BC", mask, start)
+    t2 = expert_trajectory(w, "BC", mask, start)
+    for f in ("states", "actions", "rewards", "action_values"):
+        np.testing.assert_array_equal(getattr(t1, f), getattr(t2, f))
+
+
+def test_bad_input():
+    w, cache, mask, start = _sample(0, "subset")
+    with pytest.raises(DanError, match="unknown task"):
+        expert_trajectory(w, "E", mask, start)
+    with pytest.raises(DanError, match="unknown expert"):
+        expert_trajectory(w, "BC", mask, start, expert="sarsop")
+    with pytest.raises(DanError, match="not in the initial belief"):
+        expert_trajectory(w, "BC", mask, int(np.flatnonzero(cache.pomdp.start_states & ~mask)[0]))
+    with pytest.raises(DanError, match="max_steps"):
+        expert_trajectory(w, "BC", mask, start, max_steps=0)
