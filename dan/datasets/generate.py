@@ -8,6 +8,7 @@ So the bytes are identical whatever ``--workers`` is (tested).
 
 from __future__ import annotations
 
+import atexit
 import fcntl
 import json
 import os
@@ -31,7 +32,7 @@ from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PAT
 from dan.datasets.writer import publish_shard, write_json_atomic
 from dan.errors import DanError
 from dan.rng import make_rng
-from dan.sim import NavPOMDP, sample_initial_belief
+from dan.sim import sample_initial_belief
 from dan.worldgen import CATALOG, SPLITS, world_for
 from dan.worldgen.splits import TEST_ROOT_SEED
 
@@ -44,6 +45,7 @@ def _renderer():
     if _RENDERER is None:
         from dan.render import CameraRenderer
         _RENDERER = CameraRenderer()
+        atexit.register(_RENDERER.close)  # its GL context must be released before interpreter teardown
     return _RENDERER
 
 
@@ -60,15 +62,17 @@ def trajectory_rng(cfg: GenConfig, split: str, index: int) -> np.random.Generato
 
 def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
     """World, beliefs, the three kinds of expert trajectories, and their images, of one env."""
-    from dan.expert import expert_trajectory  # the expert is the layer below datasets
+    from dan.expert.trajectory import ExpertCache, expert_trajectory  # the layer below datasets
 
     world = world_for(split, index, cfg.seed, cfg.world)
-    pomdp = NavPOMDP.from_world(world)
+    cache = ExpertCache(world)  # the world's MDP and set-belief tables, shared by its trajectories
+    pomdp = cache.pomdp
     rng = trajectory_rng(cfg, split, index)
     draws = [sample_initial_belief(rng, pomdp, cfg.belief) for _ in range(cfg.traj_per_env)]
     beliefs = np.stack([b for b, _ in draws])
     starts = np.array([s for _, s in draws], np.int64)
-    trajs = {kind: [expert_trajectory(world, kind, b, int(s), expert=cfg.expert, max_steps=cfg.max_steps)
+    trajs = {kind: [expert_trajectory(world, kind, b, int(s), expert=cfg.expert, max_steps=cfg.max_steps,
+                                      cache=cache)
                     for b, s in zip(beliefs, starts)] for kind in TRAJ_KINDS}
     images = None
     if cfg.images:

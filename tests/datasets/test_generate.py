@@ -1,0 +1,213 @@
+"""`danctl gen` end to end with the real expert and renderer, at toy size."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from dan.datasets import DatasetReader, GenConfig, check_dataset, generate
+from dan.datasets.loaders import IndependentTuples, TrajectorySegments, segments
+from dan.datasets.schema import INFO_PATH, TRAJ_KINDS
+from dan.errors import DanError
+from dan.sim import NavPOMDP
+from dan.worldgen import world_for
+
+TOY = dict(envs=3, val=1, test=1, traj_per_env=2, shard_envs=2)
+
+
+def _gen(root: Path, workers: int = 1, **kw) -> dict:
+    return generate(GenConfig(**{**TOY, **kw}, out=root, workers=workers))
+
+
+def _arrays_digest(root: Path) -> dict[str, str]:
+    return {f"{s['split']}/{s['shard']}": s["sha256"] for s in json.loads((root / INFO_PATH).read_text())["shards"]}
+
+
+def _run_cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "dan.cli.main", *args], capture_output=True, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def image_dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("gen") / "img"
+    _gen(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def noimg_w1(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("gen") / "w1"
+    _gen(root, images=False)
+    return root
+
+
+def test_small_gen_end_to_end(image_dataset):
+    check_dataset(image_dataset, progress=False)
+    ds = DatasetReader(image_dataset)
+    assert ds.info["images"] and ds.info["splits"]["train"]["n_envs"] == 3
+    g = ds.shard("train", 0)
+    assert g["BC/data/image"].shape == (g["BC/meta/episode_ends"][-1], 40, 80, 3)
+    assert "image" not in g["A/data"]
+    ep = ds.episodes
+    assert set(ep["task"]) == set(TRAJ_KINDS) and ep["success"].mean() > 0.5
+    # A, BC and D of one trajectory share the true start and the initial belief.
+    starts = g["envs/start"][...]
+    for kind in TRAJ_KINDS:
+        ends = g[f"{kind}/meta/episode_ends"][...]
+        first = g[f"{kind}/data/state"].get_orthogonal_selection((np.concatenate([[0], ends[:-1]]),))
+        env, traj = g[f"{kind}/meta/episode_env"][...], g[f"{kind}/meta/episode_traj"][...]
+        assert np.array_equal(first, starts[env, traj])
+
+
+def test_stored_images_are_renders_of_the_stored_states(image_dataset):
+    from dan.render import CameraRenderer
+
+    ds = DatasetReader(image_dataset)
+    g = ds.shard("val", 0)
+    world = world_for("val", 0, 0)
+    assert np.array_equal(g["envs/occupied"][0], world.occupied)
+    states = g["D/data/state"][:5].astype(np.int64)
+    with CameraRenderer() as r:
+        r.set_world(world)
+        diff = np.abs(r.render(states).astype(int) - g["D/data/image"][:5])
+    # Rasterisation depends by +-1 on a view's tile in the renderer's batch; gen renders each
+    # env's distinct states as one batch, so its own bytes are exact (next test).
+    assert diff.max() <= 2 and (diff > 0).mean() < 1e-3
+
+
+def test_env_images_do_not_depend_on_what_the_worker_rendered_before():
+    from dan.datasets.generate import build_env
+
+    cfg = GenConfig(**TOY)
+    first = build_env(cfg, "val", 0).images
+    build_env(cfg, "train", 1)
+    again = build_env(cfg, "val", 0).images
+    for kind in first:
+        for a, b in zip(first[kind], again[kind]):
+            assert np.array_equal(a, b)
+
+
+def test_resimulating_expert_actions_reproduces_the_store(image_dataset):
+    ds = DatasetReader(image_dataset)
+    for split in ("train", "test500"):
+        for shard in ds.shards_of(split):
+            g = ds.shard(split, shard)
+            for kind in TRAJ_KINDS:
+                ends = g[f"{kind}/meta/episode_ends"][...]
+                env_of = g[f"{kind}/meta/episode_env"][...]
+                d = {k: g[f"{kind}/data/{k}"][...] for k in ("state", "action", "next_state", "reward", "bits_all",
+                                                             "bits_walls", "collided")}
+                for e, (a, b) in enumerate(zip(np.concatenate([[0], ends[:-1]]), ends)):
+                    j = env_of[e]
+                    p = NavPOMDP.from_maps(g["envs/occupied"][j], g["envs/walls"][j], tuple(g["envs/goal"][j]))
+                    s, act = d["state"][a:b].astype(np.int64), d["action"][a:b].astype(np.int64)
+                    assert np.array_equal(p.next_state[s, act], d["next_state"][a:b])
+                    assert np.array_equal(s[1:], d["next_state"][a:b - 1])
+                    assert np.allclose(p.reward[s, act], d["reward"][a:b])
+                    assert np.array_equal(p.collision[s, act], d["collided"][a:b])
+                    assert np.array_equal(p.bits_all[s], d["bits_all"][a:b])
+                    assert np.array_equal(p.bits_walls[s], d["bits_walls"][a:b])
+
+
+def test_image_loaders(image_dataset):
+    for task in ("C", "D"):
+        batch = next(iter(TrajectorySegments(image_dataset, "train", task, batch_size=3)))
+        L = 4 if task == "C" else 8
+        assert batch["image"].shape[2:] == (40, 80, 3) and batch["image"].shape[1] % L == 0
+        assert all(s["image"].shape[1] == L for s in segments(batch))
+        if task == "D":
+            assert torch_equal(batch["map"], batch["walls"])
+    b = next(iter(IndependentTuples(image_dataset, "vision", batch_size=8)))
+    assert b["image"].shape == (8, 40, 80, 3) and b["bits_all"].shape == (8, 3)
+
+
+def torch_equal(a, b) -> bool:
+    return bool((a == b).all())
+
+
+def test_workers_1_and_2_give_identical_bytes(noimg_w1, tmp_path):
+    _gen(tmp_path / "w2", workers=2, images=False)
+    assert _arrays_digest(noimg_w1) == _arrays_digest(tmp_path / "w2")
+    info = json.loads((noimg_w1 / INFO_PATH).read_text())
+    assert info["images"] is False and info["image_kinds"] == []
+    assert "image" not in zarr.open_group(str(noimg_w1 / "shards/train/shard-00000.zarr"), mode="r")["BC/data"]
+
+
+def test_kill_9_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
+    root = tmp_path / "killed"
+    args = [sys.executable, "-m", "dan.cli.main", "gen", "--out", str(root), "--workers", "1", "--no-images",
+            *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items())]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while not list((root / "shards").glob("*/*.done.json")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.3)  # somewhere inside the next shard
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (root / INFO_PATH).exists(), "the run should have been killed before it finished"
+    # Whatever looks finished is finished: every marker's shard matches its checksum.
+    from dan.datasets.writer import tree_checksum
+    for m in (root / "shards").glob("*/*.done.json"):
+        marker = json.loads(m.read_text())
+        assert tree_checksum(root / marker["path"])[0] == marker["sha256"]
+    with pytest.raises(DanError, match="unfinished"):
+        DatasetReader(root)
+    r = _run_cli(*args[3:])
+    assert r.returncode == 0, r.stderr
+    assert _arrays_digest(root) == _arrays_digest(noimg_w1)
+    check_dataset(root, progress=False)
+
+
+def test_resume_refuses_other_config_and_foreign_dirs(noimg_w1, tmp_path):
+    with pytest.raises(DanError, match=r"different config \(differs in: seed\)"):
+        _gen(noimg_w1, images=False, seed=1)
+    again = _gen(noimg_w1, images=False)  # same config: everything is already done
+    assert again["stats"]["envs_built_last_run"] == 0
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    r = _run_cli("gen", "--out", str(foreign), "--envs", "1")
+    assert r.returncode == 2 and r.stderr.startswith("danctl: error: ") and "not a danctl dataset" in r.stderr
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--envs", "0"], "--envs must be a positive integer"),
+    (["--envs", "-3"], "--envs must be a positive integer"),
+    (["--traj-per-env", "0"], "--traj-per-env must be"),
+    (["--val", "0"], "--val must be"),
+    (["--test", "501"], "at most 500"),
+    (["--expert", "sarsop"], "unknown expert"),
+    (["--workers", "many"], "--workers must be"),
+])
+def test_gen_bad_input(tmp_path, args, needle):
+    r = _run_cli("gen", "--out", str(tmp_path / "d"), *args)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().startswith("danctl: error:") and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "d").exists()
+
+
+def test_check_info_export_cli(image_dataset, tmp_path):
+    r = _run_cli("check", str(image_dataset))
+    assert r.returncode == 0 and r.stdout.startswith("ok ")
+    r = _run_cli("info", str(image_dataset))
+    assert r.returncode == 0 and "train: 3 envs" in r.stdout
+    out = tmp_path / "c.hdf5"
+    r = _run_cli("export", str(image_dataset), "--format", "hdf5", "--task", "C", "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    import h5py
+    with h5py.File(out, "r") as f:
+        assert f["data/demo_0/obs/image"].shape[1:] == (40, 80, 3)
+    r = _run_cli("export", str(image_dataset), "--format", "csv", "-o", str(out))
+    assert r.returncode == 2 and "unknown export format" in r.stderr
+    r = _run_cli("check", str(tmp_path))
+    assert r.returncode == 2 and "not a danctl dataset" in r.stderr
