@@ -179,8 +179,8 @@ def _armchair(p, h, c):
 def _stool(p, h, c):
     (q,) = p
     r = min(q.W, q.D) / 2
-    q.cyl("seat", q.W / 2, q.D / 2, r, h - 0.05, h, c)
-    q.legs("leg", h - 0.05, 0.035, _shade(c, 0.6), inset=0.04)
+    q.cyl("seat", q.W / 2, q.D / 2, r, h - 0.06, h, c)
+    q.legs("leg", h - 0.06, 0.045, _shade(c, 0.6), inset=0.04)
 
 
 def _bench(p, h, c):

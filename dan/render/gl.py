@@ -85,3 +85,18 @@ def gl_context() -> tuple[str, Any]:
 def gl_backend() -> str | None:
     """The backend of this process's context, or None before the first render."""
     return _CONTEXT.get("backend")
+
+
+def tile_blitter():
+    """``blit(x, y, w, h)``: copy the (w x h) pixels at the origin of the bound framebuffer to
+    (x, y) in it (the regions must not overlap). Needs the process's context (``gl_context``)."""
+    from OpenGL import GL  # PyOpenGL, loaded by mujoco's egl/osmesa backends for this platform
+
+    blit, disable, scissor = GL.glBlitFramebuffer, GL.glDisable, GL.GL_SCISSOR_TEST
+    color, nearest = GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST
+
+    def copy(x: int, y: int, w: int, h: int) -> None:
+        disable(scissor)  # mjr_render leaves its viewport's scissor on; it would clip the copy
+        blit(0, 0, w, h, x, y, x + w, y + h, color, nearest)
+
+    return copy

@@ -17,7 +17,7 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.render.camera import CAMERA, CameraSpec, camera_pose
-from dan.render.gl import gl_context
+from dan.render.gl import gl_context, tile_blitter
 from dan.render.scene import SceneOptions, build_scene
 from dan.worldgen import World
 
@@ -69,8 +69,15 @@ class CameraRenderer:
         self.backend, self._gl = gl_context()
         self._world: World | None = None
         self._model = self._data = self._con = self._scene = None
+        if options.offsamples:
+            raise DanError("CameraRenderer needs offsamples=0 (it copies tiles within the off-screen buffer)")
+        self._blit = tile_blitter()
+        # The bottom-left tile is the scratch viewport every image is rasterised in; the rows above
+        # it collect the images of one pass.
         self._cols = options.offwidth // camera.width
-        self._rows = options.offheight // camera.image_height
+        self._rows = options.offheight // camera.image_height - 1
+        if self._rows < 1:
+            raise DanError("the off-screen buffer must be at least two camera images high")
         self._buf = np.empty((self._rows * camera.image_height, self._cols * camera.width, 3), np.uint8)
         self._closed = False
 
@@ -137,10 +144,14 @@ class CameraRenderer:
         self._headlight = [i for i in range(scene.nlight) if scene.lights[i].headlight]
 
     def _need_world(self, world: World | None) -> World:
+        """The current world (set first if given), with its context current and its FBO bound:
+        renderers share the process's GL context, so another one may have bound its own."""
         if world is not None:
             self.set_world(world)
         if self._world is None:
-            raise DanError("no world set: call set_world(world) first")
+            raise DanError("this CameraRenderer is closed" if self._closed else "no world set: call set_world(world) first")
+        self._gl.make_current()
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
         return self._world
 
     def _place_camera(self, pos: np.ndarray, fwd: np.ndarray, up: np.ndarray, ortho_half: float | None = None) -> None:
@@ -167,17 +178,20 @@ class CameraRenderer:
         xyt = as_states(w, states)
         cw, ch = self.camera.width, self.camera.image_height
         out = np.empty((len(xyt), ch, cw, 3), np.uint8)
-        self._gl.make_current()
         per = self.tiles_per_pass
+        scratch = mujoco.MjrRect(0, 0, cw, ch)
         for start in range(0, len(xyt), per):
             chunk = xyt[start:start + per]
             for k, (x, y, t) in enumerate(chunk):
                 self._place_camera(*camera_pose(x, y, t, self.camera))
+                # Always rasterise at the origin, then copy: a viewport elsewhere in the buffer
+                # rounds vertex positions differently and moves a rare edge pixel.
+                mujoco.mjr_render(scratch, self._scene, self._con)
                 r, c = divmod(k, self._cols)
-                mujoco.mjr_render(mujoco.MjrRect(c * cw, r * ch, cw, ch), self._scene, self._con)
+                self._blit(c * cw, (r + 1) * ch, cw, ch)
             rows = -(-len(chunk) // self._cols)
             buf = self._buf[:rows * ch]
-            mujoco.mjr_readPixels(buf, None, mujoco.MjrRect(0, 0, self._cols * cw, rows * ch), self._con)
+            mujoco.mjr_readPixels(buf, None, mujoco.MjrRect(0, ch, self._cols * cw, rows * ch), self._con)
             # GL rows run bottom-up: tile (r, c) is at buffer rows [r*ch, (r+1)*ch) counted from the bottom.
             tiles = buf.reshape(rows, ch, self._cols, cw, 3)[:, ::-1].transpose(0, 2, 1, 3, 4)
             out[start:start + len(chunk)] = tiles.reshape(rows * self._cols, ch, cw, 3)[:len(chunk)]
@@ -207,7 +221,6 @@ class CameraRenderer:
         if not 16 <= size <= min(self.options.offwidth, self.options.offheight):
             raise DanError(f"top-down size must be in 16..{min(self.options.offwidth, self.options.offheight)}")
         n_y, n_x = w.walls.shape
-        self._gl.make_current()
         self._place_camera(np.array([n_x / 2, n_y / 2, 10.0]), np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0]),
                            ortho_half=max(n_x, n_y) / 2)
         rect = mujoco.MjrRect(0, 0, size, size)

@@ -159,6 +159,8 @@ def build_scene(world: World, options: SceneOptions = SceneOptions()) -> mujoco.
     _material(spec, "floor_mat", "floor_tex", app.floor_repeat, 0.1)
     _material(spec, "wall_mat", "wall_tex", 1.0, 0.05)
     _material(spec, "matte", None, 1.0, 0.15)   # furniture and pictures: colour from geom rgba
+    # The ceiling faces away from the sun: it glows a little so that it is not a black void.
+    spec.add_material(name="ceiling_mat", emission=0.5, specular=0.0, reflectance=0.0)
 
     wb = spec.worldbody
     wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[n_x / 2, n_y / 2, 0],
@@ -168,7 +170,7 @@ def build_scene(world: World, options: SceneOptions = SceneOptions()) -> mujoco.
     # faces down, so from above (the top-down camera) its back face is culled and it is unseen.
     ceiling = 0.55 * np.asarray(app.wall_rgb1, float) + 0.45
     wb.add_geom(name="ceiling", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[n_x / 2, n_y / 2, hw], quat=[0, 1, 0, 0],
-                size=[n_x / 2, n_y / 2, options.floor_grid], rgba=[*ceiling, 1.0], material="matte")
+                size=[n_x / 2, n_y / 2, options.floor_grid], rgba=[*ceiling, 1.0], material="ceiling_mat")
     for x0, y0, x1, y1 in wall_boxes(world.walls, options.merge_walls):
         wb.add_geom(name=f"wall_r{y0}_c{x0}", type=mujoco.mjtGeom.mjGEOM_BOX,
                     pos=[(x0 + x1) / 2, (y0 + y1) / 2, hw / 2], size=[(x1 - x0) / 2, (y1 - y0) / 2, hw / 2],
