@@ -15,6 +15,7 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_
 def _register() -> None:
     # Each stage module owns a typer sub-app or commands; registering here keeps main thin.
     from dan.cli import show
+    from dan.cli import show_render  # noqa: F401  (registers show view / show views)
     app.add_typer(show.app, name="show")
     from dan.cli import data as data_cli
     from dan.cli import gen as gen_cli
