@@ -2,7 +2,7 @@
 
 from dan.datasets.check import check_dataset, dataset_info, format_info
 from dan.datasets.config import GenConfig
-from dan.datasets.generate import generate
+from dan.datasets.generator import generate
 from dan.datasets.reader import DatasetReader, open_dataset
 from dan.datasets.schema import SCHEMA_VERSION
 

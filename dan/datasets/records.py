@@ -61,13 +61,11 @@ def jsonable(x: Any) -> Any:
     return x
 
 
-def _discounted(rewards: np.ndarray, gamma: float) -> float:
-    return float(np.sum(np.asarray(rewards, np.float64) * gamma ** np.arange(len(rewards))))
-
-
 def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str, shard: int,
                  max_furniture: int, max_rects: int) -> tuple[dict[str, np.ndarray], dict, list[dict], list[dict]]:
     """(arrays by path in the shard group, group attrs, episode rows, env rows).
+
+    Consumes the envs' images (each is released once copied into the shard's image array).
 
     Episode row ``offset`` is the first row of the episode in ``{kind}/data/*`` of the shard.
     """
@@ -133,6 +131,7 @@ def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str
                     img = e.images[kind][k]
                     assert img.shape == (T, *IMAGE_SHAPE) and img.dtype == np.uint8, img.shape
                     images.append(img)
+                    e.images[kind][k] = None  # consumed: only the shard's copy below stays in memory
                 episode_rows.append({
                     "split": split, "shard": shard, "env": e.index, "local": j, "traj": k, "task": kind,
                     "offset": offset, "length": T, "start": int(states[0]), "final_state": int(states[-1]),
@@ -148,7 +147,14 @@ def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str
         for name, f in sf.items():
             arrays[f"{kind}/data/{name}"] = np.concatenate(cols[name]).astype(f.dtype, copy=False)
         if images:
-            arrays[f"{kind}/data/image"] = np.concatenate(images)
+            # Fill a preallocated array piece by piece, freeing each piece: peak ~1x the images.
+            out = np.empty((sum(len(i) for i in images), *IMAGE_SHAPE), np.uint8)
+            row = 0
+            while images:
+                piece = images.pop(0)
+                out[row:row + len(piece)] = piece
+                row += len(piece)
+            arrays[f"{kind}/data/image"] = out
         arrays[f"{kind}/meta/episode_ends"] = np.asarray(ends, np.int64)
         arrays[f"{kind}/meta/episode_env"] = np.asarray(env_of, np.int32)
         arrays[f"{kind}/meta/episode_traj"] = np.asarray(traj_of, np.int16)

@@ -47,6 +47,17 @@ def _write_array(group: zarr.Group, path: str, data: np.ndarray, feature: Featur
     arr[...] = data
 
 
+def _verify_array(arr: zarr.Array, want: np.ndarray, what: str) -> None:
+    """Fresh read equals what we meant to write; chunk-sized blocks keep memory low."""
+    if arr.dtype != want.dtype or tuple(arr.shape) != want.shape:
+        raise RuntimeError(f"{what} has {arr.dtype} {arr.shape}, expected {want.dtype} {want.shape}")
+    step = max(1, arr.chunks[0]) if want.ndim else 1
+    for i in range(0, max(1, want.shape[0]) if want.ndim else 1, step):
+        got, exp = (arr[i:i + step], want[i:i + step]) if want.ndim else (arr[...], want)
+        if not np.array_equal(got, exp, equal_nan=want.dtype.kind == "f"):
+            raise RuntimeError(f"{what} did not read back equal (rows {i}..{i + step})")
+
+
 def tree_checksum(root: Path) -> tuple[str, int, int]:
     """(sha256 hex, total bytes, file count) over every file under ``root``, in sorted order."""
     h = hashlib.sha256()
@@ -98,9 +109,7 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
         # Verify before publishing: a fresh read of every array equals what we meant to write.
         check = zarr.open_group(str(tmp), mode="r")
         for path in sorted(arrays):
-            back = check[path][...]
-            if back.dtype != arrays[path].dtype or not np.array_equal(back, arrays[path], equal_nan=back.dtype.kind == "f"):
-                raise RuntimeError(f"shard {split}/{index}: array {path} did not read back equal")
+            _verify_array(check[path], arrays[path], f"shard {split}/{index}: array {path}")
         digest, nbytes, nfiles = tree_checksum(tmp)
         _fsync_tree(tmp)
         if final.exists():  # an unmarked leftover of a killed run

@@ -9,7 +9,7 @@ import pytest
 
 from dan.datasets import GenConfig
 from dan.datasets.config import shard_plan
-from dan.datasets.generate import _prepare_dir, finalize, padding
+from dan.datasets.generator import _prepare_dir, finalize, padding
 from dan.datasets.records import shard_arrays
 from dan.datasets.schema import TRAJ_KINDS
 from dan.datasets.writer import publish_shard

@@ -9,6 +9,7 @@ So the bytes are identical whatever ``--workers`` is (tested).
 from __future__ import annotations
 
 import atexit
+import errno
 import fcntl
 import json
 import os
@@ -31,6 +32,7 @@ from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PAT
                                  step_features)
 from dan.datasets.writer import publish_shard, write_json_atomic
 from dan.errors import DanError
+from dan.expert import ExpertCache, expert_trajectory
 from dan.rng import make_rng
 from dan.sim import sample_initial_belief
 from dan.worldgen import CATALOG, SPLITS, world_for
@@ -62,8 +64,6 @@ def trajectory_rng(cfg: GenConfig, split: str, index: int) -> np.random.Generato
 
 def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
     """World, beliefs, the three kinds of expert trajectories, and their images, of one env."""
-    from dan.expert.trajectory import ExpertCache, expert_trajectory  # the layer below datasets
-
     world = world_for(split, index, cfg.seed, cfg.world)
     cache = ExpertCache(world)  # the world's MDP and set-belief tables, shared by its trajectories
     pomdp = cache.pomdp
@@ -92,6 +92,7 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
     envs = [build_env(cfg, split, i) for i in range(start, stop)]
     t_build = time.perf_counter() - t0
     arrays, attrs, episodes, env_rows = shard_arrays(envs, cfg.traj_per_env, cfg.images, split, shard, *padding(cfg))
+    del envs  # their images are now concatenated into ``arrays``: keep one copy in memory
     n_steps = {k: int(arrays[f"{k}/meta/episode_ends"][-1]) for k in TRAJ_KINDS}
     n_frames = sum(len(arrays[f"{k}/data/image"]) for k in IMAGE_KINDS if f"{k}/data/image" in arrays)
     marker = {"config_hash": cfg.identity_hash(), "env_start": start, "env_stop": stop, "n_steps": n_steps,
@@ -200,6 +201,10 @@ def generate(cfg: GenConfig) -> dict:
         raise DanError(f"another `danctl gen` is writing {root}; wait for it to finish") from None
     try:
         return _generate_locked(cfg, root)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DanError(f"disk full while writing {root}; free space and rerun the same command to resume") from None
+        raise
     finally:
         lock.close()
 
