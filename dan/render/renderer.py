@@ -19,8 +19,10 @@ from dan.errors import DanError
 from dan.render.camera import CAMERA, CameraSpec, camera_pose
 from dan.render.gl import gl_context, tile_blitter
 from dan.render.scene import SceneOptions, build_scene
+from dan.render.visibility import geom_cells, in_wedge, visible_cells, wedge_half_angle
 from dan.worldgen import World
 
+_HIDDEN = 5  # the geom group culled geoms are moved to; the scene option leaves it out
 _OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX,
               mujoco.mjtRndFlag.mjRND_HAZE, mujoco.mjtRndFlag.mjRND_FOG)
 
@@ -61,11 +63,14 @@ class CameraRenderer:
     ...     images = r.render(states)          # uint8 (N, 40, 80, 3)
     """
 
-    def __init__(self, camera: CameraSpec = CAMERA, options: SceneOptions = SceneOptions()):
+    def __init__(self, camera: CameraSpec = CAMERA, options: SceneOptions = SceneOptions(), cull: bool = True):
+        """``cull``: draw only the geoms each state can see (exact, see dan.render.visibility);
+        False draws every geom for every image (same pixels, slower; for tests)."""
         options.validate()
         if camera.width > options.offwidth or camera.image_height > options.offheight:
             raise DanError("the off-screen buffer is smaller than one camera image")
-        self.camera, self.options = camera, options
+        self.camera, self.options, self.cull = camera, options, cull
+        self._wedge = wedge_half_angle(camera)
         self.backend, self._gl = gl_context()
         self._world: World | None = None
         self._model = self._data = self._con = self._scene = None
@@ -134,14 +139,38 @@ class CameraRenderer:
         if con.currentBuffer != mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value:
             raise DanError("the OpenGL context has no off-screen framebuffer")
         scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 16)
-        opt = mujoco.MjvOption()
-        cam = mujoco.MjvCamera()
-        mujoco.mjv_defaultFreeCamera(model, cam)
-        mujoco.mjv_updateScene(model, data, opt, None, cam, mujoco.mjtCatBit.mjCAT_ALL.value, scene)
         for flag in _OFF_FLAGS:
             scene.flags[flag] = 0
+        self._opt = mujoco.MjvOption()
+        self._opt.geomgroup[_HIDDEN] = 0
+        self._vcam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(model, self._vcam)
         self._model, self._data, self._con, self._scene, self._world = model, data, con, scene, world
+        n_y, n_x = world.walls.shape
+        self._geom_cells = geom_cells(model, data, n_y, n_x).astype(np.float32).T  # (cells, ngeom)
+        self._seen_from = np.zeros((n_y * n_x, n_y * n_x), bool)  # [cell, cell]: visible from, lazily
+        self._seen_done = np.zeros(n_y * n_x, bool)
+        self._show_geoms(np.ones(model.ngeom, bool))
         self._headlight = [i for i in range(scene.nlight) if scene.lights[i].headlight]
+
+    def _show_geoms(self, visible: np.ndarray) -> None:
+        """Rebuild the scene from the model with only the ``visible`` (ngeom,) geoms."""
+        self._model.geom_group[:] = np.where(visible, 0, _HIDDEN)
+        mujoco.mjv_updateScene(self._model, self._data, self._opt, None, self._vcam,
+                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        self._all_shown = bool(visible.all())
+
+    def _visible_geoms(self, xyt: np.ndarray) -> np.ndarray:
+        """(k, ngeom) bool: the geoms each state (x, y, θ) can see (conservative, exact in pixels)."""
+        w = self._world
+        n_y, n_x = w.walls.shape
+        flat = xyt[:, 1] * n_x + xyt[:, 0]
+        new = np.unique(flat[~self._seen_done[flat]])
+        if len(new):
+            self._seen_from[new] = visible_cells(w.walls, np.stack([new % n_x, new // n_x], axis=1))
+            self._seen_done[new] = True
+        cells = self._seen_from[flat] & in_wedge(n_y, n_x, xyt, self._wedge)
+        return (cells.astype(np.float32) @ self._geom_cells) > 0
 
     def _need_world(self, world: World | None) -> World:
         """The current world (set first if given), with its context current and its FBO bound:
@@ -175,14 +204,21 @@ class CameraRenderer:
     def render(self, states, world: World | None = None) -> np.ndarray:
         """uint8 (N, 40, 80, 3) images of ``states``: flat indices (N,) or (N, 3) rows (x, y, θ)."""
         w = self._need_world(world)
-        xyt = as_states(w, states)
+        return self._render(as_states(w, states), self.cull)
+
+    def _render(self, xyt: np.ndarray, cull: bool) -> np.ndarray:
         cw, ch = self.camera.width, self.camera.image_height
         out = np.empty((len(xyt), ch, cw, 3), np.uint8)
         per = self.tiles_per_pass
         scratch = mujoco.MjrRect(0, 0, cw, ch)
+        if not cull and not self._all_shown:
+            self._show_geoms(np.ones(self._model.ngeom, bool))
         for start in range(0, len(xyt), per):
             chunk = xyt[start:start + per]
+            visible = self._visible_geoms(chunk) if cull else None
             for k, (x, y, t) in enumerate(chunk):
+                if visible is not None:
+                    self._show_geoms(visible[k])
                 self._place_camera(*camera_pose(x, y, t, self.camera))
                 # Always rasterise at the origin, then copy: a viewport elsewhere in the buffer
                 # rounds vertex positions differently and moves a rare edge pixel.
@@ -201,10 +237,11 @@ class CameraRenderer:
         """int32 (N, 40, 80): the model geom id seen at each pixel (-1: nothing), for tests and
         debugging (which object is where in an image)."""
         seg, idc = mujoco.mjtRndFlag.mjRND_SEGMENT, mujoco.mjtRndFlag.mjRND_IDCOLOR
-        self._need_world(world)
+        w = self._need_world(world)
+        xyt = as_states(w, states)
         self._scene.flags[seg] = self._scene.flags[idc] = 1
-        try:
-            rgb = self.render(states).astype(np.int64)
+        try:  # all geoms: segment ids index the full scene
+            rgb = self._render(xyt, cull=False).astype(np.int64)
         finally:
             self._scene.flags[seg] = self._scene.flags[idc] = 0
         segid = rgb[..., 0] + (rgb[..., 1] << 8) + (rgb[..., 2] << 16)  # segid + 1; 0 = background
@@ -221,6 +258,8 @@ class CameraRenderer:
         if not 16 <= size <= min(self.options.offwidth, self.options.offheight):
             raise DanError(f"top-down size must be in 16..{min(self.options.offwidth, self.options.offheight)}")
         n_y, n_x = w.walls.shape
+        if not self._all_shown:
+            self._show_geoms(np.ones(self._model.ngeom, bool))
         self._place_camera(np.array([n_x / 2, n_y / 2, 10.0]), np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0]),
                            ortho_half=max(n_x, n_y) / 2)
         rect = mujoco.MjrRect(0, 0, size, size)
