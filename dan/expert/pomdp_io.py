@@ -269,8 +269,12 @@ def write_pomdp(path: str | Path, model: PomdpModel, comment: str = "") -> None:
     A, S, _ = model.T.shape
     O = model.Z.shape[2]
     lines = [f"# {c}" for c in comment.splitlines()] if comment else []
-    lines += [f"discount: {model.gamma!r}", "values: reward", f"states: {S}", f"actions: {A}",
-              f"observations: {O}", "start: " + " ".join(repr(float(x)) for x in model.b0)]
+    def decl(names: tuple[str, ...], n: int) -> str:
+        return " ".join(names) if len(names) == n else str(n)
+
+    lines += [f"discount: {model.gamma!r}", "values: reward", f"states: {decl(model.states, S)}",
+              f"actions: {decl(model.actions, A)}", f"observations: {decl(model.observations, O)}",
+              "start: " + " ".join(repr(float(x)) for x in model.b0)]
     for a, s, s2 in np.argwhere(model.T > 0):
         lines.append(f"T: {a} : {s} : {s2} {float(model.T[a, s, s2])!r}")
     for a, s2, o in np.argwhere(model.Z > 0):
