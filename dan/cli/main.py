@@ -17,6 +17,8 @@ def _register() -> None:
     from dan.cli import show
     from dan.cli import show_render  # noqa: F401  (registers show view / show views)
     app.add_typer(show.app, name="show")
+    from dan.cli import expert as expert_cli
+    app.add_typer(expert_cli.app, name="expert")
     from dan.cli import data as data_cli
     from dan.cli import gen as gen_cli
     app.command("gen")(gen_cli.gen)
