@@ -48,7 +48,7 @@ def naive(root: Path, split: str, task: str, L: int) -> tuple[int, float]:
 
 
 def ours(root: Path, split: str, task: str, L: int, batch: int, workers: int) -> tuple[int, float]:
-    ds = TrajectorySegments(root, split, task, batch_size=batch, segment_len=L, verify=False)
+    ds = TrajectorySegments(root, split, task, batch_size=batch, segment_len=L)  # checksums included
     it = DataLoader(ds, batch_size=None, num_workers=workers) if workers else ds
     t0 = time.perf_counter()
     windows = 0

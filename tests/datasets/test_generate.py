@@ -211,3 +211,23 @@ def test_check_info_export_cli(image_dataset, tmp_path):
     assert r.returncode == 2 and "unknown export format" in r.stderr
     r = _run_cli("check", str(tmp_path))
     assert r.returncode == 2 and "not a danctl dataset" in r.stderr
+
+
+def test_disk_full_is_one_line_and_leaves_nothing_half_written(tmp_path):
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mnt)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("needs root to mount a small tmpfs")
+    try:
+        r = _run_cli("gen", "--out", str(mnt / "ds"), "--workers", "1", "--no-images",
+                     *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))
+        assert r.returncode == 2 and "disk full" in r.stderr.strip().splitlines()[-1]
+        assert not list((mnt / "ds" / "shards").glob("*/.tmp-*"))
+        from dan.datasets.writer import tree_checksum
+        for m in (mnt / "ds").rglob("*.done.json"):  # shards that fitted are whole
+            marker = json.loads(m.read_text())
+            assert tree_checksum(mnt / "ds" / marker["path"])[0] == marker["sha256"]
+        assert not (mnt / "ds" / INFO_PATH).exists()
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
