@@ -231,3 +231,13 @@ def test_disk_full_is_one_line_and_leaves_nothing_half_written(tmp_path):
         assert not (mnt / "ds" / INFO_PATH).exists()
     finally:
         subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def test_docs_snippet_reads_the_dataset_without_dan(image_dataset):
+    text = (Path(__file__).resolve().parents[2] / "docs/datasets.md").read_text()
+    code = text.split("```python\nimport json, pyarrow")[1].split("```")[0]
+    code = "import json, pyarrow" + code.replace('root = "data/dan"', f'root = "{image_dataset}"')
+    code += "\nimport sys\nassert images.shape == (len(actions), 40, 80, 3) and belief.any()\n"
+    code += "assert not any(m == 'dan' or m.startswith('dan.') for m in sys.modules)\n"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/")
+    assert r.returncode == 0, r.stderr
