@@ -12,9 +12,11 @@ process (a context is per process: worker processes started with ``spawn`` each 
 
 from __future__ import annotations
 
+import atexit
 import importlib
 import os
 import sys
+import weakref
 from typing import Any
 
 from dan.errors import DanError
@@ -27,12 +29,39 @@ USER_GL: str | None = (None if os.environ.get(_DEFAULT_MARK) == os.environ.get("
                        else os.environ.get("MUJOCO_GL"))
 PACKAGES = {"egl": "libegl1 libgl1-mesa-dri", "osmesa": "libosmesa6"}
 _CONTEXT: dict[str, Any] = {}  # the process's context: {"backend": str, "ctx": GLContext}
+_USERS: "weakref.WeakSet[Any]" = weakref.WeakSet()  # objects with a close() to call before it goes
+# What ``import mujoco`` accepts on Linux (it raises RuntimeError on anything else).
+_MUJOCO_ACCEPTS = ("", "disable", "disabled", "off", "false", "0", "enable", "enabled", "on", "true", "1", "glfw",
+                   "glx", "egl", "osmesa")
 
 
 def set_default_backend() -> None:
-    """Default MUJOCO_GL to egl for code that reads it at ``import mujoco`` (mujoco.Renderer)."""
+    """Default MUJOCO_GL to egl for code that reads it at ``import mujoco`` (mujoco.Renderer);
+    a value ``import mujoco`` would reject becomes a one-line DanError instead."""
     if "MUJOCO_GL" not in os.environ:
         os.environ["MUJOCO_GL"] = os.environ[_DEFAULT_MARK] = "egl"
+    elif os.environ["MUJOCO_GL"].strip().lower() not in _MUJOCO_ACCEPTS:
+        raise DanError(f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} is not a MuJoCo GL backend; "
+                       "set it to egl or osmesa (or unset it)")
+
+
+def register_user(obj: Any) -> None:
+    """``obj.close()`` is called at exit, before the context is freed (a renderer left open)."""
+    _USERS.add(obj)
+
+
+@atexit.register
+def _free_at_exit() -> None:
+    # OSMesa raises if its context is garbage-collected during interpreter shutdown: free
+    # everything explicitly while the interpreter still works.
+    for obj in list(_USERS):
+        try:
+            obj.close()
+        except Exception:  # noqa: BLE001 - best effort at exit
+            pass
+    ctx = _CONTEXT.pop("ctx", None)
+    if ctx is not None:
+        ctx.free()
 
 
 def backend_order() -> tuple[str, ...]:

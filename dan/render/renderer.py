@@ -17,7 +17,7 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.render.camera import CAMERA, CameraSpec, camera_pose
-from dan.render.gl import gl_context, tile_blitter
+from dan.render.gl import gl_context, register_user, tile_blitter
 from dan.render.scene import SceneOptions, build_scene
 from dan.render.visibility import geom_cells, in_wedge, visible_cells, wedge_half_angle
 from dan.worldgen import World
@@ -85,6 +85,7 @@ class CameraRenderer:
             raise DanError("the off-screen buffer must be at least two camera images high")
         self._buf = np.empty((self._rows * camera.image_height, self._cols * camera.width, 3), np.uint8)
         self._closed = False
+        register_user(self)
 
     # ---- lifecycle ----
     def __enter__(self) -> CameraRenderer:

@@ -70,6 +70,16 @@ def contact_sheet(world: World, states, renderer: CameraRenderer | None = None, 
     def px(x: float, y: float) -> tuple[int, int]:
         return int(round(x * scale)), int(round((n - y) * scale))
 
+    # outline the walls: textured wall tops and floors can look alike from above
+    walls = world.walls
+    for y in range(n):
+        for x in range(n):
+            if not walls[y, x]:
+                continue
+            for dx, dy, a, b in ((1, 0, (x + 1, y), (x + 1, y + 1)), (-1, 0, (x, y), (x, y + 1)),
+                                 (0, 1, (x, y + 1), (x + 1, y + 1)), (0, -1, (x, y), (x + 1, y))):
+                if 0 <= x + dx < n and 0 <= y + dy < n and not walls[y + dy, x + dx]:
+                    cv2.line(top, px(*a), px(*b), (20, 20, 20), 2)
     gx, gy = world.goal
     cv2.rectangle(top, px(gx + 0.15, gy + 0.85), px(gx + 0.85, gy + 0.15), (40, 200, 40), 2)
     _label(top, "G", px(gx + 0.3, gy + 0.3), 0.35)
