@@ -220,12 +220,13 @@ def evaluate_traced(m: SetModel, states: np.ndarray, cls: np.ndarray, chooser: C
     tr_states, tr_actions, tr_values = [], [], []
     collisions = 0
     for t in range(horizon + 1):
-        order = np.lexsort((s, c))
+        # Group members by class (stable: the order within a class is a function of the input).
+        order = np.argsort(c, kind="stable")
         s, c, ids = s[order], c[order], ids[order]
         counts = np.bincount(c, minlength=K)
         single = counts == 1
         exact = np.zeros(K)
-        first = np.r_[0, np.cumsum(counts)[:-1]]
+        first = np.concatenate(([0], np.cumsum(counts)[:-1]))
         exact[single] = m.mdp.V[s[first[single]]]
         done = single[c]
         arrival[ids[done]] = t + m.mdp.dist[s[done]]
@@ -239,7 +240,7 @@ def evaluate_traced(m: SetModel, states: np.ndarray, cls: np.ndarray, chooser: C
             break
         ca = np.searchsorted(act_ids, c)
         Ka = len(act_ids)
-        starts = np.r_[0, np.flatnonzero(ca[1:] != ca[:-1]) + 1]
+        starts = np.concatenate(([0], np.flatnonzero(ca[1:] != ca[:-1]) + 1))
         a_cls, alt, cap, q = chooser(m, s, ca, starts, Ka)
         a = a_cls[ca]
         if track is not None:

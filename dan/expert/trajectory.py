@@ -26,15 +26,36 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.expert.mdp import MDPSolution, solve_mdp
-from dan.expert.setbelief import (SetModel, base_chooser, check_belief, choose_one, evaluate_traced,
+from dan.expert.search import SearchResult, search
+from dan.expert.setbelief import (SetModel, _lookahead_q, check_belief, choose_one, evaluate_traced,
                                   lookahead_chooser, qmdp_chooser, root_classes)
 from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, front_cells, state_xyt
 from dan.worldgen import World
 
 Task = Literal["A", "BC", "D"]
 Expert = Literal["pomdp", "qmdp"]
+Solver = Literal["search", "rollout"]
 TASKS = ("A", "BC", "D")
 EXPERTS = ("pomdp", "qmdp")
+SOLVERS = ("search", "rollout")
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """How the Task B/C expert solves at b0. Defaults are ours."""
+
+    solver: Solver = "search"   # "search": bounded AO* (gap <= epsilon); "rollout": one exact pass, ~10x faster
+    epsilon: float = 1e-2       # search: stop at (U - L) <= epsilon |L| at b0
+    max_nodes: int = 60_000     # search: node budget (deterministic, unlike a time limit)
+    depth: int = 1              # rollout, and the Task D expert's per-step decisions: lookahead depth
+
+    def validate(self) -> None:
+        if self.solver not in SOLVERS:
+            raise DanError(f"unknown solver {self.solver!r}; choose search or rollout")
+        if not self.epsilon > 0:
+            raise DanError(f"epsilon must be positive, got {self.epsilon}")
+        if self.max_nodes < 1 or self.depth < 1:
+            raise DanError("max_nodes and depth must be >= 1")
 
 
 @dataclass
@@ -68,6 +89,7 @@ class ExpertCache:
     _model: SetModel | None = field(default=None, init=False)
     _walls: SetModel | None = field(default=None, init=False)
     mdp_time: float = field(default=0.0, init=False)
+    _searches: dict = field(default_factory=dict, init=False)  # (b0 bytes, config) -> (SearchResult, seconds)
 
     def __post_init__(self) -> None:
         self.pomdp = NavPOMDP.from_world(self.world)
@@ -100,13 +122,14 @@ def _map_model(occupied: np.ndarray, world: World) -> SetModel:
 
 
 def expert_trajectory(world: World, task: Task, belief: np.ndarray, start: int, expert: Expert = "pomdp",
-                      max_steps: int = MAX_STEPS, *, full_map: bool = False, depth: int = 1,
+                      max_steps: int = MAX_STEPS, *, full_map: bool = False, config: SolverConfig = SolverConfig(),
                       bounds: bool = True, cache: ExpertCache | None = None) -> ExpertTrajectory:
     """The expert's episode from ``start`` with initial belief ``belief`` ((S,) bool, holds start).
 
     ``expert`` "pomdp" (default) or "qmdp" (fast, weak baseline); for task A both mean exact VI.
-    ``depth`` is the expert's lookahead over set-beliefs before its base policy's exact value.
-    ``bounds=False`` skips the Task D expert's solve at b0 (bounds NaN). Deterministic.
+    ``config`` picks the Task B/C solver (see :class:`SolverConfig`). ``bounds=False`` skips the
+    Task D expert's solve at b0 (bounds NaN). Pass one ``ExpertCache`` per world to reuse its
+    tables and solves (trajectories sharing a b0 share the search). Deterministic.
     """
     if task not in TASKS:
         raise DanError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
@@ -114,13 +137,15 @@ def expert_trajectory(world: World, task: Task, belief: np.ndarray, start: int, 
         raise DanError(f"unknown expert {expert!r}; choose pomdp or qmdp")
     if max_steps < 1:
         raise DanError(f"max_steps must be >= 1, got {max_steps}")
-    if depth < 1:
-        raise DanError(f"lookahead depth must be >= 1, got {depth}")
+    config.validate()
+    depth = config.depth
     cache = cache if cache is not None and cache.world is world else ExpertCache(world)
     members = check_belief(cache.pomdp, belief, start)
     if task == "A":
         return _task_a(cache, start, max_steps)
     if task == "BC" or full_map:
+        if expert == "pomdp" and config.solver == "search":
+            return _task_bc_search(cache, members, start, max_steps, config)
         return _task_bc(cache, members, start, expert, max_steps, depth)
     return _task_d(cache, members, start, expert, max_steps, depth, bounds)
 
@@ -182,6 +207,73 @@ def _task_bc(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert
     n = len(members)
     return _finish(cache.pomdp, states, actions, values, [False] * len(actions), float(L.sum() / n),
                    float(U.sum() / n), solve_time)
+
+
+def solve_search(cache: ExpertCache, members: np.ndarray, config: SolverConfig = SolverConfig()) -> tuple[SearchResult, float]:
+    """The (cached) bounded search at b0 = ``members``, and the seconds it took when first run."""
+    key = (np.asarray(members, np.int64).tobytes(), config.epsilon, config.max_nodes)
+    if key not in cache._searches:
+        m = cache.model
+        t0 = time.perf_counter()
+        res = search(m, np.asarray(members, np.int64), config.epsilon, config.max_nodes)
+        cache._searches[key] = (res, time.perf_counter() - t0 + cache.mdp_time)
+    return cache._searches[key]
+
+
+def _pi0_values(m: SetModel, b: np.ndarray) -> tuple[int, np.ndarray]:
+    """pi0's action at set b and the (A,) per-member values of each action followed by pi0."""
+    a0, _ = choose_one(m, b, "base")
+    b = np.sort(b)
+    qL, _, blocked = _lookahead_q(m, b, np.zeros(len(b), np.int64), np.zeros(1, np.int64), 1, 1)
+    n = len(b)
+    w = qL[0, a0]
+    q = np.empty(4)
+    q[:3] = qL[0]
+    q[3] = -0.1 * n + m.gamma * w
+    if blocked[0]:
+        q[0] = -10.0 * n + m.gamma * w
+    return a0, q / n
+
+
+def _task_bc_search(cache: ExpertCache, members: np.ndarray, start: int, max_steps: int,
+                    config: SolverConfig) -> ExpertTrajectory:
+    """Follow the search tree's policy from ``start``; base policy pi0 where the tree ends."""
+    m = cache.model
+    res, seconds = solve_search(cache, members, config)
+    tree = res.tree
+    g = m.gamma
+    states, actions, values = [int(start)], [], []
+    node: int | None = tree.root(start)
+    b = tree.members[node]
+    while len(actions) < max_steps and not m.is_goal[states[-1]] and len(b) > 1:
+        s = states[-1]
+        a = tree.action(node) if node is not None else None
+        if a is None:                        # pi0 from here on (what the lower bound counts)
+            node = None
+            a, q = _pi0_values(m, b)
+        else:
+            n = len(b)
+            q = np.full(4, (-0.1 * n + g * tree.L[node]) / n)
+            q[0] = (-10.0 * n + g * tree.L[node]) / n
+            for a2, (r, ch) in tree.kids[node].items():
+                q[a2] = (r + g * sum(tree.L[c] for c in ch)) / n
+        actions.append(int(a))
+        values.append(q)
+        s2 = int(m.next_state[s, a])
+        states.append(s2)
+        if m.is_goal[s2]:
+            break
+        if node is not None:
+            node = tree.child(node, a, int(m.obs[s2]))
+            b = tree.members[node]
+        else:
+            b = m.next_state[b, a]
+            b = b[~m.is_goal[b] & (m.obs[b] == m.obs[s2])]
+    if not m.is_goal[states[-1]]:
+        _greedy_tail(cache.pomdp, cache.mdp, states, actions, values, max_steps)
+    n = len(members)
+    return _finish(cache.pomdp, states, actions, values, [False] * len(actions), res.lower / n,
+                   res.upper / n, seconds)
 
 
 def _replay(m: SetModel, members: np.ndarray, actions: list[int], observations: list[int]) -> np.ndarray:

@@ -48,8 +48,9 @@ def test_tasks_a_bc_d(kind):
         assert bc.length >= a.length and d.length >= a.length
         assert not bc.unexpected.any()
         assert bc.lower_bound <= bc.upper_bound
-        # Action values: the chosen action is the best one the expert scored.
-        for tr in (a, bc):
+        # Action values: with the state known the chosen action is the best one.
+        assert np.isfinite(bc.action_values).all()
+        for tr in (a,):
             best = tr.action_values.max(1)
             chosen = tr.action_values[np.arange(tr.length), tr.actions]
             np.testing.assert_allclose(chosen, best, rtol=1e-5, atol=1e-4)
@@ -104,3 +105,19 @@ def test_bad_input():
         expert_trajectory(w, "BC", mask, int(np.flatnonzero(cache.pomdp.start_states & ~mask)[0]))
     with pytest.raises(DanError, match="max_steps"):
         expert_trajectory(w, "BC", mask, start, max_steps=0)
+
+
+@pytest.mark.parametrize("i,kind", [(0, "subset"), (3, "subset"), (1, "all")])
+def test_search_expert_from_every_start(i, kind):
+    """Every member of b0 reaches the goal without collisions, and the mean of their discounted
+    returns is exactly the reported lower bound (the value of the policy the expert runs)."""
+    w, cache, mask, _ = _sample(i, kind, seed=7)
+    returns = []
+    for s in np.flatnonzero(mask):
+        tr = expert_trajectory(w, "BC", mask, int(s), cache=cache)
+        assert tr.success and not tr.collided.any(), int(s)
+        assert np.isfinite(tr.action_values).all()
+        returns.append(tr.discounted_return)
+    assert np.mean(returns) == pytest.approx(tr.lower_bound, abs=1e-6)
+    assert tr.lower_bound <= tr.upper_bound <= tr.lower_bound + 0.011 * abs(tr.lower_bound)
+    print(f"env {i} {kind}: {len(returns)} starts, value {tr.lower_bound:.4f} <= {tr.upper_bound:.4f}")

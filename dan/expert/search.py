@@ -1,0 +1,197 @@
+"""Bounded best-first search (AO*-style) over set-beliefs: tightens both bounds of the expert.
+
+The rollout expert of :mod:`dan.expert.setbelief` is near-optimal, but its upper bound (QMDP
+tightened along evaluated trees) stays loose wherever members disagree. This search grows an
+explicit AND-OR tree from b0: each round it takes the tips of the upper-bound-greedy partial
+policy with the largest discounted gap γ^depth (U - L), expands them all at once (children of
+F, L, R; stay and blocked moves are never optimal, see the setbelief docstring), evaluates every
+new child exactly under the base policy pi0 in one batched call (its exact value is the child's
+lower bound, its backed-up tree bound the upper), and backs both bounds up to the root:
+U(B) = min(U(B), max_a [R + γ sum_o U(B_ao)]), L(B) = max(W_pi0(B), max_a [R + γ sum_o L(B_ao)]).
+It stops when the gap at b0 is below ``epsilon`` (relative) or the tree holds ``max_nodes``
+nodes (deterministic budgets, so the expert stays a pure function of its inputs; an optional
+wall-clock ``time_limit`` exists for interactive use); both bounds are valid at every moment. The policy it returns is the lower-bound-greedy one in
+the tree and pi0 outside it, and the lower bound is exactly its value.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dan.expert.setbelief import SetModel, base_chooser, evaluate
+from dan.sim import FORWARD, STAY
+
+_GAP_TOL = 1e-9
+
+
+@dataclass
+class Tree:
+    """The search tree; node 0..R-1 are the root classes (b0 split by the first observation)."""
+
+    m: SetModel
+    members: list[np.ndarray] = field(default_factory=list)
+    L: list[float] = field(default_factory=list)
+    U: list[float] = field(default_factory=list)
+    L0: list[float] = field(default_factory=list)      # the base policy's exact value
+    depth: list[int] = field(default_factory=list)
+    parent: list[int] = field(default_factory=list)
+    kids: list[dict | None] = field(default_factory=list)  # a -> (reward sum, [child ids])
+    best: list[int] = field(default_factory=list)          # the upper-bound-greedy action
+    n_roots: int = 0
+
+    def add(self, members: np.ndarray, L: float, U: float, depth: int, parent: int) -> int:
+        self.members.append(members)
+        self.L.append(L)
+        self.U.append(U)
+        self.L0.append(L)
+        self.depth.append(depth)
+        self.parent.append(parent)
+        self.kids.append(None)
+        self.best.append(-1)
+        return len(self.members) - 1
+
+    def q(self, i: int, a: int, bound: list[float]) -> float:
+        r, ch = self.kids[i][a]
+        return r + self.m.gamma * sum(bound[c] for c in ch)
+
+    def child(self, i: int, a: int, obs: int) -> int:
+        """The child of node i after action a where the robot observes ``obs``."""
+        for c in self.kids[i][a][1]:
+            if self.m.obs[self.members[c][0]] == obs:
+                return c
+        raise KeyError(obs)
+
+    def root(self, state: int) -> int:
+        o = self.m.obs[state]
+        return next(r for r in range(self.n_roots) if self.m.obs[self.members[r][0]] == o)
+
+    def action(self, i: int) -> int | None:
+        """The returned policy at node i: an action, or None for "pi0 from here on"."""
+        if self.kids[i] is None:
+            return None
+        a = max(self.kids[i], key=lambda a: (self.q(i, a, self.L), -a))
+        return a if self.q(i, a, self.L) >= self.L0[i] - _GAP_TOL else None
+
+
+def _eval_batch(m: SetModel, sets: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    states = np.concatenate(sets)
+    cls = np.repeat(np.arange(len(sets)), [len(s) for s in sets])
+    return evaluate(m, states, cls, base_chooser, len(sets))
+
+
+def build_tree(m: SetModel, members: np.ndarray) -> Tree:
+    tree = Tree(m)
+    obs = m.obs[members]
+    roots = [np.sort(members[obs == o]) for o in np.unique(obs)]
+    L, U = _eval_batch(m, roots)
+    for r, l, u in zip(roots, L, U):
+        tree.add(r, float(l), float(u), 0, -1)
+    tree.n_roots = len(roots)
+    return tree
+
+
+def _tips(tree: Tree) -> list[tuple[float, int]]:
+    out, stack = [], list(range(tree.n_roots))
+    g = tree.m.gamma
+    while stack:
+        i = stack.pop()
+        gap = tree.U[i] - tree.L[i]
+        if gap <= _GAP_TOL * max(1.0, abs(tree.U[i])) or len(tree.members[i]) == 1:
+            continue
+        if tree.kids[i] is None:
+            out.append((g ** tree.depth[i] * gap, i))
+        else:
+            stack.extend(tree.kids[i][tree.best[i]][1])
+    return out
+
+
+def _expand(tree: Tree, tips: list[int]) -> None:
+    """Children of F, L, R for every tip at once (one vectorised pass, one batched evaluation)."""
+    m = tree.m
+    sizes = np.array([len(tree.members[i]) for i in tips])
+    b = np.concatenate([tree.members[i] for i in tips])
+    owner = np.repeat(np.arange(len(tips)), sizes)
+    first = np.r_[0, np.cumsum(sizes)[:-1]]
+    blocked = m.next_state[b[first], FORWARD] == b[first]
+    acts = np.repeat(np.arange(STAY), len(b))
+    bb, oo = np.tile(b, STAY), np.tile(owner, STAY)
+    keep = ~((acts == FORWARD) & blocked[oo])
+    acts, bb, oo = acts[keep], bb[keep], oo[keep]
+    pair = oo * STAY + acts
+    rsum = np.bincount(pair, weights=m.reward[bb, acts], minlength=len(tips) * STAY)
+    s2 = m.next_state[bb, acts]
+    alive = ~m.is_goal[s2]
+    s2, pair = s2[alive], pair[alive]
+    key = pair * 8 + m.obs[s2]
+    order = np.lexsort((s2, key))
+    s2, key = s2[order], key[order]
+    cut = np.r_[0, np.flatnonzero(key[1:] != key[:-1]) + 1] if len(key) else np.zeros(0, np.int64)
+    sets = np.split(s2, cut[1:]) if len(key) else []
+    for j, i in enumerate(tips):
+        tree.kids[i] = {}
+        for a in range(STAY):
+            if not (a == FORWARD and blocked[j]):
+                tree.kids[i][a] = (float(rsum[j * STAY + a]), [])
+    if not sets:
+        return
+    L, U = evaluate(m, s2, np.repeat(np.arange(len(sets)), np.diff(np.r_[cut, len(s2)])), base_chooser, len(sets))
+    for c, kset, l, u in zip(key[cut] // 8, sets, L, U):
+        i, a = tips[c // STAY], int(c % STAY)
+        tree.kids[i][a][1].append(tree.add(kset, float(l), float(u), tree.depth[i] + 1, i))
+
+
+def _backup(tree: Tree, tips: list[int]) -> None:
+    """Re-back-up the expanded tips and their ancestors, deepest first."""
+    todo = set()
+    for i in tips:
+        while i >= 0 and i not in todo:
+            todo.add(i)
+            i = tree.parent[i]
+    g, L, U = tree.m.gamma, tree.L, tree.U
+    for i in sorted(todo, key=lambda j: -tree.depth[j]):
+        kids = tree.kids[i]
+        if kids is None:
+            continue
+        qu = {a: r + g * sum(U[c] for c in ch) for a, (r, ch) in kids.items()}
+        ql = max(r + g * sum(L[c] for c in ch) for r, ch in kids.values())
+        a = max(qu, key=lambda a: (qu[a], -a))
+        tree.best[i] = a
+        U[i] = min(U[i], qu[a])
+        L[i] = max(tree.L0[i], ql)
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    tree: Tree
+    lower: float      # sums over b0's members
+    upper: float
+    rounds: int
+    nodes: int
+    seconds: float
+
+
+def search(m: SetModel, members: np.ndarray, epsilon: float = 1e-2, max_nodes: int = 60_000,
+           batch: int = 64, time_limit: float | None = None) -> SearchResult:
+    """Grow the tree until (U - L) <= epsilon |L| at b0, or ``max_nodes`` (or ``time_limit`` s)."""
+    t0 = time.perf_counter()
+    tree = build_tree(m, members)
+    rounds = 0
+    while True:
+        lo = sum(tree.L[:tree.n_roots])
+        hi = sum(tree.U[:tree.n_roots])
+        out_of_time = time_limit is not None and time.perf_counter() - t0 > time_limit
+        if hi - lo <= epsilon * abs(lo) or out_of_time or len(tree.members) >= max_nodes:
+            break
+        tips = _tips(tree)
+        if not tips:
+            break
+        tips.sort(reverse=True)
+        chosen = [i for _, i in tips[:batch]]
+        _expand(tree, chosen)
+        _backup(tree, chosen)
+        rounds += 1
+    return SearchResult(tree, sum(tree.L[:tree.n_roots]), sum(tree.U[:tree.n_roots]), rounds,
+                        len(tree.members), time.perf_counter() - t0)
