@@ -10,7 +10,7 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.expert.pomdp_io import PomdpModel, write_pomdp
-from dan.expert.trajectory import ExpertCache, Expert, expert_trajectory
+from dan.expert.trajectory import Expert, ExpertCache, SolverConfig, expert_trajectory
 from dan.rng import make_rng
 from dan.sim import GAMMA, N_ACTIONS, N_OBS, BeliefConfig, NavPOMDP, sample_initial_belief, state_xyt
 from dan.worldgen import World, split_seed, world_for
@@ -38,6 +38,7 @@ class SolveReport:
     index: int
     belief: str
     expert: str
+    solver: str
     belief_size: int
     lower_bound: float
     upper_bound: float
@@ -54,13 +55,14 @@ class SolveReport:
 
 
 def solve_env(split: str, index: int, belief: BeliefKind = "full", expert: Expert = "pomdp",
-              depth: int = 1) -> SolveReport:
+              config: SolverConfig = SolverConfig()) -> SolveReport:
     """Solve the Task B/C expert at the episode's b0 and roll it out from the true start."""
     world, mask, start = episode(split, index, belief)
     cache = ExpertCache(world)
-    tr = expert_trajectory(world, "BC", mask, start, expert, depth=depth, cache=cache)
+    tr = expert_trajectory(world, "BC", mask, start, expert, config=config, cache=cache)
     lb, ub = tr.lower_bound, tr.upper_bound
-    return SolveReport(split=split, index=index, belief=belief, expert=expert, belief_size=int(mask.sum()),
+    return SolveReport(split=split, index=index, belief=belief, expert=expert,
+                       solver=config.solver if expert == "pomdp" else "qmdp", belief_size=int(mask.sum()),
                        lower_bound=lb, upper_bound=ub, gap=(ub - lb) / max(abs(lb), 1e-12),
                        qmdp_bound=float(cache.mdp.V[mask].mean()), solve_time=tr.solve_time,
                        success=tr.success, steps=tr.length, discounted_return=tr.discounted_return,
