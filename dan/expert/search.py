@@ -174,11 +174,12 @@ class SearchResult:
 
 
 def search(m: SetModel, members: np.ndarray, epsilon: float = 1e-2, max_nodes: int = 60_000,
-           batch: int = 64, time_limit: float | None = None) -> SearchResult:
+           batch: int = 64, time_limit: float | None = None, share: float = 0.0) -> SearchResult:
     """Grow the tree until (U - L) <= epsilon |L| at b0, or ``max_nodes`` (or ``time_limit`` s)."""
     t0 = time.perf_counter()
     tree = build_tree(m, members)
     rounds = 0
+    thr = share * epsilon * abs(sum(tree.L[:tree.n_roots]))
     while True:
         lo = sum(tree.L[:tree.n_roots])
         hi = sum(tree.U[:tree.n_roots])
@@ -189,7 +190,11 @@ def search(m: SetModel, members: np.ndarray, epsilon: float = 1e-2, max_nodes: i
         if not tips:
             break
         tips.sort(reverse=True)
-        chosen = [i for _, i in tips[:batch]]
+        # Only tips whose discounted gap is a visible share of the target are worth a round;
+        # lower the bar when none is left but the gap at b0 is still too wide.
+        while tips[0][0] < thr:
+            thr /= 4
+        chosen = [i for g, i in tips[:batch] if g >= thr]
         _expand(tree, chosen)
         _backup(tree, chosen)
         rounds += 1

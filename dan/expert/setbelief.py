@@ -219,10 +219,11 @@ def evaluate_traced(m: SetModel, states: np.ndarray, cls: np.ndarray, chooser: C
     arrival = np.full(len(s), -1, np.int64)
     tr_states, tr_actions, tr_values = [], [], []
     collisions = 0
+    # Members stay grouped by class (stable sorts: the order inside a class is a function of
+    # the input, so results never depend on what else is in the batch).
+    order = np.argsort(c, kind="stable")
+    s, c, ids = s[order], c[order], ids[order]
     for t in range(horizon + 1):
-        # Group members by class (stable: the order within a class is a function of the input).
-        order = np.argsort(c, kind="stable")
-        s, c, ids = s[order], c[order], ids[order]
         counts = np.bincount(c, minlength=K)
         single = counts == 1
         exact = np.zeros(K)
@@ -238,7 +239,7 @@ def evaluate_traced(m: SetModel, states: np.ndarray, cls: np.ndarray, chooser: C
                       cutU=np.bincount(c, weights=m.mdp.V[s], minlength=K) if len(s) else None)
             levels.append(lv)
             break
-        ca = np.searchsorted(act_ids, c)
+        ca = (np.cumsum(~single) - 1)[c]
         Ka = len(act_ids)
         starts = np.concatenate(([0], np.flatnonzero(ca[1:] != ca[:-1]) + 1))
         a_cls, alt, cap, q = chooser(m, s, ca, starts, Ka)
@@ -258,9 +259,15 @@ def evaluate_traced(m: SetModel, states: np.ndarray, cls: np.ndarray, chooser: C
         arrival[ids[goal]] = t + 1
         alive = ~goal
         R = np.bincount(ca, weights=r, minlength=Ka)
-        uniq, c = np.unique(ca[alive] * 8 + m.obs[s2[alive]], return_inverse=True)
+        s2, ids = s2[alive], ids[alive]
+        key = ca[alive] * 8 + m.obs[s2]
+        order = np.argsort(key, kind="stable")
+        key, s, ids = key[order], s2[order], ids[order]
+        brk = key[1:] != key[:-1]
+        c = np.concatenate(([0], np.cumsum(brk)))[:len(key)]
+        uniq = key[np.concatenate(([True], brk))] if len(key) else key
         levels.append(dict(K=K, exact=exact, act=act_ids, R=R, alt=alt, cap=cap, parent=uniq // 8))
-        s, ids, K = s2[alive], ids[alive], len(uniq)
+        K = len(uniq)
     # Backward pass: W = R + γ sum over children; U = max(alt, min(cap, R + γ sum U children)).
     L = U = None
     for lv in reversed(levels):

@@ -142,3 +142,16 @@ def test_check_belief_rejects_bad_beliefs():
     ok = p.start_states.copy()
     with pytest.raises(DanError, match="not in the initial belief"):
         check_belief(p, ok & (np.arange(p.n_states) != 400), start=400 if ok[400] else int(np.flatnonzero(~ok)[0]))
+
+
+def test_two_members_reach_the_goal_together():
+    # A corridor x = 1..3 with the goal in the middle; both ends face it and see the same bits.
+    occ = np.ones((5, 5), bool)
+    occ[2, 1:4] = False
+    p = NavPOMDP.from_maps(occ, occ, (2, 2))
+    m = SetModel.build(p)
+    from dan.sim import state_index
+    pair = np.array([state_index(1, 2, 0, 5), state_index(3, 2, 2, 5)])
+    assert m.obs[pair[0]] == m.obs[pair[1]]
+    res = solve_set_belief(m, pair, "pomdp")
+    assert res.lower_bound == res.upper_bound == 20.0
