@@ -1,4 +1,4 @@
-"""``danctl gen``: build (or resume) a dataset. Thin: config -> ``dan.datasets.generate`` -> one line."""
+"""``danctl gen``: build (or resume) a dataset. Thin: config -> ``dan.datasets.generate(cfg)`` -> one line."""
 
 from __future__ import annotations
 

@@ -16,7 +16,8 @@ import os
 import resource
 import shutil
 import time
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -38,8 +39,15 @@ from dan.sim import sample_initial_belief
 from dan.worldgen import CATALOG, SPLITS, world_for
 from dan.worldgen.splits import TEST_ROOT_SEED
 
-# The per-process renderer (one GL context per worker), created on first use in that process.
+# Per-process state of a worker: its renderer (one GL context per worker, created on first
+# use) and the queue its per-env progress goes to (set by the pool initializer).
 _RENDERER = None
+_PROGRESS = None
+
+
+def _init_worker(queue) -> None:
+    global _PROGRESS
+    _PROGRESS = queue
 
 
 def _renderer():
@@ -89,7 +97,12 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
     """Build, verify and publish one shard; returns its done marker. Runs in a worker process."""
     cfg = GenConfig.from_identity(identity, out=Path(root))
     t0 = time.perf_counter()
-    envs = [build_env(cfg, split, i) for i in range(start, stop)]
+    envs = []
+    for i in range(start, stop):
+        envs.append(build_env(cfg, split, i))
+        if _PROGRESS is not None:  # per-env progress for the parent's bar
+            imgs = envs[-1].images
+            _PROGRESS.put(sum(len(x) for v in imgs.values() for x in v) if imgs else 0)
     t_build = time.perf_counter() - t0
     arrays, attrs, episodes, env_rows = shard_arrays(envs, cfg.traj_per_env, cfg.images, split, shard, *padding(cfg))
     del envs  # their images are now concatenated into ``arrays``: keep one copy in memory
@@ -170,24 +183,44 @@ def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> dict[tuple[str, int],
     return done
 
 
-def _run(cfg: GenConfig, root: Path, todo, done: dict, on_done) -> None:
+def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
     identity = cfg.identity()
     workers = min(cfg.n_workers(), max(1, len(todo)))
+    ctx = get_context("spawn")  # fork would copy GL and thread state; spawn is safe everywhere
+    queue = ctx.SimpleQueue() if workers > 1 else _InlineQueue(on_env)
     if workers == 1:
-        for split, shard, a, b in todo:
-            on_done(build_shard(identity, str(root), split, shard, a, b))
+        global _PROGRESS
+        _PROGRESS = queue
+        try:
+            for split, shard, a, b in todo:
+                on_done(build_shard(identity, str(root), split, shard, a, b))
+        finally:
+            _PROGRESS = None
         return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(queue,)) as pool:
         futures = {pool.submit(build_shard, identity, str(root), *job) for job in todo}
         try:
             while futures:
-                finished, futures = wait(futures, return_when=FIRST_EXCEPTION)
+                finished, futures = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
+                while not queue.empty():
+                    on_env(queue.get())
                 for f in finished:
                     on_done(f.result())  # re-raises a worker's error here
+        except BrokenProcessPool:
+            raise DanError("a gen worker process died (out of memory?); rerun the same command to resume, "
+                           "perhaps with fewer --workers or a smaller --shard-envs") from None
         except BaseException:
             for f in futures:
                 f.cancel()
             raise
+
+
+class _InlineQueue:
+    """workers=1: progress goes straight to the bar."""
+
+    def __init__(self, on_env):
+        self.put = on_env
 
 
 def generate(cfg: GenConfig) -> dict:
@@ -202,7 +235,7 @@ def generate(cfg: GenConfig) -> dict:
     try:
         return _generate_locked(cfg, root)
     except OSError as e:
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):  # pyarrow drops errno
             raise DanError(f"disk full while writing {root}; free space and rerun the same command to resume") from None
         raise
     finally:
@@ -220,17 +253,19 @@ def _generate_locked(cfg: GenConfig, root: Path) -> dict:
     bar = tqdm(total=total_envs, initial=resumed, unit="env", desc=f"gen {root.name}", dynamic_ncols=True)
     stats = []
 
-    def on_done(marker: dict) -> None:
+    def on_env(n_frames: int) -> None:
         nonlocal frames
+        frames += n_frames
+        bar.update(1)
+        bar.set_postfix(frames_per_s=f"{frames / max(1e-9, time.perf_counter() - t0):.0f}",
+                        shards=f"{len(done)}/{len(plan)}", refresh=False)
+
+    def on_done(marker: dict) -> None:
         done[(marker["split"], marker["shard"])] = marker
         stats.append(marker.get("stats", {}))
-        frames += marker["n_frames"]
-        bar.update(marker["env_stop"] - marker["env_start"])
-        el = max(1e-9, time.perf_counter() - t0)
-        bar.set_postfix(frames_per_s=f"{frames / el:.0f}", shards=f"{len(done)}/{len(plan)}")
 
     try:
-        _run(cfg, root, todo, done, on_done)
+        _run(cfg, root, todo, on_env, on_done)
     finally:
         bar.close()
     markers = [done[(s, i)] for s, i, _, _ in plan]

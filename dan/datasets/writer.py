@@ -121,7 +121,7 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
         return marker
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        if e.errno == errno.ENOSPC:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):
             raise DanError(f"disk full while writing shard {split}/{index} under {root}; free space and rerun "
                            f"the same command to resume") from None
         raise

@@ -222,7 +222,7 @@ def test_disk_full_is_one_line_and_leaves_nothing_half_written(tmp_path):
     try:
         r = _run_cli("gen", "--out", str(mnt / "ds"), "--workers", "1", "--no-images",
                      *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))
-        assert r.returncode == 2 and "disk full" in r.stderr.strip().splitlines()[-1]
+        assert r.returncode == 2 and "disk full" in r.stderr.strip().splitlines()[-1], r.stderr[-3000:]
         assert not list((mnt / "ds" / "shards").glob("*/.tmp-*"))
         from dan.datasets.writer import tree_checksum
         for m in (mnt / "ds").rglob("*.done.json"):  # shards that fitted are whole
