@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from dan.expert import ExpertCache, SolverConfig, expert_trajectory  # noqa: E402
-from dan.expert.setbelief import evaluate_traced, qmdp_chooser, root_classes  # noqa: E402
+from dan.expert.setbelief import evaluate_traced, lookahead_chooser, qmdp_chooser, root_classes  # noqa: E402
 from dan.expert.solve import episode  # noqa: E402
 from dan.sim import MAX_STEPS  # noqa: E402
 
@@ -46,29 +46,34 @@ def _rollouts(world, mask, cache, config):
     return tr, ok / mask.sum(), float(np.mean(lens)) if lens else float("nan"), coll
 
 
+def _arrival_stats(arr: np.ndarray) -> tuple[float, float]:
+    done = (arr > 0) & (arr <= MAX_STEPS)
+    return float(done.mean()), float(arr[done].mean()) if done.any() else float("nan")
+
+
 def one_env(index: int, kind: str) -> dict:
     world, mask, _ = episode("test500", index, kind)
+    members = np.flatnonzero(mask)
     rec = {"index": index, "kind": kind, "b0": int(mask.sum())}
-    for name, cfg in (("search", SolverConfig()), ("rollout", SolverConfig(solver="rollout"))):
+    # Ours (search): solve at b0 on fresh tables, then every member's own trajectory.
+    cache = ExpertCache(world)
+    first = expert_trajectory(world, "BC", mask, int(members[0]), cache=cache)
+    _, succ, steps, coll = _rollouts(world, mask, cache, SolverConfig())
+    rec["search"] = {"time": first.solve_time, "lower": first.lower_bound, "upper": first.upper_bound,
+                     "gap": (first.upper_bound - first.lower_bound) / abs(first.lower_bound),
+                     "success": succ, "steps": steps, "collisions": coll}
+    # The one-pass rollout expert and QMDP: one exact batched evaluation over all members each.
+    for name, chooser, horizon in (("rollout", lookahead_chooser(1), 4 * 1444), ("qmdp", qmdp_chooser, MAX_STEPS)):
         cache = ExpertCache(world)
         t0 = time.perf_counter()
-        first = expert_trajectory(world, "BC", mask, int(np.flatnonzero(mask)[0]), config=cfg, cache=cache)
-        wall = time.perf_counter() - t0
-        _, succ, steps, coll = _rollouts(world, mask, cache, cfg)
-        rec[name] = {"time": first.solve_time if name == "search" else wall, "lower": first.lower_bound,
-                     "upper": first.upper_bound, "gap": (first.upper_bound - first.lower_bound) / abs(first.lower_bound),
-                     "success": succ, "steps": steps, "collisions": coll}
-    cache = ExpertCache(world)
-    m = cache.model
-    members = np.flatnonzero(mask)
-    t0 = time.perf_counter()
-    cls, K = root_classes(m, members)
-    L, U, tr = evaluate_traced(m, members, cls, qmdp_chooser, K, horizon=MAX_STEPS)
-    arr = tr.arrival
-    done = (arr > 0) & (arr <= MAX_STEPS)
-    rec["qmdp"] = {"time": time.perf_counter() - t0, "lower": float(L.sum() / len(members)),
-                   "upper": float(m.mdp.V[members].mean()), "success": float(done.mean()),
-                   "steps": float(arr[done].mean()) if done.any() else float("nan"), "collisions": tr.collisions}
+        m = cache.model
+        cls, K = root_classes(m, members)
+        L, U, tr = evaluate_traced(m, members, cls, chooser, K, horizon=horizon)
+        seconds = time.perf_counter() - t0
+        lo, hi = float(L.sum() / len(members)), float(U.sum() / len(members))
+        succ, steps = _arrival_stats(tr.arrival)
+        rec[name] = {"time": seconds, "lower": lo, "upper": hi, "gap": (hi - lo) / abs(lo), "success": succ,
+                     "steps": steps, "collisions": tr.collisions}
     return rec
 
 
@@ -80,9 +85,8 @@ def summary(recs: list[dict], who: str) -> dict:
            "success": float(np.mean([r[who]["success"] for r in recs])),
            "steps": float(np.nanmean([r[who]["steps"] for r in recs])),
            "collisions": int(sum(r[who]["collisions"] for r in recs))}
-    if who != "qmdp":
-        out["gap_mean"] = float(np.mean([r[who]["gap"] for r in recs]))
-        out["gap_max"] = float(np.max([r[who]["gap"] for r in recs]))
+    out["gap_mean"] = float(np.mean([r[who]["gap"] for r in recs]))
+    out["gap_max"] = float(np.max([r[who]["gap"] for r in recs]))
     return out
 
 
@@ -97,7 +101,8 @@ def classic(seconds: float) -> dict:
         if not path.exists():
             continue
         m = read_pomdp(path)
-        limit = min(seconds, max(t_sarsop, 1.0)) if name == "Tiger" else seconds
+        # Tiger: until the gap is 1e-3 (SARSOP: < 0.1 s; ours is slower); Hallway: SARSOP's 60 s.
+        limit = min(seconds, 20.0) if name == "Tiger" else seconds
         sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=limit, epsilon=1e-3)
         out[name] = {"ours_lower": sol.lower_bound, "ours_upper": sol.upper_bound, "ours_s": sol.solve_time,
                      "sarsop_lower": lo, "sarsop_upper": hi, "sarsop_s": t_sarsop}

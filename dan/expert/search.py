@@ -144,23 +144,28 @@ def _expand(tree: Tree, tips: list[int]) -> None:
 
 
 def _backup(tree: Tree, tips: list[int]) -> None:
-    """Re-back-up the expanded tips and their ancestors, deepest first."""
-    todo = set()
-    for i in tips:
-        while i >= 0 and i not in todo:
-            todo.add(i)
-            i = tree.parent[i]
+    """Re-back-up the expanded tips, then each ancestor whose child changed, deepest first."""
     g, L, U = tree.m.gamma, tree.L, tree.U
-    for i in sorted(todo, key=lambda j: -tree.depth[j]):
-        kids = tree.kids[i]
-        if kids is None:
-            continue
-        qu = {a: r + g * sum(U[c] for c in ch) for a, (r, ch) in kids.items()}
-        ql = max(r + g * sum(L[c] for c in ch) for r, ch in kids.values())
-        a = max(qu, key=lambda a: (qu[a], -a))
-        tree.best[i] = a
-        U[i] = min(U[i], qu[a])
-        L[i] = max(tree.L0[i], ql)
+    by_depth: dict[int, set[int]] = {}
+    for i in tips:
+        by_depth.setdefault(tree.depth[i], set()).add(i)
+    while by_depth:
+        d = max(by_depth)
+        for i in sorted(by_depth.pop(d)):
+            kids = tree.kids[i]
+            best_a, best_u, best_l = -1, -np.inf, -np.inf
+            for a, (r, ch) in kids.items():
+                qu = r + g * sum(U[c] for c in ch)
+                if qu > best_u:
+                    best_a, best_u = a, qu
+                best_l = max(best_l, r + g * sum(L[c] for c in ch))
+            tree.best[i] = best_a
+            u, l = min(U[i], best_u), max(tree.L0[i], best_l)
+            if u != U[i] or l != L[i]:
+                U[i], L[i] = u, l
+                p = tree.parent[i]
+                if p >= 0:
+                    by_depth.setdefault(d - 1, set()).add(p)
 
 
 @dataclass(frozen=True)
