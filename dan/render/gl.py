@@ -95,6 +95,10 @@ def gl_context() -> tuple[str, Any]:
     if "ctx" in _CONTEXT:
         _CONTEXT["ctx"].make_current()
         return _CONTEXT["backend"], _CONTEXT["ctx"]
+    # (ours) llvmpipe's rasteriser threads cost more than they give on 80 x 40 images (measured
+    # 2x slower with the default thread pool, see docs/render.md); Mesa reads this when the first
+    # context is created. A user's own LP_NUM_THREADS wins.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     errors = []
     for name in backend_order():
         try:
@@ -115,17 +119,3 @@ def gl_backend() -> str | None:
     """The backend of this process's context, or None before the first render."""
     return _CONTEXT.get("backend")
 
-
-def tile_blitter():
-    """``blit(x, y, w, h)``: copy the (w x h) pixels at the origin of the bound framebuffer to
-    (x, y) in it (the regions must not overlap). Needs the process's context (``gl_context``)."""
-    from OpenGL import GL  # PyOpenGL, loaded by mujoco's egl/osmesa backends for this platform
-
-    blit, disable, scissor = GL.glBlitFramebuffer, GL.glDisable, GL.GL_SCISSOR_TEST
-    color, nearest = GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST
-
-    def copy(x: int, y: int, w: int, h: int) -> None:
-        disable(scissor)  # mjr_render leaves its viewport's scissor on; it would clip the copy
-        blit(0, 0, w, h, x, y, x + w, y + h, color, nearest)
-
-    return copy

@@ -1,13 +1,14 @@
-"""``CameraRenderer``: many 80 x 40 robot-camera images of one world per GL pass.
+"""``CameraRenderer``: the robot camera's 80 x 40 images of many states of one world.
 
-How it is fast (Mesa llvmpipe, see docs/render.md): the world's scene is compiled and turned
-into an ``mjvScene`` once per world (``set_world``); for each image only the scene's GL camera
-is moved. Many 80 x 40 viewports are tiled into one large off-screen buffer (``mjr_render`` per
-viewport) and read back with one ``mjr_readPixels``. Lights are fixed in the world, except the
-headlight, which follows the camera and is moved with it.
+How it is fast (Mesa llvmpipe, measured in docs/render.md): the world's scene is compiled and
+its GL resources made once per world (``set_world``); per image, only the geoms the state can
+see are put in the scene (``dan.render.visibility``: exact, ~25 of ~130 geoms) and the scene's
+GL camera and headlight are moved; then ``mjr_render`` and a read-back of 80 x 40 pixels. The
+process's GL context is made with llvmpipe's rasteriser threads off (``LP_NUM_THREADS=0``
+unless set), which is faster for images this small; use processes for parallelism.
 
-Use one renderer per process (they share the process's one GL context) and close it, or use
-it as a context manager: OSMesa raises at garbage collection otherwise.
+Use one renderer per process (they share the process's one GL context) and close it, or use it
+as a context manager; renderers left open are closed at exit (OSMesa raises otherwise).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.render.camera import CAMERA, CameraSpec, camera_pose
-from dan.render.gl import gl_context, register_user, tile_blitter
+from dan.render.gl import gl_context, register_user
 from dan.render.scene import SceneOptions, build_scene
 from dan.render.visibility import geom_cells, in_wedge, visible_cells, wedge_half_angle
 from dan.worldgen import World
@@ -75,15 +76,7 @@ class CameraRenderer:
         self._world: World | None = None
         self._model = self._data = self._con = self._scene = None
         if options.offsamples:
-            raise DanError("CameraRenderer needs offsamples=0 (it copies tiles within the off-screen buffer)")
-        self._blit = tile_blitter()
-        # The bottom-left tile is the scratch viewport every image is rasterised in; the rows above
-        # it collect the images of one pass.
-        self._cols = options.offwidth // camera.width
-        self._rows = options.offheight // camera.image_height - 1
-        if self._rows < 1:
-            raise DanError("the off-screen buffer must be at least two camera images high")
-        self._buf = np.empty((self._rows * camera.image_height, self._cols * camera.width, 3), np.uint8)
+            raise DanError("CameraRenderer renders with offsamples=0 (multisampling only blurs 80 x 40 images)")
         self._closed = False
         register_user(self)
 
@@ -112,10 +105,6 @@ class CameraRenderer:
     @property
     def model(self) -> mujoco.MjModel | None:
         return self._model
-
-    @property
-    def tiles_per_pass(self) -> int:
-        return self._cols * self._rows
 
     # ---- world ----
     def set_world(self, world: World) -> None:
@@ -149,7 +138,9 @@ class CameraRenderer:
         self._model, self._data, self._con, self._scene, self._world = model, data, con, scene, world
         n_y, n_x = world.walls.shape
         self._geom_cells = geom_cells(model, data, n_y, n_x).astype(np.float32).T  # (cells, ngeom)
-        self._seen_from = np.zeros((n_y * n_x, n_y * n_x), bool)  # [cell, cell]: visible from, lazily
+        # [cell, cell]: what each cell sees, computed when a state there is first rendered
+        # (~0.2 ms a cell, in one vectorised call per batch)
+        self._seen_from = np.zeros((n_y * n_x, n_y * n_x), bool)
         self._seen_done = np.zeros(n_y * n_x, bool)
         self._show_geoms(np.ones(model.ngeom, bool))
         self._headlight = [i for i in range(scene.nlight) if scene.lights[i].headlight]
@@ -210,29 +201,21 @@ class CameraRenderer:
     def _render(self, xyt: np.ndarray, cull: bool) -> np.ndarray:
         cw, ch = self.camera.width, self.camera.image_height
         out = np.empty((len(xyt), ch, cw, 3), np.uint8)
-        per = self.tiles_per_pass
-        scratch = mujoco.MjrRect(0, 0, cw, ch)
+        rect = mujoco.MjrRect(0, 0, cw, ch)
         if not cull and not self._all_shown:
             self._show_geoms(np.ones(self._model.ngeom, bool))
-        for start in range(0, len(xyt), per):
-            chunk = xyt[start:start + per]
-            visible = self._visible_geoms(chunk) if cull else None
-            for k, (x, y, t) in enumerate(chunk):
-                if visible is not None:
-                    self._show_geoms(visible[k])
-                self._place_camera(*camera_pose(x, y, t, self.camera))
-                # Always rasterise at the origin, then copy: a viewport elsewhere in the buffer
-                # rounds vertex positions differently and moves a rare edge pixel.
-                mujoco.mjr_render(scratch, self._scene, self._con)
-                r, c = divmod(k, self._cols)
-                self._blit(c * cw, (r + 1) * ch, cw, ch)
-            rows = -(-len(chunk) // self._cols)
-            buf = self._buf[:rows * ch]
-            mujoco.mjr_readPixels(buf, None, mujoco.MjrRect(0, ch, self._cols * cw, rows * ch), self._con)
-            # GL rows run bottom-up: tile (r, c) is at buffer rows [r*ch, (r+1)*ch) counted from the bottom.
-            tiles = buf.reshape(rows, ch, self._cols, cw, 3)[:, ::-1].transpose(0, 2, 1, 3, 4)
-            out[start:start + len(chunk)] = tiles.reshape(rows * self._cols, ch, cw, 3)[:len(chunk)]
-        return out
+        visible = self._visible_geoms(xyt) if cull else None
+        for k, (x, y, t) in enumerate(xyt):
+            if visible is not None:
+                self._show_geoms(visible[k])
+            self._place_camera(*camera_pose(x, y, t, self.camera))
+            # One image at a time at the buffer's origin: with llvmpipe and no rasteriser threads
+            # (LP_NUM_THREADS=0) the read-back is a small copy; tiling many viewports into one
+            # buffer measured no faster here, and viewports away from the origin round vertex
+            # positions differently (an edge pixel moves).
+            mujoco.mjr_render(rect, self._scene, self._con)
+            mujoco.mjr_readPixels(out[k], None, rect, self._con)
+        return out[:, ::-1].copy()  # GL rows run bottom-up
 
     def segment(self, states, world: World | None = None) -> np.ndarray:
         """int32 (N, 40, 80): the model geom id seen at each pixel (-1: nothing), for tests and

@@ -38,8 +38,8 @@ class SceneOptions:
     numslices: int = 10        # <quality numslices>: cylinder/sphere slices
     numstacks: int = 4         # <quality numstacks>
     offsamples: int = 0        # multisampling of the off-screen buffer
-    offwidth: int = 1280       # off-screen buffer size: tiles 16 x 32 camera images per pass
-    offheight: int = 1280
+    offwidth: int = 640        # off-screen buffer size (camera images use 80 x 40 of it; the
+    offheight: int = 640       # top-down view at most this)
     texture_size: int = 128    # pixels per side of the procedural floor/wall textures
 
     def validate(self) -> None:

@@ -22,40 +22,51 @@ _N_RAYS = 360
 _WEDGE_MARGIN_DEG = 7.0  # on top of the widest ground-plane angle of the frustum
 
 
+@lru_cache(maxsize=4)
+def _ray_offsets(n_rays: int, n_steps: int) -> np.ndarray:
+    """(n_rays, n_steps, 2) int: the cell offsets (dx, dy) a 2D ray from a cell centre crosses,
+    in order (grid traversal, Amanatides & Woo). The same for every cell: origins are centres."""
+    ang = (np.arange(n_rays) + 0.5) * (2 * np.pi / n_rays)   # never exactly axis-aligned
+    dx, dy = np.cos(ang), np.sin(ang)
+    sx, sy = np.sign(dx).astype(np.int64), np.sign(dy).astype(np.int64)
+    t_dx, t_dy = np.abs(1.0 / dx), np.abs(1.0 / dy)
+    t_x, t_y = 0.5 * t_dx, 0.5 * t_dy
+    cx, cy = np.zeros(n_rays, np.int64), np.zeros(n_rays, np.int64)
+    out = np.empty((n_rays, n_steps, 2), np.int64)
+    for k in range(n_steps):
+        go_x = t_x < t_y
+        cx, cy = cx + np.where(go_x, sx, 0), cy + np.where(go_x, 0, sy)
+        t_x, t_y = t_x + np.where(go_x, t_dx, 0), t_y + np.where(go_x, 0, t_dy)
+        out[:, k, 0], out[:, k, 1] = cx, cy
+    return out
+
+
 def visible_cells(walls: np.ndarray, cells: np.ndarray, n_rays: int = _N_RAYS) -> np.ndarray:
     """(k, n*n) bool [y*n + x]: cells a 2D ray from each cell centre (x, y) in ``cells`` (k, 2)
     reaches, the first wall cell on each ray included, dilated by one cell (8-neighbourhood)."""
     n_y, n_x = walls.shape
     k = len(cells)
-    ang = (np.arange(n_rays) + 0.5) * (2 * np.pi / n_rays)   # never exactly axis-aligned
-    dx, dy = np.cos(ang), np.sin(ang)
-    cx = np.repeat(cells[:, 0], n_rays).astype(np.int64)
-    cy = np.repeat(cells[:, 1], n_rays).astype(np.int64)
-    ray_dx, ray_dy = np.tile(dx, k), np.tile(dy, k)
-    owner = np.repeat(np.arange(k), n_rays)
-    step_x, step_y = np.sign(ray_dx).astype(np.int64), np.sign(ray_dy).astype(np.int64)
-    with np.errstate(divide="ignore"):
-        t_dx, t_dy = np.abs(1.0 / ray_dx), np.abs(1.0 / ray_dy)
-    t_x, t_y = 0.5 * t_dx, 0.5 * t_dy     # from the cell centre to the first boundary
+    off = _ray_offsets(n_rays, n_x + n_y)                              # (R, L, 2)
     seen = np.zeros((k, n_y * n_x), bool)
-    seen[np.arange(k), cells[:, 1] * n_x + cells[:, 0]] = True
-    alive = np.ones(len(cx), bool)
-    for _ in range(2 * (n_x + n_y)):
-        idx = np.nonzero(alive)[0]
-        if not len(idx):
+    cells = np.asarray(cells, np.int64)
+    owner = np.repeat(np.arange(k), n_rays)                             # one (cell, ray) pair each
+    ray = np.tile(np.arange(n_rays), k)
+    chunk = 6  # steps per round; only rays not yet blocked go on, so the work follows ray lengths
+    for s0 in range(0, off.shape[1], chunk):
+        if not len(owner):
             break
-        go_x = t_x[idx] < t_y[idx]
-        ix, iy = idx[go_x], idx[~go_x]
-        cx[ix] += step_x[ix]
-        t_x[ix] += t_dx[ix]
-        cy[iy] += step_y[iy]
-        t_y[iy] += t_dy[iy]
-        x, y = cx[idx], cy[idx]
+        o = off[ray, s0:s0 + chunk]                                     # (pairs, chunk, 2)
+        x = cells[owner, 0, None] + o[..., 0]
+        y = cells[owner, 1, None] + o[..., 1]
         inside = (x >= 0) & (x < n_x) & (y >= 0) & (y < n_y)
-        seen[owner[idx[inside]], y[inside] * n_x + x[inside]] = True
-        stop = ~inside
-        stop[inside] = walls[y[inside], x[inside]]
-        alive[idx[stop]] = False
+        xc, yc = np.clip(x, 0, n_x - 1), np.clip(y, 0, n_y - 1)
+        blocked = ~inside | walls[yc, xc]
+        ended = blocked.any(-1)
+        first = np.where(ended, blocked.argmax(-1), chunk)              # the first wall on each ray
+        upto = (np.arange(o.shape[1])[None] <= first[:, None]) & inside
+        seen[np.broadcast_to(owner[:, None], upto.shape)[upto], (yc * n_x + xc)[upto]] = True
+        owner, ray = owner[~ended], ray[~ended]
+    seen[np.arange(k), cells[:, 1] * n_x + cells[:, 0]] = True
     grid = seen.reshape(k, n_y, n_x)
     pad = np.pad(grid, ((0, 0), (1, 1), (1, 1)))
     dil = np.zeros_like(grid)

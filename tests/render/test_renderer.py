@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dan.errors import DanError
-from dan.render import CameraRenderer, SceneOptions, render_views
+from dan.render import CameraRenderer, render_views
 from dan.sim import front_cells, state_index
 from dan.worldgen import HEADING_DXY, world_for
 
@@ -46,16 +46,7 @@ def test_batched_equals_single(renderer, world):
     xyt = free_states(world, 100, seed=1)
     batch = renderer.render(xyt, world).astype(np.int16)
     single = np.concatenate([renderer.render(s[None], world) for s in xyt]).astype(np.int16)
-    assert np.abs(batch - single).max() <= 1  # (in fact identical: every image is rasterised at the origin)
-
-
-def test_more_states_than_one_pass(world):
-    with CameraRenderer(options=SceneOptions(offwidth=240, offheight=160)) as r:  # 3 x 3 tiles + scratch row
-        xyt = free_states(world, 20, seed=5)
-        r.set_world(world)
-        many = r.render(xyt).astype(np.int16)
-        each = np.concatenate([r.render(s[None]) for s in xyt]).astype(np.int16)
-        assert r.tiles_per_pass == 9 and np.abs(many - each).max() <= 1
+    assert np.abs(batch - single).max() <= 1  # (in fact identical)
 
 
 def test_switching_worlds_equals_a_fresh_renderer(renderer):
