@@ -4,7 +4,8 @@ The rollout expert of :mod:`dan.expert.setbelief` is near-optimal, but its upper
 tightened along evaluated trees) stays loose wherever members disagree. This search grows an
 explicit AND-OR tree from b0: each round it takes the tips of the upper-bound-greedy partial
 policy with the largest discounted gap γ^depth (U - L), expands them all at once (children of
-F, L, R; stay and blocked moves are never optimal, see the setbelief docstring), evaluates every
+F, L, R only: stay and a blocked forward lead back to B, worth -c|B| + γ V*(B) < V*(B) since
+V*(B) >= W_pi0(B) > -10|B|, so the max over the other three is exact), evaluates every
 new child exactly under the base policy pi0 in one batched call (its exact value is the child's
 lower bound, its backed-up tree bound the upper), and backs both bounds up to the root:
 U(B) = min(U(B), max_a [R + γ sum_o U(B_ao)]), L(B) = max(W_pi0(B), max_a [R + γ sum_o L(B_ao)]).

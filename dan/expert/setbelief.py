@@ -1,4 +1,5 @@
-"""The clairvoyant POMDP expert for Tasks B and C: exact policy evaluation over set-beliefs.
+"""Set-belief machinery of the clairvoyant POMDP expert (Tasks B/C/D): exact batched policy
+evaluation, the base and rollout policies, QMDP on sets, and their bounds.
 
 Why not a generic solver. T and Z of the navigation POMDP are deterministic, so from a uniform
 initial belief every reachable belief is uniform over a *set* of states, the update is
@@ -18,16 +19,19 @@ its exact MDP value.
   (forward first); otherwise follow the MDP-optimal action of the member closest to the goal.
   That member keeps being the closest until it is ruled out, so each step shortens its distance
   or shrinks the set: pi0 reaches the goal from every member.
-- Expert policy pi1 = one-step *rollout* improvement of pi0 (Bertsekas' rollout algorithm): at
+- Rollout policy pi1 = one-step *rollout* improvement of pi0 (Bertsekas' rollout algorithm): at
   every set B it takes argmax_a [R(B, a) + γ sum_o W_pi0(B_ao)], each W_pi0 an exact batched
-  evaluation. By policy improvement W_pi1 >= W_pi0 everywhere; it moves on purpose to
-  localise (turns and detours that split the set), unlike QMDP, which waits.
-- Lower bound at b0: W_pi1(b0), computed exactly (every member rolled out under pi1).
-- Upper bound at b0: QMDP (sum of MDP values) is admissible; we tighten it by Bellman backups
-  along the evaluated trees: U(B) = max(max_{a != chosen} U(B, a), min(U_pi0(B, a*), R +
-  γ sum_o U(B_{a*,o}))), where an alternative's U comes from its own backed-up pi0 tree (or
-  QMDP). Stay and colliding moves are never optimal here, but their QMDP bounds are kept in the
-  max anyway, so the bound stays valid without that argument.
+  evaluation (``lookahead_chooser(d)`` generalises to d steps). By policy improvement
+  W_pi1 >= W_pi0; it moves on purpose to localise (turns and detours that split the set),
+  unlike QMDP, which waits. Evaluating pi1 over its whole tree is the fast "rollout" solver
+  (~0.05 s for a full belief) and pi1 is the Task D expert's per-step decision rule.
+- Bounds: the lower bound is the exact value of the policy that is run. QMDP (sum of MDP values)
+  is an admissible upper bound; evaluation tightens it by Bellman backups along the evaluated
+  trees: U(B) = max(max_{a != chosen} U(B, a), min(U_pi0(B, a*), R + γ sum_o U(B_{a*,o}))).
+  Stay and colliding moves are never optimal here, but their QMDP bounds stay in the max, so
+  the bound is valid without that argument. These bounds stay loose (~8 % for a full belief)
+  where members disagree; :mod:`dan.expert.search` (the default Task B/C expert) closes the
+  gap to 1 % with a best-first AND-OR search whose new nodes are valued by this evaluator.
 
 Observation timing (ours): the robot sees the bits of its current cell's surroundings before
 each action, including at t = 0, so the first decision is made at b0 ∩ {obs = o0}. All members of
@@ -113,7 +117,7 @@ def _children(m: SetModel, s: np.ndarray, c: np.ndarray, a: np.ndarray, tag: np.
     return r, s2[alive], tag[alive] * 8 + m.obs[s2[alive]]
 
 
-def _lookahead_q(m: SetModel, s: np.ndarray, c: np.ndarray, starts: np.ndarray, K: int, depth: int):
+def lookahead_q(m: SetModel, s: np.ndarray, c: np.ndarray, starts: np.ndarray, K: int, depth: int):
     """(K, 3) lower and upper action values of F, L, R: R(B, a) + γ sum_o V_{depth-1}(B_ao), where
     V_0 is the exact value of pi0 and V_d = max_a Q_d. Forward is -inf where it is blocked."""
     n = len(s)
@@ -151,7 +155,7 @@ def _lookahead_v(m: SetModel, s: np.ndarray, c: np.ndarray, K: int, depth: int):
         keep = counts[c] > 1
         sm, cm = s[keep], np.searchsorted(multi, c[keep])
         st = np.r_[0, np.flatnonzero(cm[1:] != cm[:-1]) + 1]
-        qL, qU, _ = _lookahead_q(m, sm, cm, st, len(multi), depth)
+        qL, qU, _ = lookahead_q(m, sm, cm, st, len(multi), depth)
         qmdp = np.add.reduceat(m.mdp.V[sm], st)
         L[multi] = qL.max(1)
         U[multi] = np.minimum(qmdp, qU.max(1))
@@ -163,7 +167,7 @@ def lookahead_chooser(depth: int) -> Chooser:
 
     def choose(m: SetModel, s: np.ndarray, c: np.ndarray, starts: np.ndarray, K: int):
         n = len(s)
-        qL, qU, blocked = _lookahead_q(m, s, c, starts, K, depth)
+        qL, qU, blocked = lookahead_q(m, s, c, starts, K, depth)
         a = _pick(qL)
         q_mdp = _qmdp_sums(m, s, starts)
         qU_all = np.concatenate([np.minimum(q_mdp[:, :STAY], qU), q_mdp[:, STAY:]], axis=1)

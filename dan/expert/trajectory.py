@@ -27,7 +27,7 @@ import numpy as np
 from dan.errors import DanError
 from dan.expert.mdp import MDPSolution, solve_mdp
 from dan.expert.search import SearchResult, search
-from dan.expert.setbelief import (SetModel, _lookahead_q, check_belief, choose_one, evaluate_traced,
+from dan.expert.setbelief import (SetModel, lookahead_q, check_belief, choose_one, evaluate_traced,
                                   lookahead_chooser, qmdp_chooser, root_classes)
 from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, front_cells, state_xyt
 from dan.worldgen import World
@@ -224,7 +224,7 @@ def _pi0_values(m: SetModel, b: np.ndarray) -> tuple[int, np.ndarray]:
     """pi0's action at set b and the (A,) per-member values of each action followed by pi0."""
     a0, _ = choose_one(m, b, "base")
     b = np.sort(b)
-    qL, _, blocked = _lookahead_q(m, b, np.zeros(len(b), np.int64), np.zeros(1, np.int64), 1, 1)
+    qL, _, blocked = lookahead_q(m, b, np.zeros(len(b), np.int64), np.zeros(1, np.int64), 1, 1)
     n = len(b)
     w = qL[0, a0]
     q = np.empty(4)
@@ -313,18 +313,16 @@ def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert,
         new = [(cx, cy) for (cx, cy), b in zip(cells.tolist(), bits) if b and 0 <= cx < n and 0 <= cy < n
                and not known[cy, cx]]
         if new:
-            # What the expert would have done had the new obstacles not been there.
-            old_b = belief if not actions else _advance(m, belief, actions[-1], int(m.obs[s]))
-            if not actions:
-                old_b = members[m.obs[members] == m.obs[s]]
-            a_old, _ = choose_one(m, old_b, expert, depth)
+            # What the expert would have done had the new obstacles not been there: its old map,
+            # and the observation that map predicts at the true pose.
+            a_old, _ = choose_one(m, _step(m, members, belief, actions, int(m.obs[s])), expert, depth)
             for cx, cy in new:
                 known[cy, cx] = True
-            m = _map_model(known, world)
+            m = _map_model(known, world)               # re-solve only when the map changed
             belief = _replay(m, members, actions, observations + [o])
         else:
             a_old = None
-            belief = members[m.obs[members] == o] if not actions else _advance(m, belief, actions[-1], o)
+            belief = _step(m, members, belief, actions, o)  # incremental set update
         assert s in belief, "the true state left the expert's belief"
         a, q = choose_one(m, belief, expert, depth)
         unexpected.append(a_old is not None and a != a_old)
@@ -335,6 +333,10 @@ def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert,
     return _finish(truth, states, actions, values, unexpected, lb, ub, solve_time)
 
 
-def _advance(m: SetModel, belief: np.ndarray, a: int, o: int) -> np.ndarray:
-    b = m.next_state[belief, a]
+def _step(m: SetModel, members: np.ndarray, belief: np.ndarray, actions: list[int], o: int) -> np.ndarray:
+    """The belief after seeing ``o``: b0's members at the first step, else the last action's image."""
+    if not actions:
+        b = members[m.pomdp.valid[members]]
+        return b[m.obs[b] == o]
+    b = m.next_state[belief, actions[-1]]
     return b[~m.is_goal[b] & (m.obs[b] == o)]
