@@ -54,6 +54,9 @@ def check_dataset(root: str | Path, progress: bool = True) -> dict:
     expected_eps = sum(s["n_envs"] for s in ds.info["splits"].values()) * ds.info["traj_per_env"] * len(TRAJ_KINDS)
     if len(ep["env"]) != expected_eps:
         raise DanError(f"{ds.root}: index/episodes.parquet has {len(ep['env'])} rows, expected {expected_eps}")
+    n_envs = sum(s["n_envs"] for s in ds.info["splits"].values())
+    if len(ds.envs["env"]) != n_envs:
+        raise DanError(f"{ds.root}: index/envs.parquet has {len(ds.envs['env'])} rows, expected {n_envs}")
     expected_shards = {split: s["n_shards"] for split, s in ds.info["splits"].items()}
     for split, k in expected_shards.items():
         if len(ds.shards_of(split)) != k:

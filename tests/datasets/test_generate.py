@@ -142,6 +142,11 @@ def test_workers_1_and_2_give_identical_bytes(noimg_w1, tmp_path):
     assert "image" not in zarr.open_group(str(noimg_w1 / "shards/train/shard-00000.zarr"), mode="r")["BC/data"]
 
 
+def test_workers_1_and_2_give_identical_images(image_dataset, tmp_path):
+    _gen(tmp_path / "w2img", workers=2)  # GL in two fresh worker processes vs one in-process renderer
+    assert _arrays_digest(image_dataset) == _arrays_digest(tmp_path / "w2img")
+
+
 def test_kill_9_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
     root = tmp_path / "killed"
     args = [sys.executable, "-m", "dan.cli.main", "gen", "--out", str(root), "--workers", "1", "--no-images",
