@@ -1,6 +1,6 @@
 """Envs/s and frames/s of `danctl gen` at 1 and 2 workers; extrapolated 10k wall time.
 
-    python benchmarks/gen.py [--envs 40] [--shard-envs 20] [--workers 1 2] [--out bench_gen.json]
+    python benchmarks/gen.py [--envs 40] [--shard-envs 20] [--workers 1 2] [--solver search|rollout] [--out bench_gen.json]
 
 Claim (issue 5): `danctl gen --envs 10000` (10,000 train + 1,000 val + 500 test500 envs,
 5 trajectories each, about four million frames) takes <= 45 minutes on a 2-core machine, with
@@ -20,17 +20,18 @@ import time
 from pathlib import Path
 
 from dan.datasets import GenConfig, generate
+from dan.expert import SolverConfig
 
 FULL_ENVS = 10_000 + 1_000 + 500
 
 
-def _breakdown(n: int) -> dict:
+def _breakdown(n: int, solver: str) -> dict:
     """Seconds per env of expert / rendering / storage, in this process (one core)."""
     import dan.datasets.generator as G
     from dan.datasets.records import shard_arrays
     from dan.datasets.writer import publish_shard
 
-    cfg = GenConfig(envs=n, shard_envs=n)
+    cfg = GenConfig(envs=n, shard_envs=n, solver=SolverConfig(solver=solver))
     t = {"expert": 0.0, "render": 0.0}
     orig = G.expert_trajectory
 
@@ -66,16 +67,17 @@ def main() -> None:
     ap.add_argument("--shard-envs", type=int, default=20)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--no-images", action="store_true")
+    ap.add_argument("--solver", default="search", help="B/C expert solve at b0: search | rollout")
     ap.add_argument("--breakdown", type=int, default=6, help="envs profiled in-process (0: skip)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
-    res = {"envs": args.envs, "shard_envs": args.shard_envs, "images": not args.no_images,
+    res = {"envs": args.envs, "shard_envs": args.shard_envs, "images": not args.no_images, "solver": args.solver,
            "cpus": os.cpu_count(), "runs": {}}
     for w in args.workers:
         d = Path(tempfile.mkdtemp(prefix="bench_gen_"))
         try:
             cfg = GenConfig(envs=args.envs, val=1, test=1, out=d / "ds", workers=w, shard_envs=args.shard_envs,
-                            images=not args.no_images)
+                            images=not args.no_images, solver=SolverConfig(solver=args.solver))
             t0 = time.perf_counter()
             info = generate(cfg)
             wall = time.perf_counter() - t0
@@ -95,7 +97,7 @@ def main() -> None:
         finally:
             shutil.rmtree(d, ignore_errors=True)
     if args.breakdown:
-        res["seconds_per_env"] = b = _breakdown(args.breakdown)
+        res["seconds_per_env"] = b = _breakdown(args.breakdown, args.solver)
         print("per env, one process: " + ", ".join(f"{k} {v:.3f} s" for k, v in b.items()))
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))

@@ -30,12 +30,15 @@ def gen(
     images: Annotated[bool, typer.Option("--images/--no-images", help="render Task C/D images")] = True,
     seed: Annotated[int, typer.Option(help="root seed of train/val worlds and beliefs (test500 is fixed)")] = 0,
     shard_envs: Annotated[int, typer.Option(help="environments per shard")] = 50,
+    solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = "search",
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""
     from dan.datasets import GenConfig, generate
+    from dan.expert import SolverConfig
 
     cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=out, workers=_workers(workers),
-                    expert=expert, images=images, seed=seed, shard_envs=shard_envs)
+                    expert=expert, images=images, seed=seed, shard_envs=shard_envs,
+                    solver=SolverConfig(solver=solver))
     info = generate(cfg)
     splits = ", ".join(f"{k} {v['n_envs']}" for k, v in info["splits"].items())
     steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 from dan.errors import DanError
+from dan.expert import SolverConfig
 from dan.sim import MAX_STEPS, BeliefConfig
 from dan.worldgen import SPLIT_SIZES, WorldConfig
 
@@ -34,6 +35,7 @@ class GenConfig:
     max_steps: int = MAX_STEPS             # step limit of a trajectory (the paper's 238)
     world: WorldConfig = field(default_factory=WorldConfig)  # how worlds are drawn
     belief: BeliefConfig = field(default_factory=BeliefConfig)  # all/subset mix of initial beliefs
+    solver: SolverConfig = field(default_factory=SolverConfig)  # how the B/C (and D) expert solves at b0
 
     def validate(self) -> None:
         for name in ("envs", "traj_per_env", "shard_envs", "max_steps", "test"):
@@ -52,6 +54,7 @@ class GenConfig:
             raise DanError(f"--seed must be non-negative, got {self.seed}")
         self.world.validate()
         self.belief.validate()
+        self.solver.validate()
 
     # --- derived values (one place) --------------------------------------------------
     @property
@@ -80,6 +83,7 @@ class GenConfig:
         d = dict(d)
         d["world"] = WorldConfig(**d["world"])
         d["belief"] = BeliefConfig(**d["belief"])
+        d["solver"] = SolverConfig(**d["solver"])
         d.update(overrides)
         return cls(**d)
 

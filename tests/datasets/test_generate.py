@@ -193,6 +193,7 @@ def test_resume_refuses_other_config_and_foreign_dirs(noimg_w1, tmp_path):
     (["--test", "501"], "at most 500"),
     (["--expert", "sarsop"], "unknown expert"),
     (["--workers", "many"], "--workers must be"),
+    (["--solver", "sarsop"], "unknown solver"),
 ])
 def test_gen_bad_input(tmp_path, args, needle):
     r = _run_cli("gen", "--out", str(tmp_path / "d"), *args)
