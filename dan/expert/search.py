@@ -42,8 +42,12 @@ class Tree:
     kids: list[dict | None] = field(default_factory=list)  # a -> (reward sum, [child ids])
     best: list[int] = field(default_factory=list)          # the upper-bound-greedy action
     n_roots: int = 0
+    keys: list[bytes] = field(default_factory=list)
+    cache: dict = field(default_factory=dict)        # set -> (W_pi0, its backed-up upper bound)
+    best_u: dict = field(default_factory=dict)       # set -> the lowest upper bound found for it
 
-    def add(self, members: np.ndarray, L: float, U: float, depth: int, parent: int) -> int:
+    def add(self, members: np.ndarray, L: float, U: float, depth: int, parent: int, key: bytes | None = None) -> int:
+        self.keys.append(members.tobytes() if key is None else key)
         self.members.append(members)
         self.L.append(L)
         self.U.append(U)
@@ -138,10 +142,23 @@ def _expand(tree: Tree, tips: list[int]) -> None:
                 tree.kids[i][a] = (float(rsum[j * STAY + a]), [])
     if not sets:
         return
-    L, U = evaluate(m, s2, np.repeat(np.arange(len(sets)), np.diff(np.r_[cut, len(s2)])), base_chooser, len(sets))
-    for c, kset, l, u in zip(key[cut] // 8, sets, L, U):
+    # Bounds are functions of the set, and the same set recurs along many histories (turn left
+    # then right, transpositions): evaluate each distinct set once.
+    keys = [x.tobytes() for x in sets]
+    fresh: dict[bytes, int] = {}
+    for j, k in enumerate(keys):
+        if k not in tree.cache and k not in fresh:
+            fresh[k] = j
+    if fresh:
+        todo = [sets[j] for j in fresh.values()]
+        L, U = evaluate(m, np.concatenate(todo), np.repeat(np.arange(len(todo)), [len(x) for x in todo]),
+                        base_chooser, len(todo))
+        for k, l, u in zip(fresh, L, U):
+            tree.cache[k] = (float(l), float(u))
+    for c, kset, k in zip(key[cut] // 8, sets, keys):
         i, a = tips[c // STAY], int(c % STAY)
-        tree.kids[i][a][1].append(tree.add(kset, float(l), float(u), tree.depth[i] + 1, i))
+        l0, u0 = tree.cache[k]
+        tree.kids[i][a][1].append(tree.add(kset, l0, min(u0, tree.best_u.get(k, np.inf)), tree.depth[i] + 1, i, k))
 
 
 def _backup(tree: Tree, tips: list[int]) -> None:
@@ -164,6 +181,9 @@ def _backup(tree: Tree, tips: list[int]) -> None:
             u, l = min(U[i], best_u), max(tree.L0[i], best_l)
             if u != U[i] or l != L[i]:
                 U[i], L[i] = u, l
+                k = tree.keys[i]
+                if u < tree.best_u.get(k, np.inf):
+                    tree.best_u[k] = u
                 p = tree.parent[i]
                 if p >= 0:
                     by_depth.setdefault(d - 1, set()).add(p)
