@@ -25,7 +25,7 @@ def solve(split: str = typer.Option("test500", help="train | val | test500"),
           belief: str = typer.Option("full", help="full (all free states) | subset"),
           expert: str = typer.Option("pomdp", help="pomdp (set-belief expert) | qmdp (weak baseline)"),
           solver: str = typer.Option("search", help="search (bounded AO*, gap <= epsilon) | rollout (fast)"),
-          epsilon: float = typer.Option(0.01, help="search: stop at this relative bound gap"),
+          epsilon: float = typer.Option(0.001, help="search: stop at this relative bound gap"),
           max_nodes: int = typer.Option(60_000, help="search: node budget"),
           as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """Solve the Task B/C expert at the episode's initial belief and roll it out."""

@@ -1,4 +1,5 @@
-"""Bounded best-first search (AO*-style) over set-beliefs: tightens both bounds of the expert.
+"""Bounded best-first search (AO*-style) over set-beliefs: the Task B/C expert, near-optimal
+with a proven bound gap.
 
 The rollout expert of :mod:`dan.expert.setbelief` is near-optimal, but its upper bound (QMDP
 tightened along evaluated trees) stays loose wherever members disagree. This search grows an
@@ -9,6 +10,9 @@ V*(B) >= W_pi0(B) > -10|B|, so the max over the other three is exact), evaluates
 new child exactly under the base policy pi0 in one batched call (its exact value is the child's
 lower bound, its backed-up tree bound the upper), and backs both bounds up to the root:
 U(B) = min(U(B), max_a [R + γ sum_o U(B_ao)]), L(B) = max(W_pi0(B), max_a [R + γ sum_o L(B_ao)]).
+Bounds are functions of the set, and one set recurs along many histories (left then right,
+transpositions): each distinct set is evaluated once, and an upper bound found for a set is
+given to every node holding it (then backed up from there), which halves the work twice over.
 It stops when the gap at b0 is below ``epsilon`` (relative) or the tree holds ``max_nodes``
 nodes (deterministic budgets, so the expert stays a pure function of its inputs; an optional
 wall-clock ``time_limit`` exists for interactive use); both bounds are valid at every moment. The policy it returns is the lower-bound-greedy one in
@@ -45,9 +49,12 @@ class Tree:
     keys: list[bytes] = field(default_factory=list)
     cache: dict = field(default_factory=dict)        # set -> (W_pi0, its backed-up upper bound)
     best_u: dict = field(default_factory=dict)       # set -> the lowest upper bound found for it
+    by_key: dict = field(default_factory=dict)       # set -> the nodes holding it
 
     def add(self, members: np.ndarray, L: float, U: float, depth: int, parent: int, key: bytes | None = None) -> int:
-        self.keys.append(members.tobytes() if key is None else key)
+        key = members.tobytes() if key is None else key
+        self.keys.append(key)
+        self.by_key.setdefault(key, []).append(len(self.members))
         self.members.append(members)
         self.L.append(L)
         self.U.append(U)
@@ -184,6 +191,13 @@ def _backup(tree: Tree, tips: list[int]) -> None:
                 k = tree.keys[i]
                 if u < tree.best_u.get(k, np.inf):
                     tree.best_u[k] = u
+                    # The same set elsewhere in the tree gets the tighter bound too.
+                    for j in tree.by_key.get(k, ()):
+                        if U[j] > u:
+                            U[j] = u
+                            pj = tree.parent[j]
+                            if pj >= 0:
+                                by_depth.setdefault(tree.depth[pj], set()).add(pj)
                 p = tree.parent[i]
                 if p >= 0:
                     by_depth.setdefault(d - 1, set()).add(p)
@@ -199,7 +213,7 @@ class SearchResult:
     seconds: float
 
 
-def search(m: SetModel, members: np.ndarray, epsilon: float = 1e-2, max_nodes: int = 60_000,
+def search(m: SetModel, members: np.ndarray, epsilon: float = 1e-3, max_nodes: int = 60_000,
            batch: int = 64, time_limit: float | None = None, share: float = 0.0) -> SearchResult:
     """Grow the tree until (U - L) <= epsilon |L| at b0, or ``max_nodes`` (or ``time_limit`` s)."""
     t0 = time.perf_counter()

@@ -31,7 +31,7 @@ its exact MDP value.
   Stay and colliding moves are never optimal here, but their QMDP bounds stay in the max, so
   the bound is valid without that argument. These bounds stay loose (~8 % for a full belief)
   where members disagree; :mod:`dan.expert.search` (the default Task B/C expert) closes the
-  gap to 1 % with a best-first AND-OR search whose new nodes are valued by this evaluator.
+  gap to 0.1 % with a best-first AND-OR search whose new nodes are valued by this evaluator.
 
 Observation timing (ours): the robot sees the bits of its current cell's surroundings before
 each action, including at t = 0, so the first decision is made at b0 ∩ {obs = o0}. All members of

@@ -45,7 +45,7 @@ class SolverConfig:
     """How the Task B/C expert solves at b0. Defaults are ours."""
 
     solver: Solver = "search"   # "search": bounded AO* (gap <= epsilon); "rollout": one exact pass, ~10x faster
-    epsilon: float = 1e-2       # search: stop at (U - L) <= epsilon |L| at b0
+    epsilon: float = 1e-3       # search: stop at (U - L) <= epsilon |L| at b0
     max_nodes: int = 60_000     # search: node budget (deterministic, unlike a time limit)
     depth: int = 1              # rollout, and the Task D expert's per-step decisions: lookahead depth
 

@@ -155,3 +155,20 @@ def test_two_members_reach_the_goal_together():
     assert m.obs[pair[0]] == m.obs[pair[1]]
     res = solve_set_belief(m, pair, "pomdp")
     assert res.lower_bound == res.upper_bound == 20.0
+
+
+def test_search_closes_the_gap_around_the_exact_optimum():
+    from dan.expert.search import search
+
+    occ = np.ones((7, 7), bool)
+    occ[1, 1:6] = occ[3, 1:6] = occ[5, 1:6] = False
+    occ[1:6, 1] = occ[1:6, 5] = False
+    occ[2, 3] = False
+    p = NavPOMDP.from_maps(occ, occ, (5, 5))
+    m = SetModel.build(p)
+    members = np.flatnonzero(p.start_states)
+    opt = _exact_optimum(m, members)
+    res = search(m, members, epsilon=1e-4)
+    n = len(members)
+    assert res.lower / n - 1e-9 <= opt <= res.upper / n + 1e-9
+    assert res.upper - res.lower <= 1e-4 * abs(res.lower) + 1e-9
