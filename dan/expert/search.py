@@ -15,8 +15,9 @@ transpositions): each distinct set is evaluated once, and an upper bound found f
 given to every node holding it (then backed up from there), which halves the work twice over.
 It stops when the gap at b0 is below ``epsilon`` (relative) or the tree holds ``max_nodes``
 nodes (deterministic budgets, so the expert stays a pure function of its inputs; an optional
-wall-clock ``time_limit`` exists for interactive use); both bounds are valid at every moment. The policy it returns is the lower-bound-greedy one in
-the tree and pi0 outside it, and the lower bound is exactly its value.
+wall-clock ``time_limit`` exists for interactive use); both bounds are valid at every moment.
+The policy it returns is the lower-bound-greedy one in the tree and pi0 outside it, and the
+lower bound is exactly its value (tested: the mean return over every start equals it).
 """
 
 from __future__ import annotations
