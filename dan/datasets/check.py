@@ -85,7 +85,9 @@ def dataset_info(root: str | Path) -> dict:
            "seed": ds.info["config"]["seed"], "images": ds.info["images"],
            "bytes": sum(s["bytes"] for s in ds.info["shards"]), "files": sum(s["files"] for s in ds.info["shards"]),
            "shards": len(ds.info["shards"]), "splits": {}}
-    for split, s in ds.info["splits"].items():
+    order = [s for s in ("train", "val", "test500") if s in ds.info["splits"]]  # JSON keys come back sorted
+    for split in order + sorted(set(ds.info["splits"]) - set(order)):
+        s = ds.info["splits"][split]
         kinds = {}
         for kind in TRAJ_KINDS:
             m = (ep["split"] == split) & (ep["task"] == kind)
