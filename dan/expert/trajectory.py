@@ -89,7 +89,7 @@ class ExpertCache:
     _model: SetModel | None = field(default=None, init=False)
     _walls: SetModel | None = field(default=None, init=False)
     mdp_time: float = field(default=0.0, init=False)
-    _searches: dict = field(default_factory=dict, init=False)  # (b0 bytes, config) -> (SearchResult, seconds)
+    _searches: dict = field(default_factory=dict, init=False)  # solves at b0, by (b0 bytes, config)
 
     def __post_init__(self) -> None:
         self.pomdp = NavPOMDP.from_world(self.world)
@@ -293,13 +293,18 @@ def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert,
     m = cache.walls_model
     lb = ub = solve_time = float("nan")
     if bounds:
-        t0 = time.perf_counter()
-        cls, K = root_classes(m, members)
-        chooser = lookahead_chooser(depth) if expert == "pomdp" else qmdp_chooser
-        L, U, _ = evaluate_traced(m, members, cls, chooser, K,
-                                  horizon=4 * truth.n_states if expert == "pomdp" else max_steps)
-        lb, ub = float(L.sum() / len(members)), float(U.sum() / len(members))
-        solve_time = time.perf_counter() - t0
+        # The solve at b0 on the walls-only map (what the expert believes before it sees any
+        # furniture), cached per b0 like the Task B/C search.
+        key = ("D", members.tobytes(), expert, depth, max_steps)
+        if key not in cache._searches:
+            t0 = time.perf_counter()
+            cls, K = root_classes(m, members)
+            chooser = lookahead_chooser(depth) if expert == "pomdp" else qmdp_chooser
+            L, U, _ = evaluate_traced(m, members, cls, chooser, K,
+                                      horizon=4 * truth.n_states if expert == "pomdp" else max_steps)
+            cache._searches[key] = (float(L.sum() / len(members)), float(U.sum() / len(members)),
+                                    time.perf_counter() - t0)
+        lb, ub, solve_time = cache._searches[key]
     known = world.walls.copy()
     n = world.walls.shape[0]
     states, actions, values, unexpected, observations = [int(start)], [], [], [], []
