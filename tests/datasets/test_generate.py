@@ -147,6 +147,12 @@ def test_workers_1_and_2_give_identical_images(image_dataset, tmp_path):
     assert _arrays_digest(image_dataset) == _arrays_digest(tmp_path / "w2img")
 
 
+def test_test500_ignores_seed_but_train_does_not(noimg_w1, tmp_path):
+    _gen(tmp_path / "s1", images=False, seed=1)
+    a, b = _arrays_digest(noimg_w1), _arrays_digest(tmp_path / "s1")
+    assert a["test500/0"] == b["test500/0"] and a["train/0"] != b["train/0"] and a["val/0"] != b["val/0"]
+
+
 def test_kill_9_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
     root = tmp_path / "killed"
     args = [sys.executable, "-m", "dan.cli.main", "gen", "--out", str(root), "--workers", "1", "--no-images",

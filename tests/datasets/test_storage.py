@@ -108,3 +108,10 @@ def test_damaged_or_foreign_dirs_are_refused(tmp_path, sim_dataset, damage):
         check_dataset(root, progress=False)
     with pytest.raises(DanError, match=match):
         dataset_info(root)
+
+
+def test_check_names_a_missing_shard(sim_dataset):
+    import shutil
+    shutil.rmtree(sim_dataset / "shards/train/shard-00001.zarr")
+    with pytest.raises(DanError, match=r"shards/train/shard-00001.zarr: missing"):
+        check_dataset(sim_dataset, progress=False)
