@@ -295,8 +295,8 @@ def _toilet(p, h, c):
     tank, bowl = p
     tank.box("tank", 0, tank.W, 0, tank.D, 0.45 * h, h, c)
     bowl.box("base", 0.05, bowl.W - 0.05, 0.0, bowl.D - 0.12, 0, 0.3, _shade(c, 0.95))
-    bowl.ell("bowl", bowl.W / 2, bowl.D * 0.55, 0.34, bowl.W / 2, bowl.D / 2, 0.08, c)
-    bowl.ell("seat", bowl.W / 2, bowl.D * 0.55, 0.42, bowl.W / 2, bowl.D / 2, 0.025, _shade(c, 0.9))
+    bowl.ell("bowl", bowl.W / 2, bowl.D / 2, 0.34, bowl.W / 2, bowl.D / 2, 0.08, c)
+    bowl.ell("seat", bowl.W / 2, bowl.D / 2, 0.42, bowl.W / 2, bowl.D / 2, 0.025, _shade(c, 0.9))
 
 
 def _coffee_table(p, h, c):

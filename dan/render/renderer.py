@@ -70,13 +70,13 @@ class CameraRenderer:
         options.validate()
         if camera.width > options.offwidth or camera.image_height > options.offheight:
             raise DanError("the off-screen buffer is smaller than one camera image")
+        if options.offsamples:
+            raise DanError("CameraRenderer renders with offsamples=0 (multisampling only blurs 80 x 40 images)")
         self.camera, self.options, self.cull = camera, options, cull
         self._wedge = wedge_half_angle(camera)
         self.backend, self._gl = gl_context()
         self._world: World | None = None
         self._model = self._data = self._con = self._scene = None
-        if options.offsamples:
-            raise DanError("CameraRenderer renders with offsamples=0 (multisampling only blurs 80 x 40 images)")
         self._closed = False
         register_user(self)
 
