@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dan.errors import DanError
-from dan.sim import GAMMA, N_ACTIONS, STAY, NavPOMDP
+from dan.sim import GAMMA, N_ACTIONS, R_GOAL, R_STEP, STAY, NavPOMDP
 
 # Two Q values closer than this are the same action value (ties are broken by action index).
 TIE_TOL = 1e-9
@@ -54,7 +54,32 @@ def solve_mdp(pomdp: NavPOMDP, gamma: float = GAMMA) -> MDPSolution:
     """The optimal MDP solution of ``pomdp``'s map (its ``next_state``/``reward`` tables)."""
     terminal = pomdp.is_goal | ~pomdp.valid
     V, Q, it = value_iteration(pomdp.next_state, pomdp.reward, terminal, gamma)
-    # Integer distances by the same fixed-point sweep on (min, +1): used to order hypotheses.
+    dist = _distances_from_values(V, pomdp, gamma)
+    if dist is None:
+        dist = _distances_by_sweep(pomdp)
+    optimal = Q >= V[:, None] - TIE_TOL
+    optimal[:, STAY] = False
+    optimal[terminal] = False
+    best = np.where(optimal.any(1), np.argmax(optimal, 1), STAY)
+    return MDPSolution(V=V, Q=Q, dist=dist, best=best, optimal=optimal, iterations=it)
+
+
+def _distances_from_values(V: np.ndarray, pomdp: NavPOMDP, gamma: float) -> np.ndarray | None:
+    """Shortest action counts read off V = c + (R_GOAL - c) γ^(d-1), c = R_STEP / (1 - γ)
+    (the optimal path never collides); None if some state does not fit (e.g. unreachable)."""
+    c = R_STEP / (1 - gamma)
+    live = pomdp.valid & ~pomdp.is_goal
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = 1 + np.round(np.log((V - c) / (R_GOAL - c)) / np.log(gamma))
+    d = np.where(live & np.isfinite(d), d, 0)
+    fits = np.abs(c + (R_GOAL - c) * gamma ** (d - 1) - V) <= 1e-9
+    if not (fits | ~live).all():
+        return None
+    return np.where(live, d, np.where(pomdp.is_goal, 0, -1)).astype(np.int64)
+
+
+def _distances_by_sweep(pomdp: NavPOMDP) -> np.ndarray:
+    """Shortest action counts by a fixed-point sweep on (min, +1); -1 where unreachable."""
     ns = pomdp.next_state[:, :STAY]
     dist = np.where(pomdp.is_goal, 0, np.iinfo(np.int64).max // 4)
     for _ in range(ns.shape[0] + 1):
@@ -62,12 +87,7 @@ def solve_mdp(pomdp: NavPOMDP, gamma: float = GAMMA) -> MDPSolution:
         if np.array_equal(new, dist):
             break
         dist = new
-    dist = np.where(dist >= np.iinfo(np.int64).max // 8, -1, dist)
-    optimal = Q >= V[:, None] - TIE_TOL
-    optimal[:, STAY] = False
-    optimal[terminal] = False
-    best = np.where(optimal.any(1), np.argmax(optimal, 1), STAY)
-    return MDPSolution(V=V, Q=Q, dist=dist, best=best, optimal=optimal, iterations=it)
+    return np.where(dist >= np.iinfo(np.int64).max // 8, -1, dist)
 
 
 def qmdp_action_values(Q: np.ndarray, belief: np.ndarray) -> np.ndarray:

@@ -87,9 +87,24 @@ class ExpertCache:
     pomdp: NavPOMDP = field(init=False)
     _mdp: MDPSolution | None = field(default=None, init=False)
     _model: SetModel | None = field(default=None, init=False)
-    _walls: SetModel | None = field(default=None, init=False)
     mdp_time: float = field(default=0.0, init=False)
     _searches: dict = field(default_factory=dict, init=False)  # solves at b0, by (b0 bytes, config)
+    _maps: dict = field(default_factory=dict, init=False)      # Task D: known map bytes -> SetModel
+    _decisions: dict = field(default_factory=dict, init=False)  # Task D: (map, set, ...) -> (a, q)
+
+    def map_model(self, known: np.ndarray) -> SetModel:
+        """The model of a partial map (Task D), shared by the trajectories that reach it."""
+        key = known.tobytes()
+        if key not in self._maps:
+            self._maps[key] = _map_model(known, self.world)
+        return self._maps[key]
+
+    def decide(self, m: SetModel, belief: np.ndarray, expert: str, depth: int) -> tuple[int, np.ndarray]:
+        """The expert's decision at a set on map ``m`` (a pure function of both: cached)."""
+        key = (m.pomdp.occ_all.tobytes(), np.sort(belief).tobytes(), expert, depth)
+        if key not in self._decisions:
+            self._decisions[key] = choose_one(m, belief, expert, depth)
+        return self._decisions[key]
 
     def __post_init__(self) -> None:
         self.pomdp = NavPOMDP.from_world(self.world)
@@ -112,9 +127,7 @@ class ExpertCache:
     @property
     def walls_model(self) -> SetModel:
         """The walls-only map's model, as the Task D expert first sees the world."""
-        if self._walls is None:
-            self._walls = _map_model(self.world.walls, self.world)
-        return self._walls
+        return self.map_model(self.world.walls)
 
 
 def _map_model(occupied: np.ndarray, world: World) -> SetModel:
@@ -320,16 +333,16 @@ def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert,
         if new:
             # What the expert would have done had the new obstacles not been there: its old map,
             # and the observation that map predicts at the true pose.
-            a_old, _ = choose_one(m, _step(m, members, belief, actions, int(m.obs[s])), expert, depth)
+            a_old, _ = cache.decide(m, _step(m, members, belief, actions, int(m.obs[s])), expert, depth)
             for cx, cy in new:
                 known[cy, cx] = True
-            m = _map_model(known, world)               # re-solve only when the map changed
+            m = cache.map_model(known)                 # re-solve only when the map changed
             belief = _replay(m, members, actions, observations + [o])
         else:
             a_old = None
             belief = _step(m, members, belief, actions, o)  # incremental set update
         assert s in belief, "the true state left the expert's belief"
-        a, q = choose_one(m, belief, expert, depth)
+        a, q = cache.decide(m, belief, expert, depth)
         unexpected.append(a_old is not None and a != a_old)
         observations.append(o)
         actions.append(a)
