@@ -105,9 +105,9 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
             _PROGRESS.put(sum(len(x) for v in imgs.values() for x in v) if imgs else 0)
     t_build = time.perf_counter() - t0
     arrays, attrs, episodes, env_rows = shard_arrays(envs, cfg.traj_per_env, cfg.images, split, shard, *padding(cfg))
-    del envs  # their images are now concatenated into ``arrays``: keep one copy in memory
+    del envs  # their images have moved into ``arrays`` (streamed into the store, piece by piece)
     n_steps = {k: int(arrays[f"{k}/meta/episode_ends"][-1]) for k in TRAJ_KINDS}
-    n_frames = sum(len(arrays[f"{k}/data/image"]) for k in IMAGE_KINDS if f"{k}/data/image" in arrays)
+    n_frames = sum(len(p) for k in IMAGE_KINDS for p in arrays.get(f"{k}/data/image", []))
     marker = {"config_hash": cfg.identity_hash(), "env_start": start, "env_stop": stop, "n_steps": n_steps,
               "n_frames": n_frames, "episodes": episodes, "envs": env_rows}
     marker = publish_shard(Path(root), split, shard, arrays, attrs, marker)

@@ -62,10 +62,12 @@ def jsonable(x: Any) -> Any:
 
 
 def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str, shard: int,
-                 max_furniture: int, max_rects: int) -> tuple[dict[str, np.ndarray], dict, list[dict], list[dict]]:
+                 max_furniture: int, max_rects: int) -> tuple[dict[str, np.ndarray | list[np.ndarray]], dict,
+                                                              list[dict], list[dict]]:
     """(arrays by path in the shard group, group attrs, episode rows, env rows).
 
-    Consumes the envs' images (each is released once copied into the shard's image array).
+    An image array is returned as its list of per-episode pieces (moved out of the envs), which
+    the writer streams into the store and releases piece by piece.
 
     Episode row ``offset`` is the first row of the episode in ``{kind}/data/*`` of the shard.
     """
@@ -131,7 +133,7 @@ def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str
                     img = e.images[kind][k]
                     assert img.shape == (T, *IMAGE_SHAPE) and img.dtype == np.uint8, img.shape
                     images.append(img)
-                    e.images[kind][k] = None  # consumed: only the shard's copy below stays in memory
+                    e.images[kind][k] = None  # moved into the shard's list of pieces
                 episode_rows.append({
                     "split": split, "shard": shard, "env": e.index, "local": j, "traj": k, "task": kind,
                     "offset": offset, "length": T, "start": int(states[0]), "final_state": int(states[-1]),
@@ -147,14 +149,8 @@ def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str
         for name, f in sf.items():
             arrays[f"{kind}/data/{name}"] = np.concatenate(cols[name]).astype(f.dtype, copy=False)
         if images:
-            # Fill a preallocated array piece by piece, freeing each piece: peak ~1x the images.
-            out = np.empty((sum(len(i) for i in images), *IMAGE_SHAPE), np.uint8)
-            row = 0
-            while images:
-                piece = images.pop(0)
-                out[row:row + len(piece)] = piece
-                row += len(piece)
-            arrays[f"{kind}/data/image"] = out
+            # Kept as pieces (no concatenated copy): the writer streams them into the store.
+            arrays[f"{kind}/data/image"] = images
         arrays[f"{kind}/meta/episode_ends"] = np.asarray(ends, np.int64)
         arrays[f"{kind}/meta/episode_env"] = np.asarray(env_of, np.int32)
         arrays[f"{kind}/meta/episode_traj"] = np.asarray(traj_of, np.int16)

@@ -36,15 +36,48 @@ def feature_for(path: str, n: int) -> Feature:
     return step_features(n)[name]
 
 
+def _create(group: zarr.Group, path: str, n_rows: int, item_shape: tuple[int, ...], dtype: np.dtype,
+            feature: Feature) -> zarr.Array:
+    rows = chunk_rows(Feature(str(np.dtype(dtype)), item_shape, ""), max(1, n_rows))
+    shard_rows = -(-max(1, n_rows) // rows) * rows  # one shard file holds the whole array
+    return group.create_array(path, shape=(n_rows, *item_shape), dtype=dtype, chunks=(rows, *item_shape),
+                              shards=(shard_rows, *item_shape),
+                              compressors=BloscCodec(cname="zstd", clevel=feature.clevel, shuffle=feature.shuffle),
+                              fill_value=0)
+
+
 def _write_array(group: zarr.Group, path: str, data: np.ndarray, feature: Feature) -> None:
-    rows = chunk_rows(Feature(str(data.dtype), data.shape[1:], ""), max(1, data.shape[0]))
-    chunks = (rows, *data.shape[1:])
-    shard_rows = -(-max(1, data.shape[0]) // rows) * rows  # one shard file holds the whole array
-    arr = group.create_array(path, shape=data.shape, dtype=data.dtype, chunks=chunks,
-                             shards=(shard_rows, *data.shape[1:]),
-                             compressors=BloscCodec(cname="zstd", clevel=feature.clevel, shuffle=feature.shuffle),
-                             fill_value=0)
+    arr = _create(group, path, data.shape[0] if data.ndim else 0, data.shape[1:], data.dtype, feature)
     arr[...] = data
+
+
+SLAB_CHUNKS = 8  # chunks per streamed write (~8 MB of images)
+
+
+def _write_pieces(group: zarr.Group, path: str, pieces: list[np.ndarray], feature: Feature) -> list[tuple]:
+    """Stream a list of row blocks into one array, releasing each block once written.
+
+    Writes go in chunk-aligned slabs, so memory stays at one slab plus the compressed shard,
+    never the whole uncompressed array. Returns (start, stop, sha256) per slab for verification.
+    """
+    n = sum(len(p) for p in pieces)
+    arr = _create(group, path, n, pieces[0].shape[1:], pieces[0].dtype, feature)
+    slab_rows = arr.chunks[0] * SLAB_CHUNKS
+    buf = np.empty((slab_rows, *pieces[0].shape[1:]), pieces[0].dtype)
+    digests, start, fill = [], 0, 0
+    pieces.reverse()  # pop from the end: O(1)
+    while pieces:
+        piece = pieces.pop()
+        while len(piece):
+            take = min(len(piece), slab_rows - fill)
+            buf[fill:fill + take] = piece[:take]
+            piece, fill = piece[take:], fill + take
+            if fill == slab_rows or (not pieces and not len(piece)):
+                arr[start:start + fill] = buf[:fill]
+                digests.append((start, start + fill, hashlib.sha256(buf[:fill].tobytes()).hexdigest()))
+                start, fill = start + fill, 0
+    assert start == n
+    return digests
 
 
 def _verify_array(arr: zarr.Array, want: np.ndarray, what: str) -> None:
@@ -94,9 +127,12 @@ def _fsync_tree(root: Path) -> None:
                 os.close(fd)
 
 
-def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarray], attrs: dict,
-                  marker: dict) -> dict:
-    """Write one shard whole, verify it reads back equal, then publish it. Returns the marker."""
+def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarray | list[np.ndarray]],
+                  attrs: dict, marker: dict) -> dict:
+    """Write one shard whole, verify it reads back equal, then publish it. Returns the marker.
+
+    An array given as a list of row blocks is streamed (and the list emptied as it is written).
+    """
     root = Path(root)
     final = root / shard_path(split, index)
     tmp = final.with_name(f"{TMP_PREFIX}{final.stem}-{os.getpid()}.zarr")
@@ -104,12 +140,22 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
     try:
         shutil.rmtree(tmp, ignore_errors=True)
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3, attributes=attrs)
+        streamed = {}
         for path in sorted(arrays):
-            _write_array(group, path, arrays[path], feature_for(path, n))
+            if isinstance(arrays[path], list):
+                streamed[path] = _write_pieces(group, path, arrays[path], feature_for(path, n))
+            else:
+                _write_array(group, path, arrays[path], feature_for(path, n))
         # Verify before publishing: a fresh read of every array equals what we meant to write.
         check = zarr.open_group(str(tmp), mode="r")
         for path in sorted(arrays):
-            _verify_array(check[path], arrays[path], f"shard {split}/{index}: array {path}")
+            what = f"shard {split}/{index}: array {path}"
+            if path in streamed:
+                for a, b, digest in streamed[path]:
+                    if hashlib.sha256(check[path][a:b].tobytes()).hexdigest() != digest:
+                        raise RuntimeError(f"{what} did not read back equal (rows {a}..{b})")
+            else:
+                _verify_array(check[path], arrays[path], what)
         digest, nbytes, nfiles = tree_checksum(tmp)
         _fsync_tree(tmp)
         if final.exists():  # an unmarked leftover of a killed run
