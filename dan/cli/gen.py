@@ -29,7 +29,7 @@ def gen(
     expert: Annotated[str, typer.Option(help="expert for Tasks B/C and D: pomdp | qmdp")] = "pomdp",
     images: Annotated[bool, typer.Option("--images/--no-images", help="render Task C/D images")] = True,
     seed: Annotated[int, typer.Option(help="root seed of train/val worlds and beliefs (test500 is fixed)")] = 0,
-    shard_envs: Annotated[int, typer.Option(help="environments per shard")] = 50,
+    shard_envs: Annotated[int, typer.Option(help="environments per shard (memory per worker grows with it)")] = 100,
     solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = "search",
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""

@@ -31,7 +31,7 @@ class GenConfig:
     expert: Literal["pomdp", "qmdp"] = "pomdp"  # expert for Tasks B/C and D (Task A: exact MDP)
     images: bool = True                    # render Task C/D images (--no-images skips them)
     seed: int = 0                          # root seed of train/val worlds and beliefs (test500 is fixed)
-    shard_envs: int = 50                   # envs per shard (one shard = one worker's unit of work)
+    shard_envs: int = 100                  # envs per shard (one worker's unit of work; ~0.7 GiB peak RSS)
     max_steps: int = MAX_STEPS             # step limit of a trajectory (the paper's 238)
     world: WorldConfig = field(default_factory=WorldConfig)  # how worlds are drawn
     belief: BeliefConfig = field(default_factory=BeliefConfig)  # all/subset mix of initial beliefs
