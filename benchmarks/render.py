@@ -209,7 +209,7 @@ def main() -> None:
         print(f"  ours without culling:                                 {c['ours_no_culling_fps']:7.0f} frames/s")
         print(f"  ours (CameraRenderer):                                {c['ours_fps']:7.0f} frames/s"
               f"  = {c['ratio_ours_vs_naive']:.1f}x naive, {c['ratio_ours_vs_naive_tuned_scene']:.1f}x naive+tuned scene")
-        print(f"  set_world (build, compile, GL upload, visibility):    {c['ours_set_world_s'] * 1e3:7.1f} ms/world"
+        print(f"  set_world (build, compile, GL upload):                {c['ours_set_world_s'] * 1e3:7.1f} ms/world"
               f" -> {c['ours_fps_incl_set_world']:.0f} frames/s with it, at {args.states} states/world")
     print(f"ours, one core (pinned, LP_NUM_THREADS=0):              {res['ours_fps_one_core_lp0']:7.0f} frames/s")
     print(f"ours, one core (pinned, LP_NUM_THREADS=1):              {res['ours_fps_one_core_lp1']:7.0f} frames/s")
