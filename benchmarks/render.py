@@ -193,7 +193,8 @@ def main() -> None:
             for w, s_ in zip(ws, st):
                 r.set_world(w)
                 seen.append(r._visible_geoms(s_).sum(1).mean())
-            scaling.append({"furniture_requested": k, "furniture_placed": float(np.mean([len(w.furniture) for w in ws])),
+            placed = float(np.mean([len(w.furniture) for w in ws]))
+            scaling.append({"furniture_requested": k, "furniture_placed": placed,
                             "geoms": geoms, "geoms_drawn_per_image": float(np.mean(seen)),
                             "fps": float(np.median(fps_cull)), "us_per_image": 1e6 / float(np.median(fps_cull)),
                             "fps_no_culling": float(np.median(fps_full))})
@@ -208,7 +209,8 @@ def main() -> None:
         print(f"  naive mujoco.Renderer on our tuned scene:             {c['naive_tuned_scene_fps']:7.0f} frames/s")
         print(f"  ours without culling:                                 {c['ours_no_culling_fps']:7.0f} frames/s")
         print(f"  ours (CameraRenderer):                                {c['ours_fps']:7.0f} frames/s"
-              f"  = {c['ratio_ours_vs_naive']:.1f}x naive, {c['ratio_ours_vs_naive_tuned_scene']:.1f}x naive+tuned scene")
+              f"  = {c['ratio_ours_vs_naive']:.1f}x naive, "
+              f"{c['ratio_ours_vs_naive_tuned_scene']:.1f}x naive+tuned scene")
         print(f"  set_world (build, compile, GL upload):                {c['ours_set_world_s'] * 1e3:7.1f} ms/world"
               f" -> {c['ours_fps_incl_set_world']:.0f} frames/s with it, at {args.states} states/world")
     print(f"ours, one core (pinned, LP_NUM_THREADS=0):              {res['ours_fps_one_core_lp0']:7.0f} frames/s")

@@ -170,7 +170,8 @@ class CameraRenderer:
         if world is not None:
             self.set_world(world)
         if self._world is None:
-            raise DanError("this CameraRenderer is closed" if self._closed else "no world set: call set_world(world) first")
+            raise DanError("this CameraRenderer is closed" if self._closed
+                           else "no world set: call set_world(world) first")
         self._gl.make_current()
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
         return self._world

@@ -69,6 +69,10 @@ def test_scene_carries_the_appearance():
     builtin = {"checker": mujoco.mjtBuiltin.mjBUILTIN_CHECKER, "gradient": mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
                "flat": mujoco.mjtBuiltin.mjBUILTIN_FLAT}
     assert model.ntex == 2
+    spec = build_scene(w)
+    assert spec.texture("floor_tex").builtin == builtin[a.floor_texture]
+    assert spec.texture("wall_tex").builtin == builtin[a.wall_texture]
+    assert np.allclose(spec.texture("floor_tex").rgb1, a.floor_rgb1)
     sun = model.light("sun")
     assert np.allclose(sun.dir, a.light_dir / np.linalg.norm(a.light_dir), atol=1e-6)
     assert np.allclose(sun.diffuse, a.light_diffuse, atol=1e-6)
@@ -77,7 +81,6 @@ def test_scene_carries_the_appearance():
     assert len(pics) == len(a.pictures)
     furn = {model.geom(g).name.split("_")[0] for g in range(model.ngeom) if model.geom(g).name.startswith("furn")}
     assert len(furn) == len(w.furniture)
-    del builtin
 
 
 def test_mujoco_default_options_draw_the_same_content():
