@@ -100,7 +100,11 @@ def dataset_info(root: str | Path) -> dict:
                            "collision_rate": float((ep["n_collisions"][m] > 0).mean()),
                            "unexpected_steps": int(ep["n_unexpected"][m].sum()),
                            "solve_s_mean": float(ep["solve_time"][m].mean())}
-        out["splits"][split] = {"envs": s["n_envs"], "frames": s["n_frames"], "kinds": kinds}
+            gap = ep["upper_bound"][m] - ep["lower_bound"][m]
+            gap = gap[np.isfinite(gap)]
+            kinds[kind]["bound_gap_mean"] = float(gap.mean()) if len(gap) else None
+        size = sum(sh["bytes"] for sh in ds.info["shards"] if sh["split"] == split)
+        out["splits"][split] = {"envs": s["n_envs"], "frames": s["n_frames"], "bytes": size, "kinds": kinds}
     return out
 
 
@@ -111,10 +115,11 @@ def format_info(info: dict) -> str:
              f"{'yes' if info['images'] else 'no'}; {info['shards']} shards, {info['files']} files, "
              f"{info['bytes'] / 2**20:.1f} MiB"]
     for split, s in info["splits"].items():
-        lines.append(f"  {split}: {s['envs']} envs, {s['frames']} image frames")
+        lines.append(f"  {split}: {s['envs']} envs, {s['frames']} image frames, {s['bytes'] / 2**20:.1f} MiB")
         for kind, k in s["kinds"].items():
             lines.append(f"    {kind:>2}: {k['episodes']} traj, {k['steps']} steps (mean {k['mean_length']:.1f}), "
                          f"success {100 * k['success']:.1f}%, disc. return {k['discounted_return']:.2f}, "
                          f"collisions {100 * k['collision_rate']:.1f}%, unexpected steps {k['unexpected_steps']}, "
-                         f"solve {k['solve_s_mean'] * 1000:.1f} ms/traj")
+                         f"solve {k['solve_s_mean'] * 1000:.1f} ms/traj"
+                         + (f", bound gap {k['bound_gap_mean']:.3f}" if k["bound_gap_mean"] is not None else ""))
     return "\n".join(lines)
