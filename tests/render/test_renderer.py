@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing as mp
+import os
 
 import mujoco
 import numpy as np
@@ -37,8 +38,17 @@ def test_deterministic_in_process_and_across_processes(renderer, world):
     with CameraRenderer() as other:
         other.set_world(world_for("test500", 0))  # a freshly generated copy of the same world
         assert np.array_equal(other.render(xyt), a)
-    with mp.get_context("spawn").Pool(1) as pool:
-        digest = pool.map(_render_digest, [("test500", 0, xyt)])[0]
+    # a spawned process, with llvmpipe's rasteriser threads on (this process has them off)
+    saved = os.environ.get("LP_NUM_THREADS")
+    os.environ["LP_NUM_THREADS"] = "3"
+    try:
+        with mp.get_context("spawn").Pool(1) as pool:
+            digest = pool.map(_render_digest, [("test500", 0, xyt)])[0]
+    finally:
+        if saved is None:
+            os.environ.pop("LP_NUM_THREADS")
+        else:
+            os.environ["LP_NUM_THREADS"] = saved
     assert digest == hashlib.sha256(a.tobytes()).hexdigest()
 
 
