@@ -153,25 +153,38 @@ def test_test500_ignores_seed_but_train_does_not(noimg_w1, tmp_path):
     assert a["test500/0"] == b["test500/0"] and a["train/0"] != b["train/0"] and a["val/0"] != b["val/0"]
 
 
+def _done_markers(root: Path) -> set[Path]:
+    return set((root / "shards").glob("*/*.done.json")) if (root / "shards").is_dir() else set()
+
+
 def test_kill_9_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
+    from dan.datasets.writer import tree_checksum
+
     root = tmp_path / "killed"
     args = [sys.executable, "-m", "dan.cli.main", "gen", "--out", str(root), "--workers", "1", "--no-images",
             *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items())]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 120
-    while not list((root / "shards").glob("*/*.done.json")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    time.sleep(0.3)  # somewhere inside the next shard
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert not (root / INFO_PATH).exists(), "the run should have been killed before it finished"
-    # Whatever looks finished is finished: every marker's shard matches its checksum.
-    from dan.datasets.writer import tree_checksum
-    for m in (root / "shards").glob("*/*.done.json"):
-        marker = json.loads(m.read_text())
-        assert tree_checksum(root / marker["path"])[0] == marker["sha256"]
-    with pytest.raises(DanError, match="unfinished"):
-        DatasetReader(root)
+    # Three kills at different moments (in a shard's build, near its publish, in the next one),
+    # each run resuming the last; then one run to the end.
+    interrupted = 0
+    for delay in (0.0, 0.25, 0.6):
+        before = _done_markers(root)
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.time() + 120
+        while _done_markers(root) == before and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.02)
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        if (root / INFO_PATH).exists():
+            break  # finished before the kill; nothing left to interrupt
+        # Whatever looks finished is finished: every marker's shard matches its checksum.
+        for m in _done_markers(root):
+            marker = json.loads(m.read_text())
+            assert tree_checksum(root / marker["path"])[0] == marker["sha256"]
+        with pytest.raises(DanError, match="unfinished"):
+            DatasetReader(root)
+        interrupted += 1
+    assert interrupted >= 2, "the kills should land before the run finishes"
     r = _run_cli(*args[3:])
     assert r.returncode == 0, r.stderr
     assert _arrays_digest(root) == _arrays_digest(noimg_w1)
