@@ -10,9 +10,9 @@ from dan.render import gl as _gl
 
 _gl.set_default_backend()
 
-from dan.render.camera import CAMERA, CameraSpec, camera_pose, project  # noqa: E402
+from dan.render.camera import CAMERA, CameraSpec, camera_pose, camera_poses, project  # noqa: E402
 from dan.render.renderer import CameraRenderer, render_views  # noqa: E402
 from dan.render.scene import SceneOptions, build_scene  # noqa: E402
 
-__all__ = ["CAMERA", "CameraSpec", "camera_pose", "project", "CameraRenderer", "render_views",
+__all__ = ["CAMERA", "CameraSpec", "camera_pose", "camera_poses", "project", "CameraRenderer", "render_views",
            "SceneOptions", "build_scene"]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dan.worldgen import HEADING_DXY, cell_to_xy
+from dan.worldgen import CELL_SIZE, HEADING_DXY, cell_to_xy
 
 WIDTH, HEIGHT = 80, 40  # SPEC §1: 80 wide, 40 high
 
@@ -48,6 +48,17 @@ def camera_pose(x: float, y: float, theta: int, cam: CameraSpec = CAMERA) -> tup
     pos = np.array([px, py, cam.height])
     forward = np.array([np.cos(p) * hx, np.cos(p) * hy, -np.sin(p)])
     up = np.array([np.sin(p) * hx, np.sin(p) * hy, np.cos(p)])
+    return pos, forward, up
+
+
+def camera_poses(xyt: np.ndarray, cam: CameraSpec = CAMERA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``camera_pose`` of many states: (N, 3) arrays pos, forward, up for (N, 3) rows (x, y, θ)."""
+    xyt = np.asarray(xyt)
+    h = HEADING_DXY[xyt[:, 2] % 4].astype(np.float64)
+    p = np.deg2rad(cam.pitch_deg)
+    pos = np.stack([(xyt[:, 0] + 0.5) * CELL_SIZE, (xyt[:, 1] + 0.5) * CELL_SIZE, np.full(len(xyt), cam.height)], 1)
+    forward = np.concatenate([np.cos(p) * h, np.full((len(xyt), 1), -np.sin(p))], 1)
+    up = np.concatenate([np.sin(p) * h, np.full((len(xyt), 1), np.cos(p))], 1)
     return pos, forward, up
 
 

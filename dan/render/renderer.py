@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from dan.errors import DanError
-from dan.render.camera import CAMERA, CameraSpec, camera_pose
+from dan.render.camera import CAMERA, CameraSpec, camera_poses
 from dan.render.gl import gl_context, register_user
 from dan.render.scene import SceneOptions, build_scene
 from dan.render.visibility import geom_cells, in_wedge, visible_cells, wedge_half_angle
@@ -74,6 +74,7 @@ class CameraRenderer:
             raise DanError("CameraRenderer renders with offsamples=0 (multisampling only blurs 80 x 40 images)")
         self.camera, self.options, self.cull = camera, options, cull
         self._wedge = wedge_half_angle(camera)
+        self._frustum_top = camera.znear * np.tan(np.deg2rad(camera.fovy_deg) / 2)
         self.backend, self._gl = gl_context()
         self._world: World | None = None
         self._model = self._data = self._con = self._scene = None
@@ -147,10 +148,14 @@ class CameraRenderer:
 
     def _show_geoms(self, visible: np.ndarray) -> None:
         """Rebuild the scene from the model with only the ``visible`` (ngeom,) geoms."""
-        self._model.geom_group[:] = np.where(visible, 0, _HIDDEN)
+        self._show_groups(np.where(visible, 0, _HIDDEN).astype(self._model.geom_group.dtype))
+
+    def _show_groups(self, groups: np.ndarray) -> None:
+        """Rebuild the scene with these geom groups (0: drawn, _HIDDEN: not)."""
+        self._model.geom_group[:] = groups
         mujoco.mjv_updateScene(self._model, self._data, self._opt, None, self._vcam,
                                mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
-        self._all_shown = bool(visible.all())
+        self._all_shown = not groups.any()
 
     def _visible_geoms(self, xyt: np.ndarray) -> np.ndarray:
         """(k, ngeom) bool: the geoms each state (x, y, θ) can see (conservative, exact in pixels)."""
@@ -182,7 +187,7 @@ class CameraRenderer:
             gc.pos, gc.forward, gc.up = pos, fwd, up
             gc.frustum_center = 0.0
             if ortho_half is None:
-                top = cam.znear * np.tan(np.deg2rad(cam.fovy_deg) / 2)
+                top = self._frustum_top
                 gc.orthographic, gc.frustum_near, gc.frustum_far = 0, cam.znear, cam.zfar
             else:
                 top = ortho_half
@@ -205,11 +210,14 @@ class CameraRenderer:
         rect = mujoco.MjrRect(0, 0, cw, ch)
         if not cull and not self._all_shown:
             self._show_geoms(np.ones(self._model.ngeom, bool))
-        visible = self._visible_geoms(xyt) if cull else None
-        for k, (x, y, t) in enumerate(xyt):
-            if visible is not None:
-                self._show_geoms(visible[k])
-            self._place_camera(*camera_pose(x, y, t, self.camera))
+        groups = None
+        if cull:
+            groups = np.where(self._visible_geoms(xyt), 0, _HIDDEN).astype(self._model.geom_group.dtype)
+        poses = camera_poses(xyt, self.camera)
+        for k in range(len(xyt)):
+            if groups is not None:
+                self._show_groups(groups[k])
+            self._place_camera(poses[0][k], poses[1][k], poses[2][k])
             # One image at a time at the buffer's origin: with llvmpipe and no rasteriser threads
             # (LP_NUM_THREADS=0) the read-back is a small copy; tiling many viewports into one
             # buffer measured no faster here, and viewports away from the origin round vertex

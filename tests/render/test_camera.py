@@ -70,3 +70,13 @@ def test_renderer_matches_projection(renderer):
         assert abs(uu - u) < 1.5 and abs(vv - v) < 1.5, (i, (uu, vv), (u, v))
         checked += 1
     assert checked >= 8
+
+
+def test_camera_poses_match_camera_pose():
+    from dan.render import camera_pose, camera_poses
+    xyt = np.array([[1, 2, 0], [3, 4, 1], [5, 6, 2], [7, 8, 3]])
+    pos, fwd, up = camera_poses(xyt)
+    for k, s in enumerate(xyt):
+        p1, f1, u1 = camera_pose(*s)
+        assert np.array_equal(p1, pos[k]) and np.array_equal(f1, fwd[k]) and np.array_equal(u1, up[k])
+        assert np.isclose(f1 @ u1, 0) and np.isclose(np.linalg.norm(f1), 1)
