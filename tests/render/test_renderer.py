@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import multiprocessing as mp
 import os
@@ -113,10 +114,13 @@ def test_furniture_in_the_front_cell_is_visible(renderer):
 
 def test_different_seeds_look_different(renderer):
     a, b = world_for("test500", 0), world_for("test500", 1)
-    both = np.argwhere(a.free & b.free)
-    xyt = np.array([[x, y, t] for y, x in both[:20] for t in range(4)])
-    ia, ib = renderer.render(xyt, a).astype(float), renderer.render(xyt, b).astype(float)
-    assert np.abs(ia.mean((0, 1, 2)) - ib.mean((0, 1, 2))).max() > 5 or np.abs(ia - ib).mean() > 20
+    # the same geometry under another seed's appearance (textures, colours, light, pictures)
+    b_look = dataclasses.replace(a, appearance=dataclasses.replace(b.appearance, pictures=()))
+    a_look = dataclasses.replace(a, appearance=dataclasses.replace(a.appearance, pictures=()))
+    xyt = free_states(a, 40, seed=4)
+    ia, ib = renderer.render(xyt, a_look).astype(float), renderer.render(xyt, b_look).astype(float)
+    assert np.abs(ia - ib).mean() > 20
+    assert not np.array_equal(renderer.render(xyt, a), renderer.render(xyt, a_look))  # pictures show
 
 
 def test_top_down(renderer, world):
