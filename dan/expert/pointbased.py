@@ -1,14 +1,19 @@
-"""A generic point-based POMDP solver for finite POMDPs with stochastic T and Z (rows B1/C1 run
-it on learned models; ``.pomdp`` files let us compare it with other solvers).
+"""A generic point-based POMDP solver for finite POMDPs with stochastic, sparse T and Z (rows
+B1/C1 run it on learned models; ``.pomdp`` files let us compare it with other solvers).
 
 Method: HSVI2 (Smith & Simmons 2005), the heuristic-search member of the PBVI/SARSOP family.
-The lower bound is a set of α-vectors (max_i α_i · b), started from the blind policy's value
+The lower bound is a set of α-vectors (max_i α_i · b), started from the blind policies' values
 and improved by point-based backups; the upper bound is the sawtooth interpolation over belief
-points, its corners started from the fast informed bound (FIB, tighter than QMDP). Trials
+points, its corners started from the fast informed bound (FIB, never looser than QMDP). Trials
 descend from b0 greedily in the upper bound, towards the observation with the largest weighted
-excess gap, and back up both bounds on the way up; the search stops when the gap at b0 is below
-``epsilon`` or time runs out. Both bounds are valid at every moment, so an interrupted solve
-still reports a correct bracket.
+excess gap, and back up both bounds on the way up (then re-back-up the trial's beliefs a few
+times, so values flow around cycles such as Tiger's open -> uniform belief). Both bounds are
+valid at every moment (dropping α-vectors or stopping early only loosens them), so an
+interrupted solve still reports a correct bracket.
+
+Sparsity: T ∘ Z is kept as COO entries (s, s', o, T·Z) per action, so a backup costs
+O(nnz · |A|) rather than O(|S|² |A| |O|); belief points of the sawtooth are stored sparse.
+A 1444-state navigation model with local transitions is as cheap per backup as Hallway.
 """
 
 from __future__ import annotations
@@ -43,128 +48,166 @@ class PomdpSolution:
 
 
 class _Solver:
-    def __init__(self, T, Z, R, gamma):
-        self.T, self.Z, self.R, self.g = T, Z, R, gamma
+    def __init__(self, T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float):
         self.A, self.S, _ = T.shape
         self.O = Z.shape[2]
-        # TZ[a, s, s', o] is too big in general: keep T and Z apart, products on demand.
-        self.TZt = [[T[a] * Z[a][:, o][None, :] for o in range(self.O)] for a in range(self.A)] \
-            if self.A * self.O * self.S * self.S <= 3e7 else None
-        # Lower bound: the best blind (always-a) policy, as one constant-free vector per action.
-        self.alphas = np.array([self._blind(a) for a in range(self.A)])
-        self.alpha_act = np.arange(self.A)
+        self.R, self.g = R, gamma
+        # Per action: T entries (for MDP sweeps) and T ∘ Z entries (for beliefs and backups).
+        self.t_ent, self.tz_ent = [], []
+        for a in range(self.A):
+            r, c = np.nonzero(T[a])
+            p = T[a][r, c]
+            self.t_ent.append((r, c, p))
+            zr, zo = np.nonzero(Z[a][c])                      # entry index, observation
+            self.tz_ent.append((r[zr], c[zr], zo, p[zr] * Z[a][c[zr], zo]))
+        S, A = self.S, self.A
+        self.alphas = np.array([self._blind(a) for a in range(A)])
+        self.alpha_act = np.arange(A)
         self.corner = self._fib()
-        self.pts, self.pvals = np.zeros((0, self.S)), np.zeros(0)
+        self.p_idx: list[np.ndarray] = []
+        self.p_val: list[np.ndarray] = []
+        self.pvals = np.zeros(0)
+        self.pcorner = np.zeros(0)
         self.pidx: dict[bytes, int] = {}
+        self._flat = None
+        self.backups = 0
 
-    def _tz(self, a: int, o: int) -> np.ndarray:
-        return self.TZt[a][o] if self.TZt is not None else self.T[a] * self.Z[a][:, o][None, :]
+    # --- sparse products ---------------------------------------------------------------
+    def _tv(self, a: int, v: np.ndarray) -> np.ndarray:
+        """(T_a v)(s) = sum_s' T(s'|s,a) v(s'); v may be (S,) or (S, k)."""
+        r, c, p = self.t_ent[a]
+        if v.ndim == 1:
+            return np.bincount(r, weights=p * v[c], minlength=self.S)
+        return np.stack([np.bincount(r, weights=p * v[c, j], minlength=self.S) for j in range(v.shape[1])], 1)
 
     def _blind(self, a: int) -> np.ndarray:
-        # alpha = R[:, a] + γ T_a alpha, solved by iteration (a contraction); start from the worst
-        lo = self.R[:, a].min() / (1 - self.g) if self.g < 1 else self.R[:, a].min() * 1e4
-        v = np.full(self.S, lo)
-        for _ in range(10_000):
-            nv = self.R[:, a] + self.g * self.T[a] @ v
+        """Value of always taking a (a valid α-vector), by iteration from below."""
+        v = np.full(self.S, self.R[:, a].min() / (1 - self.g))
+        for _ in range(100_000):
+            nv = self.R[:, a] + self.g * self._tv(a, v)
             if np.abs(nv - v).max() < 1e-10:
                 break
             v = nv
-        return np.minimum(v, self.R[:, a] + self.g * self.T[a] @ v)
+        # One more backup from below keeps it a lower bound of the blind policy's value.
+        return np.minimum(v, self.R[:, a] + self.g * self._tv(a, v))
 
-    def _fib(self) -> np.ndarray:
-        # FIB: Q(s,a) = R(s,a) + γ sum_o max_a' sum_s' T(s'|s,a) Z(o|s',a) Q(s',a')
-        hi = self.R.max() / (1 - self.g) if self.g < 1 else self.R.max() * 1e4
-        Q = np.full((self.S, self.A), hi)
-        for _ in range(5000):
+    def _fib(self, max_iter: int = 2000, tol: float = 1e-7) -> np.ndarray:
+        """Corner values: MDP VI (QMDP) to convergence, then FIB sweeps from above. Every
+        iterate from an upper bound stays one, so stopping early is safe."""
+        V = np.full(self.S, self.R.max() / (1 - self.g))
+        for _ in range(100_000):
+            nV = np.max([self.R[:, a] + self.g * self._tv(a, V) for a in range(self.A)], axis=0)
+            if np.abs(nV - V).max() < tol:
+                V = nV
+                break
+            V = nV
+        Q = np.stack([self.R[:, a] + self.g * self._tv(a, V) for a in range(self.A)], 1)
+        for _ in range(max_iter):
             nq = np.empty_like(Q)
             for a in range(self.A):
-                acc = self.R[:, a].copy()
-                for o in range(self.O):
-                    acc += self.g * (self._tz(a, o) @ Q).max(1)
-                nq[:, a] = acc
-            if np.abs(nq - Q).max() < 1e-9:
-                Q = nq
-                break
+                r, c, o, w = self.tz_ent[a]
+                key = r * self.O + o
+                per = np.stack([np.bincount(key, weights=w * Q[c, a2], minlength=self.S * self.O)
+                                for a2 in range(self.A)], 1).reshape(self.S, self.O, self.A)
+                nq[:, a] = self.R[:, a] + self.g * per.max(2).sum(1)
+            nq = np.minimum(nq, Q)
+            done = np.abs(nq - Q).max() < tol
             Q = nq
+            if done:
+                break
         return Q.max(1)
 
     # --- bounds ------------------------------------------------------------------------
     def lower(self, b: np.ndarray) -> float:
         return float((self.alphas @ b).max())
 
-    def upper(self, b: np.ndarray) -> float:
-        base = float(self.corner @ b)
-        if not len(self.pts):
+    def _points(self):
+        if self._flat is None and self.p_idx:
+            sizes = np.array([len(x) for x in self.p_idx])
+            self._flat = (np.concatenate(self.p_idx), np.concatenate(self.p_val),
+                          np.concatenate(([0], np.cumsum(sizes)[:-1])))
+        return self._flat
+
+    def upper_many(self, B: np.ndarray) -> np.ndarray:
+        """Sawtooth upper bound of each row of B (n, S)."""
+        base = B @ self.corner
+        pts = self._points()
+        if pts is None:
             return base
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            ratio = np.where(self.pts > 0, b[None, :] / self.pts, np.inf).min(1)
-        return min(base, float((base + (self.pvals - self.pts @ self.corner) * ratio).min()))
+        idx, val, ptr = pts
+        ratio = np.minimum.reduceat(B[:, idx] / val, ptr, axis=1)        # (n, M)
+        return np.minimum(base, (base[:, None] + (self.pvals - self.pcorner)[None, :] * ratio).min(1))
 
-    def successors(self, b: np.ndarray):
-        """For each action: observation probabilities (O,) and next beliefs (O, S)."""
-        out = []
+    def upper(self, b: np.ndarray) -> float:
+        return float(self.upper_many(b[None, :])[0])
+
+    def successors(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """P[a, o] and next beliefs NB[a, o] (A, O, S) (rows of impossible o are zero)."""
+        P = np.zeros((self.A, self.O))
+        NB = np.zeros((self.A, self.O, self.S))
         for a in range(self.A):
-            pred = b @ self.T[a]
-            joint = pred[None, :] * self.Z[a].T            # (O, S)
-            p = joint.sum(1)
-            nb = np.where(p[:, None] > 0, joint / np.maximum(p[:, None], 1e-300), 0.0)
-            out.append((p, nb))
-        return out
+            r, c, o, w = self.tz_ent[a]
+            joint = np.bincount(o * self.S + c, weights=b[r] * w, minlength=self.O * self.S).reshape(self.O, self.S)
+            P[a] = joint.sum(1)
+            NB[a] = joint / np.maximum(P[a][:, None], 1e-300)
+        return P, NB
 
-    def backup(self, b: np.ndarray, succ) -> None:
-        # Upper: Bellman backup of the sawtooth value at b.
-        qu = [float(self.R[:, a] @ b) + self.g * sum(p[o] * self.upper(nb[o]) for o in range(self.O) if p[o] > 0)
-              for a, (p, nb) in enumerate(succ)]
-        u = max(qu)
+    def q_upper(self, b: np.ndarray, P: np.ndarray, NB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Upper-bound action values at b and the upper bounds of the next beliefs (A, O)."""
+        live = P > 0
+        un = np.zeros((self.A, self.O))
+        un[live] = self.upper_many(NB[live])
+        return b @ self.R + self.g * (P * un).sum(1), un
+
+    def backup(self, b: np.ndarray, P: np.ndarray, NB: np.ndarray) -> None:
+        qu, _ = self.q_upper(b, P, NB)
+        u = float(qu.max())
         if u < self.upper(b) - 1e-12:
             key = np.round(b, 12).tobytes()
             row = self.pidx.get(key)
             if row is None:
-                self.pidx[key] = len(self.pts)
-                self.pts = np.vstack([self.pts, b])
+                nz = np.flatnonzero(b > 0)
+                self.pidx[key] = len(self.p_idx)
+                self.p_idx.append(nz)
+                self.p_val.append(b[nz])
                 self.pvals = np.append(self.pvals, u)
+                self.pcorner = np.append(self.pcorner, float(self.corner @ b))
+                self._flat = None
             else:
                 self.pvals[row] = min(self.pvals[row], u)
-        # Lower: point-based α-vector backup at b.
-        best, best_v, best_a = None, -np.inf, 0
-        for a, (p, nb) in enumerate(succ):
-            alpha = self.R[:, a].copy()
-            for o in range(self.O):
-                if p[o] <= 0:
-                    continue
-                k = int(np.argmax(self.alphas @ nb[o]))
-                alpha += self.g * self._tz(a, o) @ self.alphas[k]
+        # Lower: point-based α-vector backup at b, all observations of an action in one pass.
+        best = self.alphas[np.argmax((self.alphas @ NB.reshape(-1, self.S).T), axis=0)].reshape(self.A, self.O, self.S)
+        best_v, best_alpha, best_a = -np.inf, None, 0
+        for a in range(self.A):
+            r, c, o, w = self.tz_ent[a]
+            alpha = self.R[:, a] + self.g * np.bincount(r, weights=w * best[a, o, c], minlength=self.S)
             v = float(alpha @ b)
             if v > best_v:
-                best, best_v, best_a = alpha, v, a
+                best_v, best_alpha, best_a = v, alpha, a
         if best_v > self.lower(b) + 1e-12:
-            self.alphas = np.vstack([self.alphas, best])
+            self.alphas = np.vstack([self.alphas, best_alpha])
             self.alpha_act = np.append(self.alpha_act, best_a)
+        self.backups += 1
 
-    def explore(self, b: np.ndarray, eps: float, depth: int, max_depth: int) -> None:
+    def explore(self, b: np.ndarray, eps: float, depth: int, max_depth: int, path: list) -> None:
         if depth >= max_depth or self.upper(b) - self.lower(b) <= eps * self.g ** (-depth):
             return
-        succ = self.successors(b)
-        qu = [float(self.R[:, a] @ b) + self.g * sum(p[o] * self.upper(nb[o]) for o in range(self.O) if p[o] > 0)
-              for a, (p, nb) in enumerate(succ)]
+        P, NB = self.successors(b)
+        qu, un = self.q_upper(b, P, NB)
         a = int(np.argmax(qu))
-        p, nb = succ[a]
-        thresh = eps * self.g ** (-(depth + 1))
-        excess = [p[o] * (self.upper(nb[o]) - self.lower(nb[o]) - thresh) if p[o] > 0 else -np.inf
-                  for o in range(self.O)]
+        ln = (self.alphas @ NB[a].T).max(0)
+        excess = np.where(P[a] > 0, P[a] * (un[a] - ln - eps * self.g ** (-(depth + 1))), -np.inf)
         o = int(np.argmax(excess))
         if excess[o] > 0:
-            self.explore(nb[o], eps, depth + 1, max_depth)
-        self.backup(b, self.successors(b))
-        self.backups += 1
-        self.path.append(b)
+            self.explore(NB[a, o], eps, depth + 1, max_depth, path)
+        self.backup(b, P, NB)
+        path.append(b)
 
-    def prune(self) -> None:
-        """Drop α-vectors that are not the best at any stored belief point (b0 kept via pts)."""
-        if len(self.alphas) < 50 or not len(self.pts):
+    def prune(self, keep_at: np.ndarray) -> None:
+        """Drop α-vectors that are best at none of the given beliefs (the bound stays valid)."""
+        if len(self.alphas) < 200:
             return
-        keep = np.unique(np.argmax(self.pts @ self.alphas.T, axis=1))
-        keep = np.union1d(keep, np.arange(self.A))
+        keep = np.union1d(np.unique(np.argmax(keep_at @ self.alphas.T, axis=1)), np.arange(self.A))
         self.alphas, self.alpha_act = self.alphas[keep], self.alpha_act[keep]
 
 
@@ -185,21 +228,21 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
         raise DanError(f"time_limit must be positive, got {time_limit}")
     t0 = time.perf_counter()
     sv = _Solver(T, Z, R, gamma)
-    sv.backups, trials = 0, 0
+    trials, seen = 0, []
     while time.perf_counter() - t0 < time_limit:
         if sv.upper(b0) - sv.lower(b0) <= epsilon:
             break
-        sv.path = []
-        sv.explore(b0, epsilon, 0, max_depth)
-        # Re-back-up the trial's beliefs, deepest first, a few times: values flow around the
-        # cycles a trial went through (e.g. Tiger's open -> uniform belief) in one trial.
+        path: list[np.ndarray] = []
+        sv.explore(b0, epsilon, 0, max_depth, path)
         for _ in range(sweeps):
-            for b in sv.path:
-                sv.backup(b, sv.successors(b))
-                sv.backups += 1
+            for b in path:
+                if time.perf_counter() - t0 >= time_limit:
+                    break
+                sv.backup(b, *sv.successors(b))
+        seen.extend(path[-20:])
         trials += 1
         if trials % 20 == 0:
-            sv.prune()
+            sv.prune(np.array(seen[-400:] + [b0]))
     return PomdpSolution(lower_bound=sv.lower(b0), upper_bound=sv.upper(b0), alphas=sv.alphas,
                          alpha_actions=sv.alpha_act, solve_time=time.perf_counter() - t0, trials=trials,
                          backups=sv.backups)

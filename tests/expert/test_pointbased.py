@@ -26,7 +26,7 @@ def _tiger() -> PomdpModel:
 def _exact_two_state(m: PomdpModel, iters: int = 400) -> float:
     """Exact value iteration over α-vectors for a 2-state POMDP, pruning to the upper envelope
     (each surviving vector is the maximum somewhere on a fine grid of p = b(s1))."""
-    grid = np.linspace(0, 1, 2001)
+    grid = np.linspace(0, 1, 401)
     B = np.stack([1 - grid, grid], 1)
     alphas = np.zeros((1, 2))
     A, O = m.T.shape[0], m.Z.shape[2]
@@ -115,3 +115,23 @@ def test_bad_models_and_files(tmp_path):
         read_pomdp(bad)
     with pytest.raises(DanError, match="cannot read"):
         read_pomdp(tmp_path / "missing.pomdp")
+
+
+def test_generic_solver_brackets_the_set_belief_optimum_on_a_tiny_map():
+    """Cross-check of the two solvers: the exported tiny navigation POMDP's value is γ x ours."""
+    from dan.expert import SetModel
+    from dan.expert.solve import nav_pomdp_model
+    from dan.sim import GAMMA, NavPOMDP
+    from test_setbelief import _exact_optimum
+
+    occ = np.ones((7, 7), bool)
+    occ[1, 1:6] = occ[3, 1:6] = occ[5, 1:6] = False
+    occ[1:6, 1] = occ[1:6, 5] = False
+    occ[2, 3] = False
+    p = NavPOMDP.from_maps(occ, occ, (5, 5))
+    members = np.flatnonzero(p.start_states)
+    opt = GAMMA * _exact_optimum(SetModel.build(p), members)
+    model = nav_pomdp_model(p, p.start_states)
+    sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0, time_limit=3)
+    assert sol.lower_bound - 1e-6 <= opt <= sol.upper_bound + 1e-6
+    print(f"tiny nav map: generic [{sol.lower_bound:.3f}, {sol.upper_bound:.3f}] vs exact {opt:.3f}")
