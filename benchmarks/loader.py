@@ -1,6 +1,6 @@
 """Windows/s of our BPTT loader vs naive per-segment zarr reads, in the same run.
 
-    python benchmarks/loader.py [--data DIR] [--envs 12] [--task C] [--batch 32] [--out bench_loader.json]
+    python benchmarks/loader.py [--data DIR] [--envs 12] [--task C] [--batch 32] [--naive-traj 300] [--out bench_loader.json]
 
 A window is one (trajectory, segment) pair: L consecutive steps of every per-step array
 (image included for C/D). "naive" opens each shard once and reads every window of every
@@ -27,14 +27,14 @@ from dan.datasets.loaders import DEFAULT_SEGMENT, STEP_KEYS, TrajectorySegments,
 from dan.datasets.schema import TASK_TO_KIND
 
 
-def naive(root: Path, split: str, task: str, L: int) -> tuple[int, float]:
+def naive(root: Path, split: str, task: str, L: int, max_traj: int) -> tuple[int, float]:
     ds = DatasetReader(root)
     ep, kind = ds.episodes, TASK_TO_KIND[task]
     keys = STEP_KEYS + (("image",) if task in ("C", "D") else ())
     t0 = time.perf_counter()
     windows = 0
     groups: dict[int, zarr.Group] = {}
-    for r in ds.episode_rows(split, task):
+    for r in ds.episode_rows(split, task)[:max_traj]:
         shard = int(ep["shard"][r])
         if shard not in groups:
             groups[shard] = zarr.open_group(str(root / f"shards/{split}/shard-{shard:05d}.zarr"), mode="r")
@@ -64,6 +64,7 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=12)
     ap.add_argument("--task", default="C")
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--naive-traj", type=int, default=300, help="trajectories the (slow) naive reader times")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     tmp = None
@@ -75,13 +76,14 @@ def main() -> None:
     try:
         L = DEFAULT_SEGMENT[args.task]
         res = {"data": str(root), "task": args.task, "segment_len": L, "batch": args.batch}
-        n_naive, t_naive = naive(root, "train", args.task, L)
+        n_naive, t_naive = naive(root, "train", args.task, L, args.naive_traj)
         res["naive_windows_per_s"] = n_naive / t_naive
         for w in (0, 2):
             n, t = ours(root, "train", args.task, L, args.batch, w)
-            assert n == n_naive, (n, n_naive)
             res[f"ours_workers{w}_windows_per_s"] = n / t
-        print(f"task {args.task}, {n_naive} windows of {L} steps: naive {res['naive_windows_per_s']:.0f}/s, "
+        res["windows"] = n
+        print(f"task {args.task}, {n} windows of {L} steps (naive timed on {n_naive}): "
+              f"naive {res['naive_windows_per_s']:.0f}/s, "
               f"ours {res['ours_workers0_windows_per_s']:.0f}/s in-process "
               f"({res['ours_workers0_windows_per_s'] / res['naive_windows_per_s']:.0f}x), "
               f"{res['ours_workers2_windows_per_s']:.0f}/s with 2 DataLoader workers")
