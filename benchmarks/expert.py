@@ -62,6 +62,21 @@ def one_env(index: int, kind: str) -> dict:
     rec["search"] = {"time": first.solve_time, "lower": first.lower_bound, "upper": first.upper_bound,
                      "gap": (first.upper_bound - first.lower_bound) / abs(first.lower_bound),
                      "success": succ, "steps": steps, "collisions": coll}
+    # The Task D replanning expert from every start (its own walls-only solve at b0 not timed).
+    cache = ExpertCache(world)
+    t0 = time.perf_counter()
+    lens, ok, coll, unexp, steps_total = [], 0, 0, 0, 0
+    for s in members:
+        d = expert_trajectory(world, "D", mask, int(s), cache=cache, bounds=False)
+        ok += d.success
+        coll += int(d.collided.sum())
+        unexp += int(d.unexpected.sum())
+        steps_total += d.length
+        if d.success:
+            lens.append(d.length)
+    rec["task_d"] = {"seconds_per_trajectory": (time.perf_counter() - t0) / len(members),
+                     "success": ok / len(members), "steps": float(np.mean(lens)) if lens else float("nan"),
+                     "collisions": coll, "unexpected_rate": unexp / max(steps_total, 1)}
     # The one-pass rollout expert and QMDP: one exact batched evaluation over all members each.
     for name, chooser, horizon in (("rollout", lookahead_chooser(1), 4 * 1444), ("qmdp", qmdp_chooser, MAX_STEPS)):
         cache = ExpertCache(world)
@@ -130,6 +145,13 @@ def main() -> None:
             gap = f"{100 * s['gap_mean']:.2f} % ({100 * s['gap_max']:.2f} %)" if "gap_mean" in s else "-"
             print(f"| {k} | {w} | {s['median_s']:.3f} | {s['p99_s']:.3f} | {s['max_s']:.3f} | {s['lower']:.3f} | "
                   f"{s['upper']:.3f} | {gap} | {100 * s['success']:.1f} % | {s['steps']:.1f} | {s['collisions']} |")
+    print("| belief | Task D: s / trajectory | success | mean steps | collisions | unexpected steps |")
+    print("|---|---|---|---|---|---|")
+    for k, r in recs.items():
+        d = [e["task_d"] for e in r]
+        print(f"| {k} | {np.mean([x['seconds_per_trajectory'] for x in d]):.4f} | "
+              f"{100 * np.mean([x['success'] for x in d]):.1f} % | {np.nanmean([x['steps'] for x in d]):.1f} | "
+              f"{sum(x['collisions'] for x in d)} | {100 * np.mean([x['unexpected_rate'] for x in d]):.2f} % |")
     for name, c in result["classic"].items():
         print(f"{name}: ours [{c['ours_lower']:.3f}, {c['ours_upper']:.3f}] in {c['ours_s']:.1f} s; "
               f"SARSOP [{c['sarsop_lower']:.3f}, {c['sarsop_upper']:.3f}] in {c['sarsop_s']} s")

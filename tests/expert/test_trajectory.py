@@ -72,15 +72,17 @@ def test_task_d_sees_unexpected_obstacles_and_full_map_option():
     assert found > 0
 
 
-def test_task_d_reaches_goal_from_many_starts():
-    w, cache, mask, _ = _sample(2, "subset", seed=9)
-    starts = np.flatnonzero(mask)[::3][:12]
-    collisions = 0
+@pytest.mark.parametrize("i,kind", [(2, "subset"), (5, "subset"), (0, "all")])
+def test_task_d_reaches_goal_from_every_start(i, kind):
+    w, cache, mask, _ = _sample(i, kind, seed=9)
+    starts = np.flatnonzero(mask)
+    collisions = unexpected = 0
     for s in starts:
         d = expert_trajectory(w, "D", mask, int(s), cache=cache, bounds=False)
         assert d.success, int(s)
         collisions += int(d.collided.sum())
-    print(f"Task D expert: {len(starts)} starts, {collisions} collisions")
+        unexpected += int(d.unexpected.sum())
+    print(f"Task D expert, env {i}: {len(starts)} starts, {collisions} collisions, {unexpected} unexpected steps")
     assert collisions == 0
 
 
