@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dan.errors import DanError
-from dan.sim import GAMMA, N_ACTIONS, R_GOAL, R_STEP, STAY, NavPOMDP
+from dan.sim import GAMMA, R_GOAL, R_STEP, STAY, NavPOMDP
 
 # Two Q values closer than this are the same action value (ties are broken by action index).
 TIE_TOL = 1e-9
@@ -116,4 +116,4 @@ def qmdp_policy_action(Q: np.ndarray, belief: np.ndarray) -> int:
 
 
 __all__ = ["MDPSolution", "value_iteration", "solve_mdp", "qmdp_action_values", "belief_update",
-           "qmdp_policy_action", "TIE_TOL", "N_ACTIONS"]
+           "qmdp_policy_action", "TIE_TOL"]

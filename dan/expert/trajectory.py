@@ -27,8 +27,8 @@ import numpy as np
 from dan.errors import DanError
 from dan.expert.mdp import MDPSolution, solve_mdp
 from dan.expert.search import SearchResult, search
-from dan.expert.setbelief import (SetModel, lookahead_q, check_belief, choose_one, evaluate_traced,
-                                  lookahead_chooser, qmdp_chooser, root_classes)
+from dan.expert.setbelief import (SetModel, check_belief, choose_one, evaluate_traced, lookahead_chooser,
+                                  lookahead_q, qmdp_chooser, root_classes)
 from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, front_cells, state_xyt
 from dan.worldgen import World
 

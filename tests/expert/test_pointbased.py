@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from dan.errors import DanError
-from dan.expert.mdp import value_iteration
 from dan.expert.pointbased import solve_pomdp
 from dan.expert.pomdp_io import PomdpModel, read_pomdp, write_pomdp
 

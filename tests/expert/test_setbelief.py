@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from dan.errors import DanError
-from dan.expert import SetModel, check_belief, solve_mdp, solve_set_belief
-from dan.expert.setbelief import (base_chooser, choose_one, evaluate_traced, lookahead_chooser, qmdp_chooser,
-                                  root_classes)
+from dan.expert import SetModel, check_belief, solve_set_belief
+from dan.expert.setbelief import choose_one, evaluate_traced, lookahead_chooser, qmdp_chooser, root_classes
 from dan.rng import make_rng
 from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, sample_initial_belief
 from dan.worldgen import world_for
