@@ -194,7 +194,7 @@ def test_kill_9_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
 def test_resume_refuses_other_config_and_foreign_dirs(noimg_w1, tmp_path):
     with pytest.raises(DanError, match=r"different config \(differs in: seed\)"):
         _gen(noimg_w1, images=False, seed=1)
-    again = _gen(noimg_w1, images=False)  # same config: everything is already done
+    again = _gen(noimg_w1, images=False, workers=2)  # same config (workers is not part of it): all done
     assert again["stats"]["envs_built_last_run"] == 0
     foreign = tmp_path / "foreign"
     foreign.mkdir()
