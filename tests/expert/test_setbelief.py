@@ -7,6 +7,7 @@ import pytest
 
 from dan.errors import DanError
 from dan.expert import SetModel, check_belief, solve_set_belief
+from dan.expert.search import search
 from dan.expert.setbelief import choose_one, evaluate_traced, lookahead_chooser, qmdp_chooser, root_classes
 from dan.rng import make_rng
 from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, sample_initial_belief
@@ -36,6 +37,12 @@ def test_expert_reaches_goal_from_every_start_without_collisions(kind):
         assert L.sum() <= U.sum() + 1e-9
 
 
+def q_lower(m: SetModel, members: np.ndarray) -> float:
+    cls, K = root_classes(m, members)
+    L, _, _ = evaluate_traced(m, members, cls, qmdp_chooser, K, horizon=MAX_STEPS)
+    return float(L.sum() / len(members))
+
+
 def test_expert_beats_qmdp():
     better = []
     for i in ENVS:
@@ -43,6 +50,9 @@ def test_expert_beats_qmdp():
         for kind in ("all", "subset"):
             members = _belief(m, i, kind)
             ours = solve_set_belief(m, members, "pomdp")
+            found = search(m, members)                     # the default Task B/C expert
+            assert found.lower / len(members) >= q_lower(m, members) - 1e-9
+            assert found.lower <= found.upper <= ours.qmdp_bound * len(members) + 1e-6
             cls, K = root_classes(m, members)
             Lq, _, _ = evaluate_traced(m, members, cls, qmdp_chooser, K, horizon=MAX_STEPS)
             q = Lq.sum() / len(members)
