@@ -138,10 +138,13 @@ def check_compatible(info: dict, where: str = "dataset") -> None:
     if not (isinstance(version, list) and len(version) == 2 and all(isinstance(v, int) for v in version)):
         raise DanError(f"{where}: meta/info.json has a malformed schema_version {version!r}")
     major, minor = version
-    if major != SCHEMA_VERSION[0]:
+    if major > SCHEMA_VERSION[0]:
         raise DanError(f"{where} has schema v{major}.{minor} but this danctl reads v{SCHEMA_VERSION[0]}.x; "
-                       f"regenerate it with `danctl gen` or convert it with scripts/convert_dataset_v{major}_to_v"
-                       f"{SCHEMA_VERSION[0]}.py")
+                       f"upgrade danctl to read it")
+    if major < SCHEMA_VERSION[0]:
+        raise DanError(f"{where} has schema v{major}.{minor} but this danctl reads v{SCHEMA_VERSION[0]}.x; "
+                       f"convert it with scripts/convert_dataset_v{major}_to_v{SCHEMA_VERSION[0]}.py "
+                       f"or regenerate it with `danctl gen`")
     if minor > SCHEMA_VERSION[1]:
         # Additive changes only: readable, but say so once.
         import warnings

@@ -83,7 +83,15 @@ def test_unknown_major_version_is_refused(sim_dataset):
     info = json.loads(p.read_text())
     info["schema_version"] = [2, 0]
     p.write_text(json.dumps(info))
-    with pytest.raises(DanError, match=r"schema v2.0 .* reads v1.x"):
+    with pytest.raises(DanError, match=r"schema v2.0 .* reads v1.x; upgrade danctl"):
+        DatasetReader(sim_dataset)
+    info["schema_version"] = [0, 3]
+    p.write_text(json.dumps(info))
+    with pytest.raises(DanError, match=r"schema v0.3 .* convert it with scripts/convert_dataset_v0_to_v1.py"):
+        DatasetReader(sim_dataset)
+    info["schema_version"] = [1, 7]  # a newer minor version is additive: readable, with a warning
+    p.write_text(json.dumps(info))
+    with pytest.warns(UserWarning, match="newer"):
         DatasetReader(sim_dataset)
 
 
