@@ -189,6 +189,19 @@ def segments(batch: dict[str, torch.Tensor]) -> Iterator[dict[str, torch.Tensor]
         yield seg
 
 
+class _Lazy:
+    """Rows of ``table[index]`` without materialising it: ``_Lazy(t, i)[rows] == t[i[rows]]``."""
+
+    def __init__(self, table: np.ndarray, index: np.ndarray):
+        self.table, self.index = table, index
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, rows) -> np.ndarray:
+        return self.table[self.index[rows]]
+
+
 TUPLE_KINDS = {
     "vision": ("image", "bits_all", "bits_walls"),
     "Z": ("state", "bits_all", "bits_walls"),
@@ -222,28 +235,43 @@ class IndependentTuples(_ShardStream):
         rng = self._rng(wid)
         carry: dict[str, np.ndarray] | None = None
         for i in range(0, len(shards), self.shards_in_memory):
-            parts = []
-            for s in shards[i:i + self.shards_in_memory]:
-                b = self._cache_get(s, self.keys)
-                ends = b["episode_ends"]
-                env_of_step = np.repeat(b["episode_env"], np.diff(np.concatenate([[0], ends])))
-                part = {k: b[k] for k in self.keys}
-                if self.tuple_kind != "vision":
-                    part["occupied"] = b["env_occupied"][env_of_step]
-                    part["walls"] = b["env_walls"][env_of_step]
-                    part["goal"] = b["env_goal"][env_of_step]
-                parts.append(part)
+            # Parts are views of decoded shard blocks; batches gather rows from them, so the
+            # pool is never concatenated (for images that would double the worker's memory).
+            parts = [self._part(self._cache_get(s, self.keys)) for s in shards[i:i + self.shards_in_memory]]
             if carry is not None:
                 parts.append(carry)
-            pool = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            n = len(pool[self.keys[0]])
+            sizes = np.array([len(p[self.keys[0]]) for p in parts])
+            starts = np.concatenate([[0], np.cumsum(sizes)])
+            n = int(starts[-1])
             order = rng.permutation(n) if self.shuffle else np.arange(n)
             full = n // self.batch_size * self.batch_size
             for j in range(0, full, self.batch_size):
-                yield self._to_torch({k: v[order[j:j + self.batch_size]] for k, v in pool.items()})
-            carry = {k: v[order[full:]] for k, v in pool.items()} if full < n else None
+                yield self._to_torch(self._gather(parts, starts, order[j:j + self.batch_size]))
+            carry = self._gather(parts, starts, order[full:]) if full < n else None
         if carry is not None and not self.drop_last:
             yield self._to_torch(carry)
+
+    def _part(self, b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        part = {k: b[k] for k in self.keys}
+        if self.tuple_kind != "vision":
+            env_of_step = np.repeat(b["episode_env"], np.diff(np.concatenate([[0], b["episode_ends"]])))
+            for k in ("occupied", "walls", "goal"):  # per-step maps, gathered lazily per batch
+                part[k] = _Lazy(b[f"env_{k}"], env_of_step)
+        return part
+
+    @staticmethod
+    def _gather(parts: list[dict], starts: np.ndarray, idx: np.ndarray) -> dict[str, np.ndarray]:
+        which = np.searchsorted(starts, idx, side="right") - 1
+        out = {}
+        for k in parts[0]:
+            pieces = [parts[p][k][idx[which == p] - starts[p]] for p in range(len(parts))]
+            merged = np.concatenate(pieces)
+            # Undo the grouping by part so rows follow ``idx`` (the shuffled order).
+            pos = np.concatenate([np.flatnonzero(which == p) for p in range(len(parts))])
+            res = np.empty_like(merged)
+            res[pos] = merged
+            out[k] = res
+        return out
 
     @staticmethod
     def _to_torch(d: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:

@@ -109,3 +109,15 @@ def test_loaders_refuse_bad_input_and_damage(sim_dataset):
     victim.write_bytes(bytes(raw))
     with pytest.raises(DanError, match="corrupted"):
         list(TrajectorySegments(sim_dataset, "train", "B", batch_size=2))
+
+
+def test_independent_tuples_cover_every_step_once(sim_dataset):
+    got = []
+    for b in IndependentTuples(sim_dataset, "T", "train", batch_size=7, shards_in_memory=1):
+        got += list(zip(b["state"].tolist(), b["action"].tolist(), b["next_state"].tolist()))
+    ds = DatasetReader(sim_dataset)
+    want = []
+    for shard in ds.shards_of("train"):
+        g = ds.shard("train", shard)
+        want += list(zip(*(g[f"BC/data/{k}"][...].astype(int).tolist() for k in ("state", "action", "next_state"))))
+    assert sorted(got) == sorted(want)
