@@ -6,6 +6,10 @@ segments from each trajectory's first step (only the first carries the initial b
 One item holds every segment of its batch, so ``DataLoader(num_workers>0)`` can never
 interleave segments of different batches.
 
+Step t of a trajectory: the robot is in ``state[t]``, observes ``bits_*[t]`` / ``image[t]``
+there, and the expert takes ``action[t]`` (with ``action_values[t]``), reaching
+``next_state[t]``; ``unexpected[t]`` marks Task D's x10 loss-weight steps.
+
 ``IndependentTuples`` (independent regime): batches of labelled per-step tuples —
 ``vision`` (image -> bits), ``Z`` (state, bits, map), ``T`` (s, a, s', map), ``R`` (s, a, r, map).
 
