@@ -95,9 +95,9 @@ def gl_context() -> tuple[str, Any]:
     if "ctx" in _CONTEXT:
         _CONTEXT["ctx"].make_current()
         return _CONTEXT["backend"], _CONTEXT["ctx"]
-    # (ours) llvmpipe's rasteriser threads cost more than they give on 80 x 40 images (measured
-    # 2x slower with the default thread pool, see docs/render.md); Mesa reads this when the first
-    # context is created. A user's own LP_NUM_THREADS wins.
+    # (ours) no llvmpipe rasteriser threads: on 80 x 40 images they gave no consistent gain (see
+    # docs/render.md), and with one worker process per core the default pool (a thread per core
+    # in every process) oversubscribes. Mesa reads this at the first context; the user's wins.
     os.environ.setdefault("LP_NUM_THREADS", "0")
     errors = []
     for name in backend_order():

@@ -5,7 +5,7 @@ its GL resources made once per world (``set_world``); per image, only the geoms 
 see are put in the scene (``dan.render.visibility``: exact, ~25 of ~130 geoms) and the scene's
 GL camera and headlight are moved; then ``mjr_render`` and a read-back of 80 x 40 pixels. The
 process's GL context is made with llvmpipe's rasteriser threads off (``LP_NUM_THREADS=0``
-unless set), which is faster for images this small; use processes for parallelism.
+unless set; no consistent gain from them at this size); use processes for parallelism.
 
 Use one renderer per process (they share the process's one GL context) and close it, or use it
 as a context manager; renderers left open are closed at exit (OSMesa raises otherwise).
@@ -218,10 +218,9 @@ class CameraRenderer:
             if groups is not None:
                 self._show_groups(groups[k])
             self._place_camera(poses[0][k], poses[1][k], poses[2][k])
-            # One image at a time at the buffer's origin: with llvmpipe and no rasteriser threads
-            # (LP_NUM_THREADS=0) the read-back is a small copy; tiling many viewports into one
-            # buffer measured no faster here, and viewports away from the origin round vertex
-            # positions differently (an edge pixel moves).
+            # One image at a time at the buffer's origin, read back at once (a 9.6 kB copy):
+            # tiling many viewports into one buffer measured no faster here, and viewports away
+            # from the origin round vertex positions differently (an edge pixel moves).
             mujoco.mjr_render(rect, self._scene, self._con)
             mujoco.mjr_readPixels(out[k], None, rect, self._con)
         return out[:, ::-1].copy()  # GL rows run bottom-up
