@@ -86,7 +86,7 @@ def contact_sheet(world: World, states, renderer: CameraRenderer | None = None, 
     centres = [px(x + 0.5, y + 0.5) for x, y, _ in xyt]
     for a, b in zip(centres[:-1], centres[1:]):
         cv2.line(top, a, b, _PATH_RGB, 1, cv2.LINE_AA)
-    for k, (x, y, t) in enumerate(xyt):
+    for x, y, t in xyt:
         d = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])[t] * 0.38
         cv2.arrowedLine(top, px(x + 0.5, y + 0.5), px(x + 0.5 + d[0], y + 0.5 + d[1]), _PATH_RGB, 2,
                         cv2.LINE_AA, tipLength=0.45)
