@@ -15,6 +15,7 @@ import json
 import os
 import resource
 import shutil
+import signal
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -48,6 +49,8 @@ _PROGRESS = None
 def _init_worker(queue) -> None:
     global _PROGRESS
     _PROGRESS = queue
+    # Ctrl-C: the parent reports it; a worker just stops (its temp shard is cleaned on resume).
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
 
 
 def _renderer():
@@ -234,6 +237,8 @@ def generate(cfg: GenConfig) -> dict:
         raise DanError(f"another `danctl gen` is writing {root}; wait for it to finish") from None
     try:
         return _generate_locked(cfg, root)
+    except KeyboardInterrupt:
+        raise DanError(f"interrupted; finished shards are kept, rerun the same command to resume {root}") from None
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):  # pyarrow drops errno
             raise DanError(f"disk full while writing {root}; free space and rerun the same command to resume") from None
