@@ -110,8 +110,9 @@ class TrajectorySegments(_ShardStream):
 
     def __init__(self, root: str | Path, split: str = "train", task: str = "B", batch_size: int = 100,
                  segment_len: int | None = None, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
-                 shards_in_memory: int = 2, verify: bool = True):
+                 shards_in_memory: int = 2, verify: bool = True, bucket: bool = False):
         super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
+        self.bucket = bucket  # batch trajectories of similar length (less padding; batch order still shuffled)
         self.segment_len = segment_len or DEFAULT_SEGMENT[task]
         if self.segment_len < 1:
             raise DanError(f"segment_len must be >= 1, got {segment_len}")
@@ -134,9 +135,14 @@ class TrajectorySegments(_ShardStream):
                 pending += self._episodes(self._cache_get(s, self.keys))
             if self.shuffle:
                 pending = [pending[j] for j in rng.permutation(len(pending))]
-            while len(pending) >= self.batch_size:
-                yield self._collate(pending[:self.batch_size])
-                pending = pending[self.batch_size:]
+            B = self.batch_size
+            n_full = len(pending) // B
+            if self.bucket:  # stable sort after the shuffle: ties stay in random order
+                pending.sort(key=lambda ep: len(ep["action"]))
+            batches = [pending[j * B:(j + 1) * B] for j in range(n_full)]
+            pending = pending[n_full * B:]
+            for j in (rng.permutation(n_full) if self.bucket and self.shuffle else range(n_full)):
+                yield self._collate(batches[j])
         if pending and not self.drop_last:
             yield self._collate(pending)
 

@@ -121,3 +121,15 @@ def test_independent_tuples_cover_every_step_once(sim_dataset):
         g = ds.shard("train", shard)
         want += list(zip(*(g[f"BC/data/{k}"][...].astype(int).tolist() for k in ("state", "action", "next_state"))))
     assert sorted(got) == sorted(want)
+
+
+def test_length_bucketing_pads_less_and_keeps_every_trajectory(sim_dataset):
+    def run(bucket):
+        keys, padded = [], 0
+        for b in TrajectorySegments(sim_dataset, "train", "B", batch_size=3, segment_len=1, bucket=bucket):
+            keys += list(zip(b["env"].tolist(), b["traj"].tolist()))
+            padded += int((~b["mask"]).sum())
+        return sorted(keys), padded
+    (k0, p0), (k1, p1) = run(False), run(True)
+    assert k0 == k1 == sorted(_episode_lookup(sim_dataset, "train", "B"))
+    assert p1 <= p0
