@@ -25,6 +25,17 @@ def _check_shard(ds: DatasetReader, entry: dict, episodes: dict[str, np.ndarray]
     n = ds.info["grid"]
     sel = (episodes["split"] == entry["split"]) & (episodes["shard"] == entry["shard"])
     n_env = entry["env_stop"] - entry["env_start"]
+    g = ds.shard(entry["split"], entry["shard"])
+    for name, spec in ds.info["features"].items():
+        if not name.startswith("envs/"):
+            continue
+        if name not in g:
+            return f"{name} is missing"
+        arr = g[name]
+        if str(arr.dtype) != spec["dtype"] or tuple(arr.shape) != (n_env, *spec["shape"]):
+            return f"{name} has shape {arr.shape} {arr.dtype}, expected {(n_env, *spec['shape'])} {spec['dtype']}"
+    if not np.array_equal(g["envs/env_index"][...], np.arange(entry["env_start"], entry["env_stop"])):
+        return "envs/env_index disagrees with the manifest's env range"
     for kind in TRAJ_KINDS:
         rows = np.flatnonzero(sel & (episodes["task"] == kind))
         if len(rows) != n_env * ds.info["traj_per_env"]:
@@ -36,7 +47,6 @@ def _check_shard(ds: DatasetReader, entry: dict, episodes: dict[str, np.ndarray]
         features = dict(step_features(n))
         if ds.has_images(kind):
             features["image"] = None
-        g = ds.shard(entry["split"], entry["shard"])
         for name, f in features.items():
             arr = g[f"{kind}/data/{name}"]
             shape = (int(ends[-1]), *(IMAGE_SHAPE if f is None else f.shape))
