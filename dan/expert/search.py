@@ -172,25 +172,27 @@ def _expand(tree: Tree, tips: list[int]) -> None:
 def _backup(tree: Tree, tips: list[int]) -> None:
     """Re-back-up the expanded tips, then each ancestor whose child changed, deepest first."""
     g, L, U = tree.m.gamma, tree.L, tree.U
+    get_u, get_l, inf = U.__getitem__, L.__getitem__, float("inf")
     by_depth: dict[int, set[int]] = {}
     for i in tips:
         by_depth.setdefault(tree.depth[i], set()).add(i)
     while by_depth:
         d = max(by_depth)
         for i in sorted(by_depth.pop(d)):
-            kids = tree.kids[i]
-            best_a, best_u, best_l = -1, -np.inf, -np.inf
-            for a, (r, ch) in kids.items():
-                qu = r + g * sum(U[c] for c in ch)
+            best_a, best_u, best_l = -1, -inf, -inf
+            for a, (r, ch) in tree.kids[i].items():
+                qu = r + g * sum(map(get_u, ch))
                 if qu > best_u:
                     best_a, best_u = a, qu
-                best_l = max(best_l, r + g * sum(L[c] for c in ch))
+                ql = r + g * sum(map(get_l, ch))
+                if ql > best_l:
+                    best_l = ql
             tree.best[i] = best_a
             u, l = min(U[i], best_u), max(tree.L0[i], best_l)
             if u != U[i] or l != L[i]:
                 U[i], L[i] = u, l
                 k = tree.keys[i]
-                if u < tree.best_u.get(k, np.inf):
+                if u < tree.best_u.get(k, inf):
                     tree.best_u[k] = u
                     # The same set elsewhere in the tree gets the tighter bound too.
                     for j in tree.by_key.get(k, ()):

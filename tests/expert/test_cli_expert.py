@@ -65,3 +65,18 @@ def test_export_pomdp_is_the_solved_model(tmp_path):
 def test_bad_input(args, needle):
     r = run(*args)
     assert r.returncode == 2 and needle in r.stderr and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_solve_is_a_pure_function_of_its_inputs():
+    import os
+
+    outs = []
+    for seed in ("1", "2"):
+        env = dict(os.environ, PYTHONHASHSEED=seed)
+        r = subprocess.run([sys.executable, "-m", "dan.cli.main", "expert", "solve", "--index", "5", "--json"],
+                           capture_output=True, text=True, env=env)
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        out.pop("solve_time")
+        outs.append(out)
+    assert outs[0] == outs[1]
