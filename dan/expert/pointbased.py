@@ -7,7 +7,9 @@ and improved by point-based backups; the upper bound is the sawtooth interpolati
 points, its corners started from the fast informed bound (FIB, never looser than QMDP). Trials
 descend from b0 greedily in the upper bound, towards the observation with the largest weighted
 excess gap, and back up both bounds on the way up (then re-back-up the trial's beliefs a few
-times, so values flow around cycles such as Tiger's open -> uniform belief). Both bounds are
+times, so values flow around cycles such as Tiger's open -> uniform belief); every 10 trials
+a PBVI-style lower-bound sweep backs up all beliefs collected so far, latest first, which
+carries goal rewards back over long horizons (γ = 0.99 navigation). Both bounds are
 valid at every moment (dropping α-vectors or stopping early only loosens them), so an
 interrupted solve still reports a correct bracket.
 
@@ -203,6 +205,23 @@ class _Solver:
         self.backup(b, P, NB)
         path.append(b)
 
+    def sweep(self, beliefs: list[np.ndarray]) -> None:
+        """Point-based α-backups at the given beliefs, in order (PBVI-style value propagation
+        over all collected beliefs, not just one trial); successor beliefs via T∘Z entries."""
+        for b in beliefs:
+            P, NB = self.successors(b)
+            best = self.alphas[np.argmax(self.alphas @ NB.reshape(-1, self.S).T, axis=0)].reshape(self.A, self.O, self.S)
+            best_v, best_alpha, best_a = -np.inf, None, 0
+            for a in range(self.A):
+                r, c, o, w = self.tz_ent[a]
+                alpha = self.R[:, a] + self.g * np.bincount(r, weights=w * best[a, o, c], minlength=self.S)
+                v = float(alpha @ b)
+                if v > best_v:
+                    best_v, best_alpha, best_a = v, alpha, a
+            if best_v > self.lower(b) + 1e-12:
+                self.alphas = np.vstack([self.alphas, best_alpha])
+                self.alpha_act = np.append(self.alpha_act, best_a)
+
     def prune(self, keep_at: np.ndarray) -> None:
         """Drop α-vectors that are best at none of the given beliefs (the bound stays valid)."""
         if len(self.alphas) < 200:
@@ -213,7 +232,7 @@ class _Solver:
 
 def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: np.ndarray,
                 time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 60,
-                sweeps: int = 3) -> PomdpSolution:
+                sweeps: int = 3, sweep_points: int = 400) -> PomdpSolution:
     """HSVI2 on a finite POMDP. T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` or ``time_limit`` s."""
     T = np.asarray(T, float)
@@ -239,9 +258,12 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 if time.perf_counter() - t0 >= time_limit:
                     break
                 sv.backup(b, *sv.successors(b))
-        seen.extend(path[-20:])
+        seen.extend(path)
         trials += 1
-        if trials % 20 == 0:
+        if trials % 10 == 0:
+            # Lower-bound sweep over every belief collected so far, deepest (latest) first.
+            uniq = {np.round(b, 12).tobytes(): b for b in seen}
+            sv.sweep(list(uniq.values())[::-1][:sweep_points])
             sv.prune(np.array(seen[-400:] + [b0]))
     return PomdpSolution(lower_bound=sv.lower(b0), upper_bound=sv.upper(b0), alphas=sv.alphas,
                          alpha_actions=sv.alpha_act, solve_time=time.perf_counter() - t0, trials=trials,
