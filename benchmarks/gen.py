@@ -25,13 +25,13 @@ from dan.expert import SolverConfig
 FULL_ENVS = 10_000 + 1_000 + 500
 
 
-def _breakdown(n: int, solver: str) -> dict:
+def _breakdown(n: int, solver: SolverConfig) -> dict:
     """Seconds per env of expert / rendering / storage, in this process (one core)."""
     import dan.datasets.generator as G
     from dan.datasets.records import shard_arrays
     from dan.datasets.writer import publish_shard
 
-    cfg = GenConfig(envs=n, shard_envs=n, solver=SolverConfig(solver=solver))
+    cfg = GenConfig(envs=n, shard_envs=n, solver=solver)
     t = {"expert": 0.0, "render": 0.0}
     orig = G.expert_trajectory
 
@@ -68,16 +68,17 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--no-images", action="store_true")
     ap.add_argument("--solver", default="search", help="B/C expert solve at b0: search | rollout")
+    ap.add_argument("--gap", type=float, default=1e-2, help="search: relative bound gap at b0 (gen's default)")
     ap.add_argument("--breakdown", type=int, default=6, help="envs profiled in-process (0: skip)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
-    res = {"envs": args.envs, "shard_envs": args.shard_envs, "images": not args.no_images, "solver": args.solver,
+    res = {"envs": args.envs, "shard_envs": args.shard_envs, "images": not args.no_images, "solver": args.solver, "gap": args.gap,
            "cpus": os.cpu_count(), "runs": {}}
     for w in args.workers:
         d = Path(tempfile.mkdtemp(prefix="bench_gen_"))
         try:
             cfg = GenConfig(envs=args.envs, val=1, test=1, out=d / "ds", workers=w, shard_envs=args.shard_envs,
-                            images=not args.no_images, solver=SolverConfig(solver=args.solver))
+                            images=not args.no_images, solver=SolverConfig(solver=args.solver, epsilon=args.gap))
             t0 = time.perf_counter()
             info = generate(cfg)
             wall = time.perf_counter() - t0
@@ -97,7 +98,7 @@ def main() -> None:
         finally:
             shutil.rmtree(d, ignore_errors=True)
     if args.breakdown:
-        res["seconds_per_env"] = b = _breakdown(args.breakdown, args.solver)
+        res["seconds_per_env"] = b = _breakdown(args.breakdown, SolverConfig(solver=args.solver, epsilon=args.gap))
         print("per env, one process: " + ", ".join(f"{k} {v:.3f} s" for k, v in b.items()))
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))

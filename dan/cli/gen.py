@@ -31,6 +31,8 @@ def gen(
     seed: Annotated[int, typer.Option(help="root seed of train/val worlds and beliefs (test500 is fixed)")] = 0,
     shard_envs: Annotated[int, typer.Option(help="environments per shard (memory per worker grows with it)")] = 100,
     solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = "search",
+    gap: Annotated[float, typer.Option(help="search: stop when the bound gap at b0 is this fraction of |lower|")] = 1e-2,
+    d_bounds: Annotated[bool, typer.Option("--d-bounds/--no-d-bounds", help="Task D: also report bounds at b0 (slower)")] = False,
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""
     from dan.datasets import GenConfig, generate
@@ -38,7 +40,7 @@ def gen(
 
     cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=out, workers=_workers(workers),
                     expert=expert, images=images, seed=seed, shard_envs=shard_envs,
-                    solver=SolverConfig(solver=solver))
+                    solver=SolverConfig(solver=solver, epsilon=gap), d_bounds=d_bounds)
     info = generate(cfg)
     splits = ", ".join(f"{k} {v['n_envs']}" for k, v in info["splits"].items())
     steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())

@@ -35,7 +35,10 @@ class GenConfig:
     max_steps: int = MAX_STEPS             # step limit of a trajectory (the paper's 238)
     world: WorldConfig = field(default_factory=WorldConfig)  # how worlds are drawn
     belief: BeliefConfig = field(default_factory=BeliefConfig)  # all/subset mix of initial beliefs
-    solver: SolverConfig = field(default_factory=SolverConfig)  # how the B/C (and D) expert solves at b0
+    # How the B/C expert solves at b0: bounded search to a 1 % gap (the aim), cheaper than
+    # the expert's own 0.1 % default; returns differ by < 0.1 % on average (README, performance).
+    solver: SolverConfig = field(default_factory=lambda: SolverConfig(epsilon=1e-2))
+    d_bounds: bool = False                 # Task D: also solve at b0 for bounds (~40 % of its time; training needs none)
 
     def validate(self) -> None:
         for name in ("envs", "traj_per_env", "shard_envs", "max_steps", "test"):

@@ -83,7 +83,7 @@ def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
     beliefs = np.stack([b for b, _ in draws])
     starts = np.array([s for _, s in draws], np.int64)
     trajs = {kind: [expert_trajectory(world, kind, b, int(s), expert=cfg.expert, max_steps=cfg.max_steps,
-                                      config=cfg.solver, cache=cache)
+                                      config=cfg.solver, bounds=cfg.d_bounds, cache=cache)
                     for b, s in zip(beliefs, starts)] for kind in TRAJ_KINDS}
     images = None
     if cfg.images:
