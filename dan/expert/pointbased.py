@@ -177,8 +177,13 @@ class _Solver:
                 self._flat = None
             else:
                 self.pvals[row] = min(self.pvals[row], u)
-        # Lower: point-based α-vector backup at b, all observations of an action in one pass.
-        best = self.alphas[np.argmax((self.alphas @ NB.reshape(-1, self.S).T), axis=0)].reshape(self.A, self.O, self.S)
+        self._alpha_backup(b, NB)
+        self.backups += 1
+
+    def _alpha_backup(self, b: np.ndarray, NB: np.ndarray) -> None:
+        """Lower bound: point-based α-vector backup at b, all observations of an action in one
+        pass; the new vector is kept only if it raises L(b)."""
+        best = self.alphas[np.argmax(self.alphas @ NB.reshape(-1, self.S).T, axis=0)].reshape(self.A, self.O, self.S)
         best_v, best_alpha, best_a = -np.inf, None, 0
         for a in range(self.A):
             r, c, o, w = self.tz_ent[a]
@@ -189,7 +194,6 @@ class _Solver:
         if best_v > self.lower(b) + 1e-12:
             self.alphas = np.vstack([self.alphas, best_alpha])
             self.alpha_act = np.append(self.alpha_act, best_a)
-        self.backups += 1
 
     def explore(self, b: np.ndarray, eps: float, depth: int, max_depth: int, path: list) -> None:
         if depth >= max_depth or self.upper(b) - self.lower(b) <= eps * self.g ** (-depth):
@@ -209,18 +213,8 @@ class _Solver:
         """Point-based α-backups at the given beliefs, in order (PBVI-style value propagation
         over all collected beliefs, not just one trial); successor beliefs via T∘Z entries."""
         for b in beliefs:
-            P, NB = self.successors(b)
-            best = self.alphas[np.argmax(self.alphas @ NB.reshape(-1, self.S).T, axis=0)].reshape(self.A, self.O, self.S)
-            best_v, best_alpha, best_a = -np.inf, None, 0
-            for a in range(self.A):
-                r, c, o, w = self.tz_ent[a]
-                alpha = self.R[:, a] + self.g * np.bincount(r, weights=w * best[a, o, c], minlength=self.S)
-                v = float(alpha @ b)
-                if v > best_v:
-                    best_v, best_alpha, best_a = v, alpha, a
-            if best_v > self.lower(b) + 1e-12:
-                self.alphas = np.vstack([self.alphas, best_alpha])
-                self.alpha_act = np.append(self.alpha_act, best_a)
+            _, NB = self.successors(b)
+            self._alpha_backup(b, NB)
 
     def prune(self, keep_at: np.ndarray) -> None:
         """Drop α-vectors that are best at none of the given beliefs (the bound stays valid)."""
