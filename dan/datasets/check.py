@@ -109,13 +109,19 @@ def dataset_info(root: str | Path) -> dict:
                            "discounted_return": float(ep["discounted_return"][m].mean()),
                            "collision_rate": float((ep["n_collisions"][m] > 0).mean()),
                            "unexpected_steps": int(ep["n_unexpected"][m].sum()),
-                           "solve_s_mean": float(ep["solve_time"][m].mean())}
-            gap = ep["upper_bound"][m] - ep["lower_bound"][m]
-            gap = gap[np.isfinite(gap)]
-            kinds[kind]["bound_gap_mean"] = float(gap.mean()) if len(gap) else None
+                           "solve_s_mean": _finite_mean(ep["solve_time"][m])}  # None: not solved at b0 (D by default)
+            lo, hi = ep["lower_bound"][m], ep["upper_bound"][m]
+            kinds[kind]["bound_gap_mean"] = _finite_mean(hi - lo)
+            kinds[kind]["bound_gap_rel_mean"] = _finite_mean((hi - lo) / np.maximum(np.abs(lo), 1e-9))
         size = sum(sh["bytes"] for sh in ds.info["shards"] if sh["split"] == split)
         out["splits"][split] = {"envs": s["n_envs"], "frames": s["n_frames"], "bytes": size, "kinds": kinds}
     return out
+
+
+def _finite_mean(x: np.ndarray) -> float | None:
+    """Mean over the finite entries; None when there are none (NaN is not valid JSON)."""
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if len(x) else None
 
 
 def format_info(info: dict) -> str:
@@ -129,7 +135,8 @@ def format_info(info: dict) -> str:
         for kind, k in s["kinds"].items():
             lines.append(f"    {kind:>2}: {k['episodes']} traj, {k['steps']} steps (mean {k['mean_length']:.1f}), "
                          f"success {100 * k['success']:.1f}%, disc. return {k['discounted_return']:.2f}, "
-                         f"collisions {100 * k['collision_rate']:.1f}%, unexpected steps {k['unexpected_steps']}, "
-                         f"solve {k['solve_s_mean'] * 1000:.1f} ms/traj"
-                         + (f", bound gap {k['bound_gap_mean']:.3f}" if k["bound_gap_mean"] is not None else ""))
+                         f"collisions {100 * k['collision_rate']:.1f}%, unexpected steps {k['unexpected_steps']}"
+                         + (f", solve {k['solve_s_mean'] * 1000:.1f} ms/traj" if k["solve_s_mean"] is not None else "")
+                         + (f", bound gap {k['bound_gap_mean']:.3f} ({100 * k['bound_gap_rel_mean']:.2f}%)"
+                            if k["bound_gap_mean"] is not None else ""))
     return "\n".join(lines)
