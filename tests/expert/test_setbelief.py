@@ -120,8 +120,9 @@ def _exact_optimum(m: SetModel, members: np.ndarray) -> float:
     return sum(nodes[r] for r in roots) / len(members)
 
 
-def test_bounds_bracket_the_exact_optimum_on_a_tiny_map():
-    # A 7 x 7 map with a loop and dead ends: several poses look alike.
+def _tiny_loop_map():
+    """A 7 x 7 map with a loop and dead ends (several poses look alike), its set model, the
+    start states and the exact optimum over them."""
     occ = np.ones((7, 7), bool)
     occ[1, 1:6] = occ[3, 1:6] = occ[5, 1:6] = False
     occ[1:6, 1] = occ[1:6, 5] = False
@@ -129,7 +130,11 @@ def test_bounds_bracket_the_exact_optimum_on_a_tiny_map():
     p = NavPOMDP.from_maps(occ, occ, (5, 5))
     m = SetModel.build(p)
     members = np.flatnonzero(p.start_states)
-    opt = _exact_optimum(m, members)
+    return p, m, members, _exact_optimum(m, members)
+
+
+def test_bounds_bracket_the_exact_optimum_on_a_tiny_map():
+    p, m, members, opt = _tiny_loop_map()
     res = solve_set_belief(m, members, "pomdp")
     base = solve_set_belief(m, members, "base")
     assert base.lower_bound - 1e-9 <= res.lower_bound <= opt + 1e-9 <= res.upper_bound + 2e-9
@@ -169,14 +174,7 @@ def test_two_members_reach_the_goal_together():
 def test_search_closes_the_gap_around_the_exact_optimum():
     from dan.expert.search import search
 
-    occ = np.ones((7, 7), bool)
-    occ[1, 1:6] = occ[3, 1:6] = occ[5, 1:6] = False
-    occ[1:6, 1] = occ[1:6, 5] = False
-    occ[2, 3] = False
-    p = NavPOMDP.from_maps(occ, occ, (5, 5))
-    m = SetModel.build(p)
-    members = np.flatnonzero(p.start_states)
-    opt = _exact_optimum(m, members)
+    p, m, members, opt = _tiny_loop_map()
     res = search(m, members, epsilon=1e-4)
     n = len(members)
     assert res.lower / n - 1e-9 <= opt <= res.upper / n + 1e-9
