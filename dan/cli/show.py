@@ -16,11 +16,12 @@ app = typer.Typer(no_args_is_help=True, help="Draw environments and views as pic
 SplitOpt = Annotated[str, typer.Option(help="train | val | test500")]
 IndexOpt = Annotated[int, typer.Option(help="environment index within the split")]
 SeedOpt = Annotated[int, typer.Option(help="root seed of the train/val streams (test500 is fixed)")]
+OutOpt = Annotated[Path, typer.Option("-o", "--output", help="picture to write (.png or .jpg)")]
 
 
 @app.command("env")
 def show_env(
-    output: Annotated[Path, typer.Option("-o", "--output", help="picture to write (.png or .jpg)")],
+    output: OutOpt,
     split: SplitOpt = "test500",
     index: IndexOpt = 0,
     seed: SeedOpt = 0,

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from dan.cli.common import check_writable, parse_state, parse_states, write_image
-from dan.cli.show import IndexOpt, SeedOpt, SplitOpt, app
+from dan.cli.show import IndexOpt, OutOpt, SeedOpt, SplitOpt, app
 from dan.errors import DanError
-
-OutOpt = Annotated[Path, typer.Option("-o", "--output", help="picture to write (.png or .jpg)")]
 
 
 @app.command("view")
