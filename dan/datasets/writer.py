@@ -8,6 +8,7 @@ place, so a kill at any moment leaves at worst an unmarked directory, which resu
 
 from __future__ import annotations
 
+import asyncio
 import errno
 import hashlib
 import json
@@ -18,10 +19,35 @@ from pathlib import Path
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
+from zarr.core.sync import _get_loop as _zarr_loop
+from zarr.core.sync import sync as _zarr_sync
 
 from dan.datasets.schema import (EPISODE_META, IMAGE_FEATURE, SCHEMA_VERSION, TMP_PREFIX, Feature, chunk_rows,
                                  done_path, env_features, shard_path, step_features)
 from dan.errors import DanError
+
+
+async def _await_others() -> None:
+    me = asyncio.current_task()
+    while others := [t for t in asyncio.all_tasks() if t is not me]:
+        await asyncio.gather(*others, return_exceptions=True)  # also marks their exceptions seen
+
+
+def _quiet_unretrieved_oserrors(loop: asyncio.AbstractEventLoop, context: dict) -> None:
+    # A sibling of an already-raised store failure; the caller got the first one, and every shard is
+    # read back before publishing, so nothing is lost by not logging the rest at garbage collection.
+    if isinstance(context.get("exception"), OSError) and "never retrieved" in context.get("message", ""):
+        return
+    loop.default_exception_handler(context)
+
+
+def _settle_zarr_io() -> None:
+    """Wait until zarr's event-loop thread has no task left.
+
+    zarr runs one store call as many tasks; when one fails (disk full), the call raises at once while
+    its siblings keep writing, so removing the temp dir under them would let them re-create it.
+    """
+    _zarr_sync(_await_others())
 
 
 def feature_for(path: str, n: int) -> Feature:
@@ -137,6 +163,9 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
     final = root / shard_path(split, index)
     tmp = final.with_name(f"{TMP_PREFIX}{final.stem}-{os.getpid()}.zarr")
     n = int(attrs["grid"])
+    loop = _zarr_loop()
+    if loop.get_exception_handler() is None:
+        loop.set_exception_handler(_quiet_unretrieved_oserrors)
     try:
         shutil.rmtree(tmp, ignore_errors=True)
         group = zarr.open_group(str(tmp), mode="w", zarr_format=3, attributes=attrs)
@@ -166,11 +195,13 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
         write_json_atomic(root / done_path(split, index), marker)
         return marker
     except OSError as e:
+        _settle_zarr_io()
         shutil.rmtree(tmp, ignore_errors=True)
         if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):
             raise DanError(f"disk full while writing shard {split}/{index} under {root}; free space and rerun "
                            f"the same command to resume") from None
         raise
     except BaseException:
+        _settle_zarr_io()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
