@@ -194,14 +194,10 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
                   "path": final.relative_to(root).as_posix(), "sha256": digest, "bytes": nbytes, "files": nfiles}
         write_json_atomic(root / done_path(split, index), marker)
         return marker
-    except OSError as e:
+    except BaseException as e:
         _settle_zarr_io()
         shutil.rmtree(tmp, ignore_errors=True)
-        if e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e):
+        if isinstance(e, OSError) and (e.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(e)):
             raise DanError(f"disk full while writing shard {split}/{index} under {root}; free space and rerun "
                            f"the same command to resume") from None
-        raise
-    except BaseException:
-        _settle_zarr_io()
-        shutil.rmtree(tmp, ignore_errors=True)
         raise
