@@ -15,5 +15,5 @@ DANCTL=.venv/bin/danctl
 "$DANCTL" info "$OUT/data"
 "$DANCTL" show env --split test500 --index 0 -o "$OUT/env_test500_0.png"
 "$DANCTL" show views --split test500 --index 0 -o "$OUT/views_test500_0.png"
-"$DANCTL" expert solve --split test500 --index 0 --belief full
+"$DANCTL" expert solve --split test500 --index 0 --episode 0
 echo "demo: dataset in $OUT/data, pictures in $OUT/"

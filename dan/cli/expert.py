@@ -13,16 +13,28 @@ from dan.errors import DanError
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="The clairvoyant expert: solve, export.")
 
 
-def _kind(belief: str) -> str:
-    if belief not in ("full", "subset"):
-        raise DanError(f"unknown belief kind {belief!r}; choose full or subset")
-    return belief
+def _episode(split: str, index: int, episode: int, belief: str | None, seed: int):
+    """The stored dataset episode ``episode`` of the env, or with --belief the probe episode of that kind."""
+    from dan.sim import episode as dataset_episode
+    from dan.sim import probe_episode
+
+    if belief is not None:
+        return probe_episode(split, index, belief, seed)  # type: ignore[arg-type]
+    return dataset_episode(split, index, episode, seed)
+
+
+EpisodeOpt = typer.Option(0, help="dataset episode k of the env (what `danctl gen` stores as trajectory k)")
+BeliefOpt = typer.Option(None, help="instead of --episode: the expert benchmark's episode of this belief kind, "
+                                    "full (all free states) | subset")
+SeedOpt = typer.Option(0, help="root seed of the train/val worlds and episodes, as in gen (test500 is fixed)")
 
 
 @app.command()
 def solve(split: str = typer.Option("test500", help="train | val | test500"),
           index: int = typer.Option(0, help="world index in the split"),
-          belief: str = typer.Option("full", help="full (all free states) | subset"),
+          episode: int = EpisodeOpt,
+          belief: str | None = BeliefOpt,
+          seed: int = SeedOpt,
           expert: str = typer.Option("pomdp", help="pomdp (set-belief expert) | qmdp (weak baseline)"),
           solver: str = typer.Option("search", help="search (bounded AO*, gap <= epsilon) | rollout (fast)"),
           epsilon: float = typer.Option(0.001, help="search: stop at this relative bound gap"),
@@ -36,11 +48,11 @@ def solve(split: str = typer.Option("test500", help="train | val | test500"),
         raise DanError(f"unknown expert {expert!r}; choose pomdp or qmdp")
     cfg = SolverConfig(solver=solver, epsilon=epsilon, max_nodes=max_nodes)  # type: ignore[arg-type]
     cfg.validate()
-    r = solve_env(split, index, _kind(belief), expert, cfg)  # type: ignore[arg-type]
+    r = solve_env(_episode(split, index, episode, belief, seed), expert, cfg)  # type: ignore[arg-type]
     if as_json:
         print(json.dumps(r.as_dict()))
         return
-    print(f"{split}[{index}] belief={belief} (|b0|={r.belief_size}) expert={expert} ({r.solver}): "
+    print(f"{r.episode} (|b0|={r.belief_size}) expert={expert} ({r.solver}): "
           f"value in [{r.lower_bound:.4f}, {r.upper_bound:.4f}] (gap {100 * r.gap:.2f}%, QMDP bound "
           f"{r.qmdp_bound:.4f}), solved in {r.solve_time:.3f}s; roll-out: "
           f"{'success' if r.success else 'FAILURE'} in {r.steps} steps, return {r.discounted_return:.3f}, "
@@ -50,12 +62,14 @@ def solve(split: str = typer.Option("test500", help="train | val | test500"),
 @app.command("export-pomdp")
 def export_pomdp(split: str = typer.Option("test500", help="train | val | test500"),
                  index: int = typer.Option(0, help="world index in the split"),
-                 belief: str = typer.Option("full", help="full | subset"),
+                 episode: int = EpisodeOpt,
+                 belief: str | None = BeliefOpt,
+                 seed: int = SeedOpt,
                  out: Path = typer.Option(..., "-o", "--out", help="output .pomdp file")) -> None:
     """Write the POMDP and initial belief that ``solve`` uses, in Cassandra's .pomdp format."""
     from dan.expert.solve import export_pomdp as run
 
     check_writable(out)
-    n_states, n_b0 = run(split, index, _kind(belief), out)  # type: ignore[arg-type]
+    n_states, n_b0 = run(_episode(split, index, episode, belief, seed), out)
     print(f"wrote {out}: {n_states} states ({n_b0} in b0), 4 actions, 8 observations; "
           "its value at start is 0.99 x ours at b0")

@@ -25,29 +25,29 @@ def show_env(
     split: SplitOpt = "test500",
     index: IndexOpt = 0,
     seed: SeedOpt = 0,
-    belief: Annotated[str, typer.Option(help="initial belief to draw: none | all | subset")] = "subset",
-    belief_seed: Annotated[int, typer.Option(help="seed of the drawn initial belief")] = 0,
+    belief: Annotated[str, typer.Option(help="initial belief to draw: episode (dataset episode --episode) | "
+                                             "full | subset (the expert benchmark's episodes) | none")] = "episode",
+    episode: Annotated[int, typer.Option(help="dataset episode k of the env (what `danctl gen` stores)")] = 0,
     trajectory: Annotated[str, typer.Option(help="states to overlay, e.g. '1,1,E 2,1,E 2,1,N'")] = "",
     scale: Annotated[int, typer.Option(help="pixels per cell")] = 36,
 ) -> None:
     """Top-down picture: maze, furniture by type, goal, initial-belief states, trajectory."""
-    from dan.rng import make_rng
-    from dan.sim import NavPOMDP, sample_initial_belief
-    from dan.worldgen import split_seed, world_for
+    from dan.sim import episode as dataset_episode
+    from dan.sim import probe_episode
+    from dan.worldgen import world_for
     from dan.worldgen.draw import draw_world
 
     check_writable(output)
-    if belief not in ("none", "all", "subset"):
-        raise DanError(f"unknown belief {belief!r}; choose none, all or subset")
+    if belief not in ("episode", "full", "subset", "none"):
+        raise DanError(f"unknown belief {belief!r}; choose episode, full, subset or none")
     if not 8 <= scale <= 200:
         raise DanError(f"scale must be in 8..200 pixels per cell, got {scale}")
-    if belief_seed < 0:
-        raise DanError(f"belief seed must be non-negative, got {belief_seed}")
     world = world_for(split, index, seed)
-    pomdp = NavPOMDP.from_world(world)
     mask = None
-    if belief != "none":
-        mask, _ = sample_initial_belief(make_rng([*split_seed(split, index, seed), belief_seed]), pomdp, kind=belief)
+    if belief == "episode":
+        mask = dataset_episode(split, index, episode, seed).belief
+    elif belief != "none":
+        mask = probe_episode(split, index, belief, seed).belief  # type: ignore[arg-type]
     path = None
     if trajectory:
         path = np.array(parse_states(trajectory))

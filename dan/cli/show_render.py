@@ -46,23 +46,23 @@ def show_views(
     seed: SeedOpt = 0,
     states: Annotated[str, typer.Option(help="trajectory to show, e.g. '1,1,E 2,1,E 2,1,N' "
                                               "(default: a shortest path from --start to the goal)")] = "",
-    start: Annotated[str, typer.Option(help="start x,y,θ of the default path (default: drawn with --path-seed)")] = "",
+    start: Annotated[str, typer.Option(help="start x,y,θ of the default path (default: the true start of "
+                                            "dataset episode --episode)")] = "",
     steps: Annotated[int, typer.Option(help="states of the default path")] = 12,
-    path_seed: Annotated[int, typer.Option(help="seed of the default path's start state")] = 0,
+    episode: Annotated[int, typer.Option(help="dataset episode k whose true start begins the default path")] = 0,
     zoom: Annotated[int, typer.Option(help="enlarge each view this many times")] = 2,
 ) -> None:
     """Contact sheet: the views along a trajectory beside the top-down map."""
     import numpy as np
 
     from dan.render.sheet import contact_sheet, path_to_goal
-    from dan.rng import make_rng
-    from dan.worldgen import split_seed, world_for
+    from dan.sim import episode as dataset_episode
+    from dan.sim import state_xyt
+    from dan.worldgen import world_for
 
     check_writable(output)
     if not 1 <= steps <= 60:
         raise DanError(f"steps must be in 1..60, got {steps}")
-    if path_seed < 0:
-        raise DanError(f"path seed must be non-negative, got {path_seed}")
     world = world_for(split, index, seed)
     if states:
         path = np.asarray(parse_states(states))
@@ -72,9 +72,7 @@ def show_views(
         if start:
             s0 = parse_state(start)
         else:
-            free = np.argwhere(world.free)
-            y, x = free[int(make_rng([*split_seed(split, index, seed), path_seed]).integers(len(free)))]
-            s0 = (int(x), int(y), 0)
+            s0 = tuple(int(v) for v in state_xyt(dataset_episode(split, index, episode, seed).start))
         path = path_to_goal(world, s0, steps)
     sheet = contact_sheet(world, path, zoom=zoom)
     write_image(output, sheet[..., ::-1])

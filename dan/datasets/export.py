@@ -26,8 +26,9 @@ import numpy as np
 from tqdm import tqdm
 
 from dan.datasets.reader import DatasetReader
-from dan.datasets.schema import TASK_TO_KIND, TMP_PREFIX
+from dan.datasets.schema import TMP_PREFIX
 from dan.errors import DanError
+from dan.sim.tasks import task_spec
 
 FORMATS = ("hdf5",)
 
@@ -43,12 +44,12 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
         raise DanError(f"output directory {out.parent} does not exist")
     if limit is not None and limit < 1:
         raise DanError(f"--limit must be a positive integer, got {limit}")
-    kind = TASK_TO_KIND.get(task)
-    rows = np.concatenate([ds.episode_rows(s, task) for s in splits])
+    rows = np.concatenate([ds.episode_rows(s, task) for s in splits])  # validates task and splits
+    spec = task_spec(task)
     if limit is not None:
         rows = rows[:limit]
-    with_image = task in ("C", "D") and ds.has_images(kind)
-    if task in ("C", "D") and not with_image:
+    with_image = spec.needs_images and ds.has_images(spec.traj_kind)
+    if spec.needs_images and not with_image:
         raise DanError(f"{ds.root} has no images (generated with --no-images); export task B or A instead")
     ep = ds.episodes
     tmp = out.with_name(f"{TMP_PREFIX}{out.name}.{os.getpid()}")
@@ -64,7 +65,7 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                     cache.clear()  # rows come shard by shard: keep one decoded shard
                     keys = ["state", "next_state", "action", "reward", "bits_all", "bits_walls"]
                     keys += ["image"] if with_image else []
-                    block = {k: ds.read(split, shard, f"{kind}/data/{k}") for k in keys}
+                    block = {k: ds.read(split, shard, f"{spec.traj_kind}/data/{k}") for k in keys}
                     for k in ("occupied", "walls", "goal", "init_belief"):
                         block[f"env_{k}"] = ds.read(split, shard, f"envs/{k}")
                     cache[(split, shard)] = block

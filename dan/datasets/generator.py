@@ -1,8 +1,8 @@
 """``generate(cfg)``: build (or resume) a dataset with a spawn-safe process pool.
 
-Determinism: a shard is a pure function of (config identity, split, shard index): its worlds
-come from ``world_for(split, index, seed)``, its beliefs and starts from the stream
-``(root, split code, index, 1)``, and nothing depends on which process builds it or when.
+Determinism: a shard is a pure function of (config identity, split, shard index): its worlds,
+initial beliefs and starts come from ``dan.sim.env_episodes(split, index, traj_per_env, seed)``
+(the one episode source), and nothing depends on which process builds it or when.
 So the bytes are identical whatever ``--workers`` is (tested).
 """
 
@@ -35,10 +35,8 @@ from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PAT
 from dan.datasets.writer import publish_shard, write_json_atomic
 from dan.errors import DanError
 from dan.expert import ExpertCache, expert_trajectory
-from dan.rng import make_rng
-from dan.sim import sample_initial_belief
-from dan.worldgen import CATALOG, SPLITS, world_for
-from dan.worldgen.splits import TEST_ROOT_SEED
+from dan.sim import env_episodes
+from dan.worldgen import CATALOG
 
 # Per-process state of a worker: its renderer (one GL context per worker, created on first
 # use) and the queue its per-env progress goes to (set by the pool initializer).
@@ -67,21 +65,11 @@ def padding(cfg: GenConfig) -> tuple[int, int]:
     return cfg.world.furniture_max, max(len(t.rects) for t in CATALOG)
 
 
-def trajectory_rng(cfg: GenConfig, split: str, index: int) -> np.random.Generator:
-    """Initial beliefs and starts of env ``index``: fixed for test500, else from --seed."""
-    root = TEST_ROOT_SEED if split == "test500" else cfg.seed
-    return make_rng([root, SPLITS[split], index, 1])
-
-
 def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
     """World, beliefs, the three kinds of expert trajectories, and their images, of one env."""
-    world = world_for(split, index, cfg.seed, cfg.world)
+    eps = env_episodes(split, index, cfg.traj_per_env, cfg.seed, cfg.belief, cfg.world)
+    world, beliefs, starts = eps.world, eps.beliefs, eps.starts
     cache = ExpertCache(world)  # the world's MDP and set-belief tables, shared by its trajectories
-    pomdp = cache.pomdp
-    rng = trajectory_rng(cfg, split, index)
-    draws = [sample_initial_belief(rng, pomdp, cfg.belief) for _ in range(cfg.traj_per_env)]
-    beliefs = np.stack([b for b, _ in draws])
-    starts = np.array([s for _, s in draws], np.int64)
     trajs = {kind: [expert_trajectory(world, kind, b, int(s), expert=cfg.expert, max_steps=cfg.max_steps,
                                       config=cfg.solver, bounds=cfg.d_bounds, cache=cache)
                     for b, s in zip(beliefs, starts)] for kind in TRAJ_KINDS}

@@ -30,12 +30,11 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from dan.datasets.reader import DatasetReader
-from dan.datasets.schema import TASK_TO_KIND
 from dan.errors import DanError
+from dan.sim.tasks import task_spec
 
 STEP_KEYS = ("state", "action", "reward", "collided", "next_state", "bits_all", "bits_walls", "action_values",
              "unexpected")
-DEFAULT_SEGMENT = {"A": 4, "B": 4, "C": 4, "D": 8}  # SPEC §5 (A: ours)
 
 
 class _ShardCache:
@@ -72,7 +71,8 @@ class _ShardStream(IterableDataset):
             raise DanError(f"batch_size must be >= 1, got {batch_size}")
         self.reader = DatasetReader(root, verify=verify)
         self.rows = self.reader.episode_rows(split, task)  # validates split and task
-        self.split, self.task, self.kind = split, task, TASK_TO_KIND[task]
+        self.spec = task_spec(task)
+        self.split, self.task, self.kind = split, task, self.spec.traj_kind
         self.batch_size, self.shuffle, self.seed = batch_size, shuffle, seed
         self.shards_in_memory, self.epoch = shards_in_memory, 0
         self.shards = self.reader.shards_of(split)
@@ -113,11 +113,11 @@ class TrajectorySegments(_ShardStream):
                  shards_in_memory: int = 2, verify: bool = True, bucket: bool = False):
         super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
         self.bucket = bucket  # batch trajectories of similar length (less padding; batch order still shuffled)
-        self.segment_len = segment_len or DEFAULT_SEGMENT[task]
+        self.segment_len = segment_len or self.spec.segment_len
         if self.segment_len < 1:
             raise DanError(f"segment_len must be >= 1, got {segment_len}")
         self.drop_last = drop_last
-        self.with_image = task in ("C", "D")
+        self.with_image = self.spec.needs_images
         if self.with_image and not self.reader.has_images(self.kind):
             raise DanError(f"{self.reader.root} has no images (generated with --no-images); task {task} needs them")
         self.keys = STEP_KEYS + (("image",) if self.with_image else ())
@@ -172,8 +172,7 @@ class TrajectorySegments(_ShardStream):
         out["length"] = torch.from_numpy(lengths)
         for k in ("init_belief", "occupied", "walls", "goal", "env", "traj"):
             out[k] = torch.from_numpy(np.stack([ep[k] for ep in eps]))
-        # The map the robot is given: full for A/B/C, walls only for D (SPEC §1).
-        out["map"] = out["walls"] if self.task == "D" else out["occupied"]
+        out["map"] = self.spec.robot_map(out["occupied"], out["walls"])  # the map the task gives the robot
         out["segment_len"] = torch.tensor(L)
         return out
 
@@ -235,6 +234,8 @@ class IndependentTuples(_ShardStream):
             raise DanError(f"unknown tuple kind {kind!r}; choose one of {', '.join(TUPLE_KINDS)}")
         task = task or ("C" if kind == "vision" else "B")
         super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
+        if kind == "vision" and not self.spec.needs_images:
+            raise DanError(f"task {task} stores no images; vision tuples come from task C or D")
         if kind == "vision" and not self.reader.has_images(self.kind):
             raise DanError(f"{self.reader.root} has no images for task {task} (generated with --no-images?)")
         self.tuple_kind, self.drop_last = kind, drop_last

@@ -32,6 +32,7 @@ import math
 from dataclasses import dataclass
 
 from dan.errors import DanError
+from dan.sim.tasks import IMAGE_KINDS, TASK_SPECS, TRAJ_KINDS  # noqa: F401  (re-exported: the group names)
 
 SCHEMA_VERSION: tuple[int, int] = (1, 0)
 FORMAT_NAME = "danctl-dataset"
@@ -46,9 +47,9 @@ SHARD_PATH = "shards/{split}/shard-{index:05d}.zarr"
 DONE_PATH = "shards/{split}/shard-{index:05d}.done.json"
 TMP_PREFIX = ".tmp-"          # in-progress shards: shards/{split}/.tmp-shard-xxxxx-<pid>.zarr
 
-TRAJ_KINDS: tuple[str, ...] = ("A", "BC", "D")
-TASK_TO_KIND: dict[str, str] = {"A": "A", "B": "BC", "C": "BC", "D": "D"}
-IMAGE_KINDS: tuple[str, ...] = ("BC", "D")  # Task A needs no images
+# The stored groups are the task table's trajectory kinds (dan.sim.tasks; re-exported here
+# because they name the groups of the on-disk layout).
+TASK_TO_KIND: dict[str, str] = {t: s.traj_kind for t, s in TASK_SPECS.items()}
 IMAGE_SHAPE: tuple[int, int, int] = (40, 80, 3)  # (height, width, RGB)
 
 MIN_CHUNK_BYTES = 1 << 20   # >= 1 MB uncompressed per chunk (issue 5), or the whole array

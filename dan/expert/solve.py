@@ -8,35 +8,27 @@ from typing import Literal
 
 import numpy as np
 
-from dan.errors import DanError
 from dan.expert.pomdp_io import PomdpModel, write_pomdp
 from dan.expert.trajectory import Expert, ExpertCache, SolverConfig, expert_trajectory
-from dan.rng import make_rng
-from dan.sim import GAMMA, N_ACTIONS, N_OBS, BeliefConfig, NavPOMDP, sample_initial_belief, state_xyt
-from dan.worldgen import World, split_seed, world_for
+from dan.sim import GAMMA, N_ACTIONS, N_OBS, Episode, NavPOMDP, probe_episode, state_xyt
+from dan.worldgen import World
 
 BeliefKind = Literal["full", "subset"]
-_KIND_CODE = {"full": 0, "subset": 1}
-_EXPERT_STREAM = 4  # sub-stream of a world's seed for the CLI's episode (ours)
 
 
 def episode(split: str, index: int, belief: BeliefKind = "full", root_seed: int = 0) -> tuple[World, np.ndarray, int]:
-    """The world, initial-belief mask and true start that ``danctl expert`` uses: a pure function
-    of (split, index, belief kind); "full" is every free non-goal state."""
-    if belief not in _KIND_CODE:
-        raise DanError(f"unknown belief kind {belief!r}; choose full or subset")
-    world = world_for(split, index, root_seed)
-    rng = make_rng([*split_seed(split, index, root_seed), _EXPERT_STREAM, _KIND_CODE[belief]])
-    mask, start = sample_initial_belief(rng, NavPOMDP.from_world(world), BeliefConfig(),
-                                        "all" if belief == "full" else "subset")
-    return world, mask, start
+    """(world, mask, start) of ``dan.sim.probe_episode``: kept for ``benchmarks/expert.py``.
+    Episodes are drawn only in :mod:`dan.sim.episodes`; new code calls it directly."""
+    ep = probe_episode(split, index, belief, root_seed)
+    return ep.world, ep.belief, ep.start
 
 
 @dataclass(frozen=True)
 class SolveReport:
     split: str
     index: int
-    belief: str
+    episode: str             # which episode, e.g. "test500[3] episode 0" (dan.sim.episodes)
+    start: int               # its true start state
     expert: str
     solver: str
     belief_size: int
@@ -54,14 +46,13 @@ class SolveReport:
         return asdict(self)
 
 
-def solve_env(split: str, index: int, belief: BeliefKind = "full", expert: Expert = "pomdp",
-              config: SolverConfig = SolverConfig()) -> SolveReport:
-    """Solve the Task B/C expert at the episode's b0 and roll it out from the true start."""
-    world, mask, start = episode(split, index, belief)
+def solve_env(ep: Episode, expert: Expert = "pomdp", config: SolverConfig = SolverConfig()) -> SolveReport:
+    """Solve the Task B/C expert at the episode's b0 and roll it out from its true start."""
+    world, mask, start = ep.world, ep.belief, ep.start
     cache = ExpertCache(world)
     tr = expert_trajectory(world, "BC", mask, start, expert, config=config, cache=cache)
     lb, ub = tr.lower_bound, tr.upper_bound
-    return SolveReport(split=split, index=index, belief=belief, expert=expert,
+    return SolveReport(split=ep.split, index=ep.index, episode=ep.name, start=start, expert=expert,
                        solver=config.solver if expert == "pomdp" else "qmdp", belief_size=int(mask.sum()),
                        lower_bound=lb, upper_bound=ub, gap=(ub - lb) / max(abs(lb), 1e-12),
                        qmdp_bound=float(cache.mdp.V[mask].mean()), solve_time=tr.solve_time,
@@ -101,10 +92,10 @@ def nav_pomdp_model(pomdp: NavPOMDP, belief: np.ndarray) -> PomdpModel:
                       observations=tuple(f"o{o}" for o in range(N_OBS)))
 
 
-def export_pomdp(split: str, index: int, belief: BeliefKind, out: Path) -> tuple[int, int]:
-    """Write the POMDP and b0 that :func:`solve_env` uses; returns (states, belief size)."""
-    world, mask, _ = episode(split, index, belief)
-    model = nav_pomdp_model(NavPOMDP.from_world(world), mask)
-    write_pomdp(out, model, comment=f"danctl navigation POMDP: {split} index {index}, belief {belief}\n"
+def export_pomdp(ep: Episode, out: Path) -> tuple[int, int]:
+    """Write the POMDP and b0 of episode ``ep`` (what :func:`solve_env` solves); returns (states, belief size)."""
+    mask = ep.belief
+    model = nav_pomdp_model(ep.pomdp, mask)
+    write_pomdp(out, model, comment=f"danctl navigation POMDP: {ep.name}\n"
                 f"value at start = {GAMMA} x danctl's value at b0 (one 'pre' step observes first)")
     return model.T.shape[1], int(mask.sum())

@@ -29,13 +29,13 @@ from dan.expert.mdp import MDPSolution, solve_mdp
 from dan.expert.search import SearchResult, search
 from dan.expert.setbelief import (SetModel, check_belief, choose_one, evaluate_traced, lookahead_chooser,
                                   lookahead_q, qmdp_chooser, root_classes)
-from dan.sim import GAMMA, MAX_STEPS, NavPOMDP, front_cells, state_xyt
+from dan.sim import GAMMA, MAX_STEPS, TRAJ_KINDS, NavPOMDP, TrajKind, front_cells, state_xyt
 from dan.worldgen import World
 
-Task = Literal["A", "BC", "D"]
+Task = TrajKind        # the trajectory kinds of dan.sim.tasks: "A", "BC" (Tasks B and C), "D"
 Expert = Literal["pomdp", "qmdp"]
 Solver = Literal["search", "rollout"]
-TASKS = ("A", "BC", "D")
+TASKS = TRAJ_KINDS
 EXPERTS = ("pomdp", "qmdp")
 SOLVERS = ("search", "rollout")
 

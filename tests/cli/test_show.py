@@ -27,6 +27,7 @@ def test_show_env_writes_picture(tmp_path):
     (["--index", "500"], "out of range"),
     (["--index", "-2"], "out of range"),
     (["--belief", "some"], "unknown belief"),
+    (["--episode", "-1"], "non-negative"),
     (["--trajectory", "1,1"], "x,y,theta"),
 ])
 def test_show_env_bad_input(tmp_path, args, needle):

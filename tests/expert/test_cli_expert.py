@@ -11,8 +11,7 @@ import pytest
 
 from dan.expert import ExpertCache, expert_trajectory
 from dan.expert.pomdp_io import read_pomdp
-from dan.expert.solve import episode
-from dan.sim import GAMMA
+from dan.sim import GAMMA, episode, probe_episode
 
 
 def run(*args):
@@ -33,7 +32,8 @@ def test_export_pomdp_is_the_solved_model(tmp_path):
     r = run("export-pomdp", "--index", "3", "--belief", "subset", "-o", str(out))
     assert r.returncode == 0, r.stderr
     model = read_pomdp(out)
-    world, mask, start = episode("test500", 3, "subset")
+    ep = probe_episode("test500", 3, "subset")
+    world, mask = ep.world, ep.belief
     n_b0 = int(mask.sum())
     assert model.b0[-n_b0:].sum() == pytest.approx(1.0) and model.gamma == GAMMA
     # The expert's policy, followed in the exported model from each pre-state, earns γ x its value.
@@ -55,8 +55,29 @@ def test_export_pomdp_is_the_solved_model(tmp_path):
     assert total / n_b0 == pytest.approx(GAMMA * tr.lower_bound, abs=1e-6)
 
 
+@pytest.mark.parametrize("index,k", [(0, 0), (7, 4)])
+def test_solve_solves_the_stored_episode(index, k):
+    """`expert solve --episode k` reads dan.sim.episodes, as gen does (its test pins gen's to it)."""
+    r = run("solve", "--index", str(index), "--episode", str(k), "--solver", "rollout", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    ep = episode("test500", index, k)
+    assert (out["episode"], out["start"], out["belief_size"]) == (ep.name, ep.start, int(ep.belief.sum()))
+
+
+def test_seed_moves_train_episodes_only():
+    outs = {}
+    for split, seed in (("train", "0"), ("train", "5"), ("test500", "0"), ("test500", "5")):
+        r = run("solve", "--split", split, "--index", "2", "--seed", seed, "--solver", "rollout", "--json")
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        outs[split, seed] = (out["start"], out["belief_size"], out["lower_bound"])
+    assert outs["train", "0"] != outs["train", "5"] and outs["test500", "0"] == outs["test500", "5"]
+
+
 @pytest.mark.parametrize("args,needle", [
     (["solve", "--belief", "some"], "unknown belief"),
+    (["solve", "--episode", "-1"], "non-negative"),
     (["solve", "--index", "500"], "out of range"),
     (["solve", "--expert", "sarsop"], "unknown expert"),
     (["solve", "--solver", "x"], "unknown solver"),
