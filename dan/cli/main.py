@@ -25,6 +25,8 @@ def _register() -> None:
     app.command("check")(data_cli.check)
     app.command("info")(data_cli.info)
     app.command("export")(data_cli.export)
+    from dan.cli import eval as eval_cli
+    app.command("eval")(eval_cli.eval_cmd)
 
 
 _register()

@@ -1,0 +1,39 @@
+"""``danctl eval``: closed loop in test500. Thin: config -> ``dan.eval.evaluate.evaluate(cfg)`` -> one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def eval_cmd(
+    split: Annotated[str, typer.Option(help="split whose fixed episodes are evaluated")] = "test500",
+    run: Annotated[Path | None, typer.Option(help="training run directory (runs/<arch>__<regime>__s<seed>)")] = None,
+    policy: Annotated[str | None, typer.Option(help="reference policy: expert | optimal | stay | random")] = None,
+    task: Annotated[str | None, typer.Option(help="A | B | C | D (with --run: the run's own task)")] = None,
+    envs: Annotated[int, typer.Option(help="evaluate envs 0..N-1 of the split")] = 500,
+    episodes_per_env: Annotated[int, typer.Option(help="fixed episodes 0..K-1 of each env")] = 1,
+    workers: Annotated[int, typer.Option(help="worker processes")] = 1,
+    batch: Annotated[int, typer.Option(help="envs stepped in lockstep per process")] = 50,
+    video: Annotated[int, typer.Option(help="write the first K episodes as MP4 (camera, belief map, action)")] = 0,
+    out: Annotated[Path | None, typer.Option(help="output directory (default <run>/eval_<split> or "
+                                                  "runs/ref_<policy>_<task>/eval_<split>)")] = None,
+    seed: Annotated[int, typer.Option(help="seed of the random policy")] = 0,
+) -> None:
+    """Evaluate a trained run or a reference policy in closed loop; per-episode CSV + summary JSON."""
+    from dan.eval.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(split=split, task=task, policy=policy, run=run, envs=envs, episodes_per_env=episodes_per_env,
+                     workers=workers, batch=batch, video=video, out=out, seed=seed)
+    res = evaluate(cfg, progress=True)
+    s = res.summary
+
+    def pct(m):
+        return "n/a" if s[m]["value"] is None else f"{100 * s[m]['value']:.1f}%"
+
+    steps = s["mean_steps"]["value"]
+    print(f"wrote {res.out}: {len(res.rows)} episodes, success {pct('success_rate')}, "
+          f"steps {'n/a' if steps is None else f'{steps:.1f}'}, collisions {pct('collision_rate')}, "
+          f"reward {s['mean_discounted_return']['value']:.2f} in {s['wall_s']:.1f} s")

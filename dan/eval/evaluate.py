@@ -1,0 +1,300 @@
+"""``evaluate(cfg)``: closed-loop evaluation of a policy in test500 (SPEC §7).
+
+Each env's fixed episodes come from ``dan.sim.episodes`` (no dataset on disk is read); episodes
+run in lockstep batches of ``batch`` envs on ``MazeVectorEnv`` (images rendered online), in
+``workers`` spawned processes. Every episode is a pure function of (policy, env, episode), so the
+results are identical for any ``workers`` and ``batch`` (tested). Output, published atomically
+into ``out`` (a temp dir renamed at the end; nothing is left on failure):
+
+    episodes.csv    env, episode, success, steps, collisions, discounted_return, unexpected_steps
+    summary.json    success rate, mean steps (successful only), collision rate (% episodes with
+                    >= 1 collision), mean discounted return, each with its 95 % CI (dan.eval.metrics)
+    config.json     the resolved EvalConfig
+    videos/         --video K: the first K episodes as MP4 (+ one PNG frame each)
+
+``unexpected_steps``: steps whose observation showed an obstacle cell missing from the robot's
+map for the first time (only Task D's walls-only map has any). The dataset's ``n_unexpected``
+counts the subset of those where the expert changed its action, so for the expert
+``unexpected_steps >= n_unexpected``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import dan
+from dan.errors import DanError
+from dan.eval._policies import REFERENCE_POLICIES, EpisodeContext, reference_policy
+from dan.eval.env import MazeVectorEnv, check_split
+from dan.eval.metrics import summarize
+from dan.sim import GAMMA, MAX_STEPS, task_spec
+
+CSV_COLUMNS = ("env", "episode", "success", "steps", "collisions", "discounted_return", "unexpected_steps")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation. Exactly one of ``policy`` and ``run``."""
+
+    split: str = "test500"            # which split's fixed episodes
+    task: str | None = None           # A-D; with --run, the run's task (a different one is refused)
+    policy: str | None = None         # a reference policy: expert, optimal, stay or random
+    run: Path | None = None           # a training run directory (runs/<arch>__<regime>__s<seed>)
+    envs: int = 500                   # envs 0..envs-1 of the split
+    episodes_per_env: int = 1         # fixed episodes 0..K-1 of each env (gen stores 5)
+    workers: int = 1                  # processes
+    batch: int = 50                   # envs stepped in lockstep per process (memory: ~5 MB per env with images)
+    video: int = 0                    # write the first K episodes as MP4
+    out: Path | None = None           # output dir (default: <run>/eval_<split>, or runs/ref_<policy>_<task>/eval_<split>)
+    seed: int = 0                     # the random policy's seed
+    max_steps: int = MAX_STEPS        # step limit (the paper's 238)
+
+    def validate(self) -> None:
+        size = check_split(self.split)
+        if (self.policy is None) == (self.run is None):
+            raise DanError("give exactly one of --run DIR and --policy " + "|".join(REFERENCE_POLICIES))
+        if self.policy is not None:
+            if self.policy not in REFERENCE_POLICIES:
+                raise DanError(f"unknown policy {self.policy!r}; choose one of {', '.join(REFERENCE_POLICIES)}")
+            if self.task is None:
+                raise DanError("--policy needs --task A|B|C|D")
+        if self.task is not None:
+            task_spec(self.task)
+        limit = size if size is not None else 1_000_000
+        if not 1 <= self.envs <= limit:
+            raise DanError(f"--envs must be in 1..{limit} for split {self.split}, got {self.envs}")
+        if not 1 <= self.episodes_per_env <= 100:
+            raise DanError(f"--episodes-per-env must be in 1..100, got {self.episodes_per_env}")
+        if not 1 <= self.workers <= 64:
+            raise DanError(f"--workers must be in 1..64, got {self.workers}")
+        if self.batch < 1:
+            raise DanError(f"--batch must be >= 1, got {self.batch}")
+        if not 0 <= self.video <= self.envs * self.episodes_per_env:
+            raise DanError(f"--video must be in 0..{self.envs * self.episodes_per_env} (the episodes evaluated)")
+        if self.max_steps < 1:
+            raise DanError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.seed < 0:
+            raise DanError(f"--seed must be >= 0, got {self.seed}")
+
+    def out_dir(self) -> Path:
+        if self.out is not None:
+            return Path(self.out)
+        if self.run is not None:
+            return Path(self.run) / f"eval_{self.split}"
+        return Path("runs") / f"ref_{self.policy}_{self.task}" / f"eval_{self.split}"
+
+    def to_json(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass
+class EvalResult:
+    out: Path
+    rows: list[dict]
+    summary: dict
+
+
+def _build_policy(cfg: EvalConfig):
+    if cfg.policy is not None:
+        return reference_policy(cfg.policy, cfg.seed)
+    raise DanError(f"{cfg.run}: evaluating training runs needs dan.training's run loader, which this "
+                   f"danctl does not have yet; use --policy")
+
+
+def _exact_belief(pomdp, b: np.ndarray, action: int, bits_all: np.ndarray) -> np.ndarray:
+    """Bayes update of a (S,) belief with the true model (for videos of beliefless policies)."""
+    nb = np.bincount(pomdp.next_state[:, action], weights=b, minlength=len(b))
+    nb *= (pomdp.bits_all == bits_all).all(1) & ~pomdp.is_goal
+    s = nb.sum()
+    return nb / s if s > 0 else nb
+
+
+def _obs_tensor(kind: str, x: np.ndarray) -> torch.Tensor:
+    if kind == "state":
+        return torch.as_tensor(x, dtype=torch.long)
+    if kind == "bits":
+        return torch.as_tensor(x, dtype=torch.float32)
+    return torch.as_tensor(x)                    # image: uint8 (B, 40, 80, 3)
+
+
+def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | None = None,
+              video_pairs: frozenset = frozenset()) -> tuple[list[dict], int]:
+    """Evaluate episodes ``pairs`` [(env, episode), ...] in lockstep; (rows, frames rendered)."""
+    policy = _build_policy(cfg)
+    spec = task_spec(cfg.task)
+    env = MazeVectorEnv(len(pairs), cfg.task, cfg.split, max_steps=cfg.max_steps)
+    try:
+        idx = np.array([p[0] for p in pairs], np.int64)
+        eps = np.array([p[1] for p in pairs], np.int64)
+        obs, info = env.reset(options={"index": idx, "episode": eps})
+        ctx = EpisodeContext(task=cfg.task, map=torch.as_tensor(obs["map"], dtype=torch.float32),
+                             goal=torch.as_tensor(obs["goal"]), belief=torch.as_tensor(obs["belief"]),
+                             env_ids=torch.as_tensor(idx), episode_ids=torch.as_tensor(eps), episodes=env.episodes)
+        eng = env.engine
+        recording = [r for r, p in enumerate(pairs) if p in video_pairs]
+        frames = {r: [] for r in recording}
+        exact = {r: eng.beliefs[r].reshape(-1).astype(np.float64) for r in recording}
+        state = policy.reset(ctx)
+        prev = torch.full((len(pairs),), -1, dtype=torch.long)
+        with torch.no_grad():
+            while not info["done"].all():
+                values, state = policy.step(state, _obs_tensor(spec.observation, obs[spec.observation]), prev)
+                actions = values.argmax(1).cpu().numpy()
+                if recording:
+                    _record(frames, exact, recording, eng, state, actions)
+                obs, _, _, _, info = env.step(actions)
+                prev = torch.as_tensor(actions, dtype=torch.long)
+        if recording:
+            _record(frames, exact, recording, eng, state, None)
+            _write_videos(video_dir, pairs, frames)
+        rows = [{"env": int(i), "episode": int(k), "success": bool(eng.terminated[r]), "steps": int(eng.t[r]),
+                 "collisions": int(eng.collisions[r]), "discounted_return": float(eng.ret[r]),
+                 "unexpected_steps": int(eng.unexpected[r])} for r, (i, k) in enumerate(pairs)]
+        frames_rendered = eng.images.frames_rendered if eng.images is not None else 0
+    finally:
+        env.close()
+    return rows, frames_rendered
+
+
+def _record(frames, exact, recording, eng, state, actions) -> None:
+    """Append a frame for each recorded row still running (``actions`` None: the final frame)."""
+    from dan.eval.video import frame
+    held = getattr(state, "belief", None)
+    for r in recording:
+        if actions is not None and eng.done[r]:
+            continue
+        if held is not None:
+            belief, whose = held[r].detach().cpu().numpy(), "policy's"
+        else:
+            belief, whose = exact[r], "exact (true model)"
+        a = None if actions is None else int(actions[r])
+        image = eng.image[r] if eng.images is not None else None
+        text = (f"env {int(eng.index[r])} episode {int(eng.episode[r])}\nbelief: {whose}\n"
+                f"return {eng.ret[r]:.2f}  collisions {int(eng.collisions[r])}")
+        frames[r].append(frame(eng.worlds[r], int(eng.state[r]), image, belief.reshape(4, 19, 19), a, int(eng.t[r]),
+                               text))
+        if a is not None and held is None:
+            nxt = int(eng.batch.next_state[r, eng.state[r], a])
+            exact[r] = _exact_belief(eng.batch.pomdps[r], exact[r], a, eng.batch.bits_all[r, nxt])
+
+
+def _write_videos(video_dir, pairs, frames) -> None:
+    import cv2
+    from dan.eval.video import write_mp4
+    for r, fr in frames.items():
+        i, k = pairs[r]
+        name = Path(video_dir) / f"env{i:03d}_ep{k}"
+        write_mp4(name.with_suffix(".mp4"), fr)
+        cv2.imwrite(str(name.with_suffix(".png")), fr[len(fr) // 2][..., ::-1])
+
+
+def plan_batches(cfg: EvalConfig) -> list[list[tuple[int, int]]]:
+    """(env, episode) pairs in order, cut into batches of ``cfg.batch`` whole envs."""
+    envs = list(range(cfg.envs))
+    return [[(i, k) for i in envs[a:a + cfg.batch] for k in range(cfg.episodes_per_env)]
+            for a in range(0, len(envs), cfg.batch)]
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)   # processes are the parallelism; threads would oversubscribe the cores
+
+
+def _prepare_out(out: Path) -> Path:
+    """A temp dir beside ``out`` (validated before any work)."""
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.exists() and not out.is_dir():
+        raise DanError(f"output path {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / "summary.json").is_file():
+        raise DanError(f"{out} is not empty and holds no eval results; choose another --out")
+    anc = parent
+    while not anc.exists():
+        anc = anc.parent
+    if not os.access(anc, os.W_OK):
+        raise DanError(f"output directory {parent} is not writable")
+    parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}.tmp-"))
+
+
+def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
+    """Run the evaluation and publish its files into ``cfg.out_dir()``."""
+    cfg.validate()
+    out = cfg.out_dir()
+    if cfg.run is not None:
+        _build_policy(cfg)                        # a bad run dir fails before anything is written
+    batches = plan_batches(cfg)
+    order = [p for b in batches for p in b]
+    video_pairs = frozenset(order[:cfg.video])
+    tmp = _prepare_out(out)
+    try:
+        vdir = tmp / "videos"
+        if cfg.video:
+            vdir.mkdir()
+        t0 = time.perf_counter()
+        results = _run_all(cfg, batches, str(vdir), video_pairs, progress)
+        wall = time.perf_counter() - t0
+        rows = [r for rs, _ in results for r in rs]
+        frames = sum(f for _, f in results)
+        summary = _summary(cfg, rows, wall, frames)
+        with open(tmp / "episodes.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+            w.writeheader()
+            for r in rows:
+                w.writerow({**r, "success": int(r["success"]), "discounted_return": f"{r['discounted_return']:.6f}"})
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (tmp / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)                    # an earlier eval's results (checked above)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return EvalResult(out, rows, summary)
+
+
+def _run_all(cfg, batches, vdir, video_pairs, progress):
+    from tqdm import tqdm
+    n = sum(len(b) for b in batches)
+    bar = tqdm(total=n, unit="ep", disable=not progress, desc=f"eval {cfg.policy or cfg.run} task {cfg.task}")
+    try:
+        if cfg.workers == 1 or len(batches) == 1:
+            out = []
+            for b in batches:
+                out.append(run_batch(cfg, b, vdir, video_pairs))
+                bar.update(len(b))
+            return out
+        with ProcessPoolExecutor(min(cfg.workers, len(batches)), mp_context=get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            futs = [pool.submit(run_batch, cfg, b, vdir, video_pairs) for b in batches]
+            out = []
+            for f in futs:                        # in order: results independent of scheduling
+                out.append(f.result())
+                bar.update(out[-1][0].__len__())
+            return out
+    finally:
+        bar.close()
+
+
+def _summary(cfg: EvalConfig, rows: list[dict], wall: float, frames: int) -> dict:
+    col = {k: np.array([r[k] for r in rows]) for k in CSV_COLUMNS}
+    s = {"danctl_version": dan.__version__ if hasattr(dan, "__version__") else None,
+         "split": cfg.split, "task": cfg.task, "policy": cfg.policy, "run": str(cfg.run) if cfg.run else None,
+         "scale": {"eval_envs": cfg.envs, "episodes_per_env": cfg.episodes_per_env, "episodes": len(rows)},
+         "gamma": GAMMA, "max_steps": cfg.max_steps}
+    s.update(summarize(col["success"], col["steps"], col["collisions"], col["discounted_return"]))
+    s["unexpected_steps_per_episode"] = float(col["unexpected_steps"].mean())
+    s["wall_s"] = wall
+    s["frames_rendered"] = frames
+    return s
