@@ -131,9 +131,10 @@ def _obs_tensor(kind: str, x: np.ndarray) -> torch.Tensor:
 
 
 def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | None = None,
-              video_pairs: frozenset = frozenset()) -> tuple[list[dict], int]:
-    """Evaluate episodes ``pairs`` [(env, episode), ...] in lockstep; (rows, frames rendered)."""
-    policy = _build_policy(cfg)
+              video_pairs: frozenset = frozenset(), policy=None) -> tuple[list[dict], int]:
+    """Evaluate episodes ``pairs`` [(env, episode), ...] in lockstep; (rows, frames rendered).
+    ``policy``: any object with the Policy protocol (default: the one ``cfg`` names)."""
+    policy = _build_policy(cfg) if policy is None else policy
     spec = task_spec(cfg.task)
     env = MazeVectorEnv(len(pairs), cfg.task, cfg.split, max_steps=cfg.max_steps)
     try:

@@ -1,0 +1,162 @@
+"""Closed-loop eval: the expert reproduces the dataset, stay and scripted policies are counted
+exactly, results do not depend on workers or batching, bad input writes nothing."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from dan.datasets.reader import open_dataset
+from dan.eval.evaluate import EvalConfig, evaluate, run_batch
+from dan.eval.env import MazeVectorEnv
+from dan.sim import GAMMA, MAX_STEPS, episode
+from tests.eval.conftest import N_TEST, N_TRAJ
+
+
+def _stored(root, task):
+    """{(env, traj): index row} of the dataset's test500 episodes of ``task``."""
+    r = open_dataset(root)
+    ep = r.episodes
+    rows = r.episode_rows("test500", task)
+    return {(int(ep["env"][i]), int(ep["traj"][i])): {k: ep[k][i] for k in ep} for i in rows}
+
+
+@pytest.mark.parametrize("task", ["A", "B", "D"])
+def test_expert_reproduces_the_stored_episodes(gen_dataset, tmp_path, task):
+    res = evaluate(EvalConfig(policy="expert", task=task, envs=N_TEST, episodes_per_env=N_TRAJ,
+                              out=tmp_path / "ev", batch=3))
+    stored = _stored(gen_dataset, task)
+    assert len(res.rows) == len(stored) == N_TEST * N_TRAJ
+    for row in res.rows:
+        st = stored[(row["env"], row["episode"])]
+        assert row["success"] and st["success"]
+        assert row["steps"] == st["length"]
+        assert row["collisions"] == st["n_collisions"] == 0
+        assert row["discounted_return"] == pytest.approx(st["discounted_return"], abs=1e-9)
+        assert row["unexpected_steps"] >= st["n_unexpected"]
+    assert res.summary["success_rate"]["value"] == 1.0
+
+
+def test_episode_source_reproduces_the_datasets_beliefs_and_starts(gen_dataset):
+    r = open_dataset(gen_dataset)
+    shard = r.shards_of("test500")[0]
+    beliefs = r.read("test500", shard, "envs/init_belief")
+    starts = r.read("test500", shard, "envs/start")
+    env_index = r.read("test500", shard, "envs/env_index")
+    vec = MazeVectorEnv(len(env_index) * N_TRAJ, task="B")
+    vec.reset(options={"index": np.repeat(env_index, N_TRAJ), "episode": np.tile(np.arange(N_TRAJ), len(env_index))})
+    for row, ep in enumerate(vec.episodes):
+        local, k = divmod(row, N_TRAJ)
+        assert np.array_equal(ep.belief, beliefs[local, k]) and ep.start == starts[local, k]
+    vec.close()
+
+
+def test_stay_never_succeeds_and_earns_exactly_the_step_penalty(tmp_path):
+    res = evaluate(EvalConfig(policy="stay", task="B", envs=6, episodes_per_env=2, out=tmp_path / "ev"))
+    expected = -0.1 * sum(GAMMA ** t for t in range(MAX_STEPS))
+    assert res.summary["success_rate"]["value"] == 0.0 and res.summary["mean_steps"]["value"] is None
+    assert res.summary["collision_rate"]["value"] == 0.0
+    for row in res.rows:
+        assert (row["success"], row["steps"], row["collisions"]) == (False, MAX_STEPS, 0)
+        assert row["discounted_return"] == pytest.approx(expected, abs=1e-9)
+    with open(tmp_path / "ev" / "episodes.csv") as f:
+        assert len(list(csv.DictReader(f))) == 12
+
+
+class Scripted:
+    """Cycles through a fixed action sequence (forward-heavy, so it collides)."""
+
+    CYCLE = (0, 0, 0, 1, 0, 0, 2, 0, 3)
+
+    def reset(self, ctx):
+        return torch.zeros(len(ctx.env_ids), dtype=torch.long)
+
+    def step(self, t, obs, prev_action):
+        a = torch.tensor([self.CYCLE[int(i) % len(self.CYCLE)] for i in t])
+        return torch.nn.functional.one_hot(a, 4).float(), t + 1
+
+
+def test_scripted_policy_collisions_are_counted(tmp_path):
+    cfg = EvalConfig(policy="stay", task="B", envs=5)
+    pairs = [(i, k) for i in range(5) for k in range(2)]
+    rows, _ = run_batch(cfg, pairs, policy=Scripted())
+    for row in rows:
+        ep = episode("test500", row["env"], row["episode"])
+        p, s, coll, ret = ep.pomdp, ep.start, 0, 0.0
+        for t in range(MAX_STEPS):               # the same script straight on the tables
+            a = Scripted.CYCLE[t % len(Scripted.CYCLE)]
+            coll += p.collision[s, a]
+            ret += GAMMA ** t * p.reward[s, a]
+            s = int(p.next_state[s, a])
+            if p.is_goal[s]:
+                break
+        assert (row["collisions"], row["steps"]) == (coll, t + 1)
+        assert row["discounted_return"] == pytest.approx(ret, abs=1e-9)
+    assert sum(r["collisions"] for r in rows) > 0
+
+
+def _csv(path):
+    return (path / "episodes.csv").read_bytes()
+
+
+def test_deterministic_and_independent_of_workers_and_batch(tmp_path):
+    base = dict(policy="random", task="C", envs=4, episodes_per_env=2, seed=3)
+    evaluate(EvalConfig(**base, out=tmp_path / "a", workers=1, batch=50))
+    evaluate(EvalConfig(**base, out=tmp_path / "b", workers=1, batch=50))
+    evaluate(EvalConfig(**base, out=tmp_path / "c", workers=2, batch=1))
+    assert _csv(tmp_path / "a") == _csv(tmp_path / "b") == _csv(tmp_path / "c")
+    evaluate(EvalConfig(**{**base, "seed": 4}, out=tmp_path / "d"))
+    assert _csv(tmp_path / "d") != _csv(tmp_path / "a")
+
+
+def test_video_is_written(tmp_path):
+    import cv2
+    evaluate(EvalConfig(policy="optimal", task="D", envs=2, video=1, out=tmp_path / "ev"))
+    v = cv2.VideoCapture(str(tmp_path / "ev" / "videos" / "env000_ep0.mp4"))
+    ok, frame = v.read()
+    rows = list(csv.DictReader(open(tmp_path / "ev" / "episodes.csv")))
+    assert ok and frame.shape[1] > frame.shape[0] > 300
+    assert int(v.get(cv2.CAP_PROP_FRAME_COUNT)) == int(rows[0]["steps"]) + 1
+    assert sorted(p.name for p in (tmp_path / "ev" / "videos").iterdir()) == ["env000_ep0.mp4", "env000_ep0.png"]
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "dan.cli.main", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def main_in_process(monkeypatch, capsys, *args):
+    """(exit code, stderr) of ``danctl args`` run in this process (a subprocess costs seconds)."""
+    from dan.cli.main import main
+    monkeypatch.setattr(sys, "argv", ["danctl", *args])
+    with pytest.raises(SystemExit) as e:
+        main()
+    return e.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--policy", "stay", "--task", "B", "--split", "nope"], "unknown split"),
+    (["--policy", "stay", "--task", "B", "--envs", "0"], "--envs must be in 1..500"),
+    (["--policy", "stay", "--task", "B", "--envs", "501"], "--envs must be in 1..500"),
+    (["--policy", "greedy", "--task", "B"], "unknown policy"),
+    (["--policy", "stay"], "needs --task"),
+    (["--policy", "stay", "--task", "E"], "unknown task"),
+    (["--task", "B"], "exactly one of"),
+    (["--policy", "stay", "--task", "B", "--video", "2", "--envs", "1"], "--video must be in 0..1"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, args, needle):
+    monkeypatch.chdir(tmp_path)
+    code, err = main_in_process(monkeypatch, capsys, "eval", *args, "--out", str(tmp_path / "ev"))
+    assert code == 2 and needle in err and err.startswith("danctl: error: ") and err.count("\n") == 1, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_writes_summary(tmp_path):
+    r = run_cli("eval", "--policy", "optimal", "--task", "A", "--envs", "3", "--out", str(tmp_path / "ev"))
+    assert r.returncode == 0, r.stderr
+    assert "success 100.0%" in r.stdout
+    assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == ["config.json", "episodes.csv", "summary.json"]
