@@ -27,6 +27,8 @@ def _register() -> None:
     app.command("export")(data_cli.export)
     from dan.cli import eval as eval_cli
     app.command("eval")(eval_cli.eval_cmd)
+    from dan.cli import table as table_cli
+    app.command("table")(table_cli.table)
 
 
 _register()

@@ -288,9 +288,23 @@ def _run_all(cfg, batches, vdir, video_pairs, progress):
         bar.close()
 
 
+REFERENCE_ROWS = {"expert": "expert (clairvoyant, the dataset's)", "optimal": "optimal (fully observed MDP)",
+                  "stay": "always stay", "random": "uniform random"}
+
+
+def table_row(cfg: EvalConfig) -> dict:
+    """The row this eval fills in ``danctl table`` (dan.eval.table)."""
+    spec = task_spec(cfg.task)
+    if cfg.policy is not None:
+        return {"task": cfg.task, "map": spec.map, "observation": spec.observation, "id": cfg.policy,
+                "architecture": REFERENCE_ROWS[cfg.policy], "V": "", "F": "", "P": "", "C": "", "regime": "",
+                "seed": cfg.seed if cfg.policy == "random" else None, "train_scale": None, "reference": True}
+    raise DanError(f"{cfg.run}: no table row for training runs yet")
+
+
 def _summary(cfg: EvalConfig, rows: list[dict], wall: float, frames: int) -> dict:
     col = {k: np.array([r[k] for r in rows]) for k in CSV_COLUMNS}
-    s = {"danctl_version": dan.__version__ if hasattr(dan, "__version__") else None,
+    s = {"row": table_row(cfg), "danctl_version": dan.__version__ if hasattr(dan, "__version__") else None,
          "split": cfg.split, "task": cfg.task, "policy": cfg.policy, "run": str(cfg.run) if cfg.run else None,
          "scale": {"eval_envs": cfg.envs, "episodes_per_env": cfg.episodes_per_env, "episodes": len(rows)},
          "gamma": GAMMA, "max_steps": cfg.max_steps}

@@ -1,0 +1,63 @@
+"""Wall time of closed-loop eval in test500, lockstep batches vs one env at a time, same run.
+
+    python benchmarks/eval.py [--envs 500] [--tasks B D] [--policy expert] [--batch 50] [--workers 1] [--out bench_eval.json]
+
+For each task: ``evaluate`` on envs 0..N-1 (1 episode each, images rendered online for C/D)
+with ``--batch`` envs stepped in lockstep per process ("ours"), then the same with batch 1
+("one env at a time": a 1-env vector env per episode, the policy reset per episode). Both
+write their episodes; the script checks they are identical and prints the ratio. The policy is
+a reference one (``expert`` by default: the dataset's clairvoyant expert, which solves each
+episode at reset, so its solve time is in both figures; ``random`` stresses the env: 238 steps).
+Targets (issue 12): Task B <= 2 min, Task D with rendering <= 10 min for all 500 envs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from dan.eval.evaluate import EvalConfig, evaluate
+
+
+def one(task: str, policy: str, envs: int, batch: int, workers: int, tmp: Path) -> tuple[float, dict]:
+    cfg = EvalConfig(policy=policy, task=task, envs=envs, batch=batch, workers=workers,
+                     out=tmp / f"{task}_{policy}_b{batch}")
+    t0 = time.perf_counter()
+    res = evaluate(cfg)
+    return time.perf_counter() - t0, res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--envs", type=int, default=500)
+    ap.add_argument("--tasks", nargs="+", default=["B", "D"])
+    ap.add_argument("--policy", default="expert")
+    ap.add_argument("--batch", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    report = {"envs": a.envs, "policy": a.policy, "batch": a.batch, "workers": a.workers, "tasks": {}}
+    with tempfile.TemporaryDirectory() as d:
+        for task in a.tasks:
+            t_ours, r_ours = one(task, a.policy, a.envs, a.batch, a.workers, Path(d))
+            t_base, r_base = one(task, a.policy, a.envs, 1, a.workers, Path(d))
+            same = r_ours.rows == r_base.rows
+            s = r_ours.summary
+            steps = sum(r["steps"] for r in r_ours.rows)
+            row = {"lockstep_s": t_ours, "one_at_a_time_s": t_base, "speedup": t_base / t_ours, "same_episodes": same,
+                   "steps": steps, "frames_rendered": s["frames_rendered"],
+                   "success_rate": s["success_rate"]["value"], "mean_discounted_return": s["mean_discounted_return"]["value"]}
+            report["tasks"][task] = row
+            print(f"task {task} ({a.policy}, {a.envs} envs, {steps} steps, {s['frames_rendered']} frames): "
+                  f"lockstep batch {a.batch}: {t_ours:.1f} s; one env at a time: {t_base:.1f} s; "
+                  f"ratio {t_base / t_ours:.2f}x; identical episodes: {same}; success {100 * row['success_rate']:.1f}%",
+                  flush=True)
+    if a.out:
+        a.out.write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
