@@ -2,7 +2,7 @@
 
 robomimic layout (https://robomimic.github.io/docs/datasets/overview.html)::
 
-    data                      attrs: total (steps), env_args (JSON)
+    data                      attrs: total (steps), env_args (JSON: the Gym env dan/Maze-v0), danctl_source (JSON)
     data/demo_N               attrs: num_samples, + ours: split, env, traj, task, success
     data/demo_N/obs/<key>     (T, ...) observations at s_t: state (T, 1), state_xyt (T, 3),
                               bits_all (T, 3), bits_walls (T, 3), image (T, 40, 80, 3) for C/D
@@ -103,11 +103,15 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                 masks.setdefault(split, []).append(f"demo_{n}".encode())
                 total += T
             data.attrs["total"] = total
-            data.attrs["env_args"] = json.dumps({
-                "env_name": f"danctl-nav-task{task}", "type": 0,
-                "env_kwargs": {"grid": ds.info["grid"], "task": task, "expert": ds.info["config"]["expert"],
-                               "seed": ds.info["config"]["seed"], "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay",
-                               "source": str(ds.root), "schema_version": ds.info["schema_version"]}})
+            # robomimic builds the env from env_args: its gym env type (EnvType.GYM_TYPE = 2) calls
+            # make(env_name, **env_kwargs), so env_kwargs holds only dan/Maze-v0's own arguments; the
+            # "module:" prefix makes Gymnasium import dan.eval, which registers the env (dan.eval.env).
+            data.attrs["env_args"] = json.dumps({"env_name": "dan.eval:dan/Maze-v0", "type": 2,
+                                                 "env_kwargs": {"task": task, "split": "test500"}})
+            data.attrs["danctl_source"] = json.dumps({
+                "grid": ds.info["grid"], "task": task, "expert": ds.info["config"]["expert"],
+                "seed": ds.info["config"]["seed"], "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay",
+                "source": str(ds.root), "schema_version": ds.info["schema_version"]})
             mask = f.create_group("mask")
             for split, names in masks.items():
                 mask.create_dataset(split, data=np.array(names, dtype="S"))

@@ -140,3 +140,32 @@ def test_task_d_counts_revealed_furniture():
         assert env._engine.seen[0].sum() - ep.world.walls.sum() == total
         assert not (env._engine.seen[0] & ~ep.world.occupied).any()
     assert seen_any
+
+
+def test_hdf5_export_names_an_env_gymnasium_can_build(gen_dataset, tmp_path):
+    """robomimic's gym env type calls make(env_name, **env_kwargs) from the file's env_args; a
+    fresh process that never imported dan.eval builds and steps the env from them alone."""
+    import json
+    import subprocess
+    import sys
+
+    import h5py
+
+    from dan.datasets.export import export_hdf5
+    out = tmp_path / "b.hdf5"
+    export_hdf5(gen_dataset, out, task="B", splits=("test500",), limit=2, progress=False)
+    with h5py.File(out, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        first = f["data/demo_0"]
+        start, env_index, traj = int(first["states"][0, 0]), int(first.attrs["env"]), int(first.attrs["traj"])
+    assert env_args["type"] == 2 and env_args["env_kwargs"] == {"task": "B", "split": "test500"}
+    code = ("import json, sys, gymnasium as gym\n"
+            "a = json.loads(sys.argv[1])\n"
+            "assert 'dan.eval' not in sys.modules\n"
+            "env = gym.make(a['env_name'], **a['env_kwargs'])\n"
+            "obs, info = env.reset(options={'index': int(sys.argv[2]), 'episode': int(sys.argv[3])})\n"
+            "env.step(0)\n"
+            "print(info['state'], sorted(obs))\n")
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(env_args), str(env_index), str(traj)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[0] == str(start) and "bits" in r.stdout
