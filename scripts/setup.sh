@@ -28,11 +28,12 @@ PY=${PYTHON:-python3}
 stamp=.venv/.danctl-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-    echo "setup: installing danctl and its dependencies into .venv" >&2
+    echo "setup: installing danctl and its dependencies into .venv (a few minutes on a fresh machine;" \
+         "pip's progress follows)" >&2
     # torch is pinned to 2.13.0 in pyproject.toml: the CPU wheel, not a multi-GB CUDA build.
-    .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" 2>&1 \
-        | grep -v "^WARNING: Location" >&2 || true
-    .venv/bin/python -c "import dan, torch, mujoco, zarr" \
+    # Not -q: a silent install of torch, mujoco and the rest looked hung for minutes.
+    .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on -e ".[test]" >&2 || true
+    .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium" \
         || { echo "setup: installation failed" >&2; exit 1; }
     echo "$want" > "$stamp"
 fi
