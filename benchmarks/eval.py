@@ -22,12 +22,14 @@ from pathlib import Path
 from dan.eval.evaluate import EvalConfig, evaluate
 
 
-def one(task: str, policy: str, envs: int, batch: int, workers: int, tmp: Path) -> tuple[float, dict]:
+def one(task: str, policy: str, envs: int, batch: int, workers: int, tmp: Path) -> tuple[float, float, dict]:
+    """(wall s, CPU s of this process, result). CPU time is the fairer figure on a shared machine
+    (with --workers 1 all work is in this process)."""
     cfg = EvalConfig(policy=policy, task=task, envs=envs, batch=batch, workers=workers,
                      out=tmp / f"{task}_{policy}_b{batch}")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = evaluate(cfg)
-    return time.perf_counter() - t0, res
+    return time.perf_counter() - t0, time.process_time() - c0, res
 
 
 def main() -> None:
@@ -42,18 +44,21 @@ def main() -> None:
     report = {"envs": a.envs, "policy": a.policy, "batch": a.batch, "workers": a.workers, "tasks": {}}
     with tempfile.TemporaryDirectory() as d:
         for task in a.tasks:
-            t_ours, r_ours = one(task, a.policy, a.envs, a.batch, a.workers, Path(d))
-            t_base, r_base = one(task, a.policy, a.envs, 1, a.workers, Path(d))
+            t_ours, c_ours, r_ours = one(task, a.policy, a.envs, a.batch, a.workers, Path(d))
+            t_base, c_base, r_base = one(task, a.policy, a.envs, 1, a.workers, Path(d))
             same = r_ours.rows == r_base.rows
             s = r_ours.summary
             steps = sum(r["steps"] for r in r_ours.rows)
-            row = {"lockstep_s": t_ours, "one_at_a_time_s": t_base, "speedup": t_base / t_ours, "same_episodes": same,
+            row = {"lockstep_s": t_ours, "one_at_a_time_s": t_base, "speedup": t_base / t_ours,
+                   "lockstep_cpu_s": c_ours, "one_at_a_time_cpu_s": c_base, "cpu_speedup": c_base / c_ours,
+                   "same_episodes": same,
                    "steps": steps, "frames_rendered": s["frames_rendered"],
                    "success_rate": s["success_rate"]["value"], "mean_discounted_return": s["mean_discounted_return"]["value"]}
             report["tasks"][task] = row
             print(f"task {task} ({a.policy}, {a.envs} envs, {steps} steps, {s['frames_rendered']} frames): "
-                  f"lockstep batch {a.batch}: {t_ours:.1f} s; one env at a time: {t_base:.1f} s; "
-                  f"ratio {t_base / t_ours:.2f}x; identical episodes: {same}; success {100 * row['success_rate']:.1f}%",
+                  f"lockstep batch {a.batch}: {t_ours:.1f} s wall ({c_ours:.1f} s CPU); one env at a time: {t_base:.1f} s "
+                  f"wall ({c_base:.1f} s CPU); ratio {t_base / t_ours:.2f}x wall, {c_base / c_ours:.2f}x CPU; "
+                  f"identical episodes: {same}; success {100 * row['success_rate']:.1f}%",
                   flush=True)
     if a.out:
         a.out.write_text(json.dumps(report, indent=2) + "\n")
