@@ -40,7 +40,7 @@ from gymnasium.vector.utils import batch_space
 
 from dan.errors import DanError
 from dan.sim import GAMMA, MAX_STEPS, NavBatch, TaskSpec, env_episodes, front_cells, state_xyt, task_spec
-from dan.worldgen import SPLIT_SIZES, World, split_seed
+from dan.worldgen import SPLIT_SIZES, World
 
 ENV_ID = "dan/Maze-v0"
 N = 19                     # grid size of every generated world
@@ -62,8 +62,12 @@ def observation_space(task: TaskSpec, n: int = N) -> spaces.Dict:
 
 
 def check_split(split: str, root_seed: int = 0) -> int | None:
-    """Validate ``split`` (DanError naming the choices); its fixed size or None."""
-    split_seed(split, 0, root_seed)
+    """Validate ``split`` and ``root_seed`` (DanError naming the choices); the split's fixed size or None.
+    (Indices are checked where episodes are drawn: ``dan.sim.env_episodes``.)"""
+    if split not in SPLIT_SIZES:
+        raise DanError(f"unknown split {split!r}; choose one of {', '.join(SPLIT_SIZES)}")
+    if root_seed < 0:
+        raise DanError(f"seed must be non-negative, got {root_seed}")
     return SPLIT_SIZES[split]
 
 
@@ -251,7 +255,6 @@ class MazeEnv(gym.Env):
         options = options or {}
         if "index" in options:
             i, k = np.array([int(options["index"])]), np.array([int(options.get("episode", 0))])
-            split_seed(self.split, int(i[0]), self._engine.root_seed)
         else:
             i, k = _draw(self.np_random, self.split, self.n_envs, self.episodes_per_env, 1)
         self._engine.load(i, k)
@@ -324,8 +327,6 @@ class MazeVectorEnv(VectorEnv):
             k = np.asarray(options.get("episode", np.zeros_like(i)), np.int64).reshape(-1)
             if i.shape != (self.num_envs,) or k.shape != (self.num_envs,):
                 raise DanError(f"reset options index and episode must have {self.num_envs} entries each")
-            for v in np.unique(i):
-                split_seed(self.split, int(v), self._engine.root_seed)
         else:
             i, k = _draw(self.np_random, self.split, self.n_envs, self.episodes_per_env, self.num_envs)
         self._engine.load(i, k)
