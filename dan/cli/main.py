@@ -34,12 +34,27 @@ def _register() -> None:
 _register()
 
 
-def main() -> None:
+def _fail(message: str) -> None:
+    print(f"danctl: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run ``danctl``; a user's mistake, whoever finds it, is one line on stderr and exit 2."""
     try:
-        app()
+        rc = app(args=argv, prog_name="danctl", standalone_mode=False)
     except DanError as e:
-        print(f"danctl: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        _fail(str(e))
+    except typer.TyperException as e:  # the argument parser's own findings: a bad value, an unknown option
+        ctx = getattr(e, "ctx", None)
+        if type(e).__name__ == "NoArgsIsHelpError":  # a bare `danctl` or `danctl show`: the help, as before
+            print(e.format_message(), file=sys.stderr)
+            sys.exit(2)
+        where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        _fail(" ".join(e.format_message().split()) + where)
+    except typer.Abort:
+        _fail("aborted")
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":
