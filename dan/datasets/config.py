@@ -17,6 +17,30 @@ from dan.worldgen import SPLIT_SIZES, WorldConfig
 
 EXPERTS = ("pomdp", "qmdp")
 
+# Bounds on every numeric option, checked before anything is written (issue 9). Each says what
+# it protects: what the schema can store, or what one machine can do without failing mid-run.
+MAX_ENVS = 100_000            # train or val: 10x the paper's 10k (~7 h on 2 cores, ~40 GiB with images)
+MAX_TRAJ_PER_ENV = 100        # the paper uses 5; a worker's time and memory grow linearly with it
+MAX_SHARD_ENVS = 1_000
+MAX_TRAJ_PER_SHARD = 2_000    # shard_envs x traj_per_env: a worker holds its whole shard, ~1.7 MiB a
+                              # trajectory with images (950 MiB at 100 x 5, README) -> ~3.5 GiB here
+MAX_TOTAL_TRAJ = 1_000_000    # all splits: the index holds 3 rows a trajectory in memory while written
+MAX_STEPS_BOUND = 10_000      # a trajectory's step limit (the paper's 238)
+MAX_SEED = 2**63 - 1          # seeds are stored as int64 (envs/seed, index seed_root)
+WORKERS_PER_CORE = 4          # more processes than this only contend (each holds a renderer, ~1 GiB)
+MAX_GAP = 1.0                 # --gap is a fraction of |lower bound|
+
+
+def _int_in(name: str, v, lo: int, hi: int, why: str = "") -> None:
+    """One line naming the option unless ``lo <= v <= hi`` for a true int (bool is not one)."""
+    flag = f"--{name.replace('_', '-')}"
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise DanError(f"{flag} must be an integer, got {v!r}")
+    if v < lo:
+        raise DanError(f"{flag} must be {'a positive integer' if lo == 1 else f'at least {lo}'}, got {v}")
+    if v > hi:
+        raise DanError(f"{flag} must be at most {hi}{f' ({why})' if why else ''}, got {v}")
+
 
 @dataclass(frozen=True)
 class GenConfig:
@@ -41,20 +65,32 @@ class GenConfig:
     d_bounds: bool = False                 # Task D: also solve at b0 for bounds (~40 % of its time; training needs none)
 
     def validate(self) -> None:
-        for name in ("envs", "traj_per_env", "shard_envs", "max_steps", "test"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise DanError(f"--{name.replace('_', '-')} must be a positive integer, got {v!r}")
-        if self.val is not None and (not isinstance(self.val, int) or self.val < 1):
-            raise DanError(f"--val must be a positive integer, got {self.val!r}")
-        if self.test > SPLIT_SIZES["test500"]:
-            raise DanError(f"--test must be at most {SPLIT_SIZES['test500']} (test500 has 500 worlds), got {self.test}")
+        _int_in("envs", self.envs, 1, MAX_ENVS, "10x the paper's dataset")
+        if self.val is not None:
+            _int_in("val", self.val, 1, MAX_ENVS, "10x the paper's dataset")
+        _int_in("test", self.test, 1, SPLIT_SIZES["test500"], "test500 has 500 worlds")
+        _int_in("traj_per_env", self.traj_per_env, 1, MAX_TRAJ_PER_ENV, "the paper uses 5")
+        _int_in("shard_envs", self.shard_envs, 1, MAX_SHARD_ENVS)
+        _int_in("max_steps", self.max_steps, 1, MAX_STEPS_BOUND, f"the paper's episodes are {MAX_STEPS} steps")
+        _int_in("seed", self.seed, 0, MAX_SEED, "seeds are stored as int64")
+        if self.shard_envs * self.traj_per_env > MAX_TRAJ_PER_SHARD:
+            raise DanError(f"--shard-envs x --traj-per-env must be at most {MAX_TRAJ_PER_SHARD} (a worker holds "
+                           f"its whole shard in memory), got {self.shard_envs} x {self.traj_per_env}; "
+                           f"lower --shard-envs")
+        n_traj = sum(self.split_sizes().values()) * self.traj_per_env
+        if n_traj > MAX_TOTAL_TRAJ:
+            raise DanError(f"at most {MAX_TOTAL_TRAJ} trajectories fit one dataset's index, got {n_traj} "
+                           f"(envs + val + test) x traj-per-env")
         if self.expert not in EXPERTS:
             raise DanError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
-        if self.workers != "auto" and (not isinstance(self.workers, int) or self.workers < 1):
-            raise DanError(f"--workers must be a positive integer or 'auto', got {self.workers!r}")
-        if self.seed < 0:
-            raise DanError(f"--seed must be non-negative, got {self.seed}")
+        if self.workers != "auto":
+            _int_in("workers", self.workers, 1, WORKERS_PER_CORE * (os.cpu_count() or 1),
+                    f"{WORKERS_PER_CORE} per core of this machine")
+        if not isinstance(self.images, bool):
+            raise DanError(f"images must be true or false, got {self.images!r}")
+        eps = self.solver.epsilon
+        if not (isinstance(eps, (int, float)) and not isinstance(eps, bool) and 0 < eps <= MAX_GAP):
+            raise DanError(f"--gap must be in (0, {MAX_GAP:g}] (a fraction of |lower bound|), got {eps!r}")
         self.world.validate()
         self.belief.validate()
         self.solver.validate()

@@ -36,6 +36,9 @@ from dan.sim.tasks import IMAGE_KINDS, TASK_SPECS, TRAJ_KINDS  # noqa: F401  (re
 
 SCHEMA_VERSION: tuple[int, int] = (1, 0)
 FORMAT_NAME = "danctl-dataset"
+# Old major version -> the script that converts it to this one (LeRobot's convert_dataset_*); a
+# refusal names only a script listed here, and a test checks each exists. v1 is the first schema.
+MIGRATIONS: dict[int, str] = {}
 
 CONFIG_PATH = "meta/config.json"
 INFO_PATH = "meta/info.json"
@@ -136,16 +139,18 @@ def check_compatible(info: dict, where: str = "dataset") -> None:
     if not isinstance(info, dict) or info.get("format") != FORMAT_NAME:
         raise DanError(f"{where} is not a danctl dataset (meta/info.json has no format {FORMAT_NAME!r})")
     version = info.get("schema_version")
-    if not (isinstance(version, list) and len(version) == 2 and all(isinstance(v, int) for v in version)):
-        raise DanError(f"{where}: meta/info.json has a malformed schema_version {version!r}")
+    # type(v) is int: JSON true is a Python bool, which isinstance(., int) would let through.
+    if not (isinstance(version, list) and len(version) == 2 and all(type(v) is int and v >= 0 for v in version)):
+        raise DanError(f"{where}: meta/info.json has a malformed schema_version {version!r} (want [major, minor])")
     major, minor = version
     if major > SCHEMA_VERSION[0]:
         raise DanError(f"{where} has schema v{major}.{minor} but this danctl reads v{SCHEMA_VERSION[0]}.x; "
                        f"upgrade danctl to read it")
     if major < SCHEMA_VERSION[0]:
+        how = (f"convert it with {MIGRATIONS[major]} or regenerate it" if major in MIGRATIONS
+               else f"no converter from v{major} exists; regenerate it")
         raise DanError(f"{where} has schema v{major}.{minor} but this danctl reads v{SCHEMA_VERSION[0]}.x; "
-                       f"convert it with scripts/convert_dataset_v{major}_to_v{SCHEMA_VERSION[0]}.py "
-                       f"or regenerate it with `danctl gen`")
+                       f"{how} with `danctl gen`")
     if minor > SCHEMA_VERSION[1]:
         # Additive changes only: readable, but say so once.
         import warnings

@@ -87,7 +87,7 @@ def test_unknown_major_version_is_refused(sim_dataset):
         DatasetReader(sim_dataset)
     info["schema_version"] = [0, 3]
     p.write_text(json.dumps(info))
-    with pytest.raises(DanError, match=r"schema v0.3 .* convert it with scripts/convert_dataset_v0_to_v1.py"):
+    with pytest.raises(DanError, match=r"schema v0.3 .* no converter from v0 exists; regenerate it"):
         DatasetReader(sim_dataset)
     info["schema_version"] = [1, 7]  # a newer minor version is additive: readable, with a warning
     p.write_text(json.dumps(info))
