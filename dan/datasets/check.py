@@ -13,45 +13,57 @@ from dan.datasets.writer import tree_checksum
 from dan.errors import DanError
 
 
-def _check_shard(ds: DatasetReader, entry: dict, episodes: dict[str, np.ndarray]) -> str | None:
+def _decodes(ds: DatasetReader, split: str, shard: int, path: str, n_rows: int) -> None:
+    """Decode every chunk of one array (through the reader: damage is a DanError naming the shard).
+
+    The checksum covers the bytes; this covers a damaged chunk whose checksum was remade too.
+    """
+    step = max(1, DECODE_ROWS)
+    for a in range(0, max(1, n_rows), step):
+        ds.read(split, shard, path, slice(a, a + step))
+
+
+DECODE_ROWS = 4096  # rows per read while decoding (images: ~40 MB)
+
+
+def _check_shard(ds: DatasetReader, entry: dict) -> str | None:
     """None if the shard is sound, else why not (one phrase)."""
-    path = ds.root / entry["path"]
+    split, shard = entry["split"], entry["shard"]
+    path = ds._paths[(split, shard)]
     if not path.is_dir():
         return "missing"
     digest, nbytes, nfiles = tree_checksum(path)
     if digest != entry["sha256"]:
         return f"checksum mismatch ({nfiles} files, {nbytes} bytes; manifest: {entry['files']}, {entry['bytes']})"
-    ds._verified.add((entry["split"], entry["shard"]))
+    ds._verified.add((split, shard))
     n = ds.info["grid"]
-    sel = (episodes["split"] == entry["split"]) & (episodes["shard"] == entry["shard"])
     n_env = entry["env_stop"] - entry["env_start"]
-    g = ds.shard(entry["split"], entry["shard"])
     for name, spec in ds.info["features"].items():
         if not name.startswith("envs/"):
             continue
-        if name not in g:
+        meta = ds.array_meta(split, shard, name)
+        if meta is None:
             return f"{name} is missing"
-        arr = g[name]
-        if str(arr.dtype) != spec["dtype"] or tuple(arr.shape) != (n_env, *spec["shape"]):
-            return f"{name} has shape {arr.shape} {arr.dtype}, expected {(n_env, *spec['shape'])} {spec['dtype']}"
-    if not np.array_equal(g["envs/env_index"][...], np.arange(entry["env_start"], entry["env_stop"])):
+        want = ((n_env, *spec["shape"]), spec["dtype"])
+        if meta != want:
+            return f"{name} has shape {meta[0]} {meta[1]}, expected {want[0]} {want[1]}"
+        _decodes(ds, split, shard, name, n_env)
+    if not np.array_equal(ds.read(split, shard, "envs/env_index"), np.arange(entry["env_start"], entry["env_stop"])):
         return "envs/env_index disagrees with the manifest's env range"
     for kind in TRAJ_KINDS:
-        rows = np.flatnonzero(sel & (episodes["task"] == kind))
-        if len(rows) != n_env * ds.info["traj_per_env"]:
-            return f"index has {len(rows)} {kind} episodes, expected {n_env * ds.info['traj_per_env']}"
-        ends = ds.read(entry["split"], entry["shard"], f"{kind}/meta/episode_ends")
-        lengths = episodes["length"][rows]
-        if not np.array_equal(ends, np.cumsum(lengths)) or not np.array_equal(episodes["offset"][rows], ends - lengths):
-            return f"{kind} episode ends disagree with the index"
+        ds.shard_rows(split, shard, kind)  # the index's rows equal the shard's own episode table
+        ends = ds.read(split, shard, f"{kind}/meta/episode_ends")
         features = dict(step_features(n))
         if ds.has_images(kind):
             features["image"] = None
         for name, f in features.items():
-            arr = g[f"{kind}/data/{name}"]
+            meta = ds.array_meta(split, shard, f"{kind}/data/{name}")
             shape = (int(ends[-1]), *(IMAGE_SHAPE if f is None else f.shape))
-            if tuple(arr.shape) != shape or (f is not None and str(arr.dtype) != f.dtype):
-                return f"{kind}/data/{name} has shape {arr.shape} {arr.dtype}, expected {shape}"
+            dtype = "uint8" if f is None else f.dtype
+            if meta != (shape, dtype):
+                got = "missing" if meta is None else f"shape {meta[0]} {meta[1]}"
+                return f"{kind}/data/{name} is {got}, expected {shape} {dtype}"
+            _decodes(ds, split, shard, f"{kind}/data/{name}", shape[0])
         if int(ends[-1]) != entry["n_steps"][kind]:
             return f"{kind} has {int(ends[-1])} steps, manifest says {entry['n_steps'][kind]}"
     return None
@@ -74,9 +86,9 @@ def check_dataset(root: str | Path, progress: bool = True) -> dict:
     bad = []
     for entry in tqdm(ds.info["shards"], desc="check", unit="shard", disable=not progress):
         try:
-            why = _check_shard(ds, entry, ep)
+            why = _check_shard(ds, entry)
         except DanError as e:
-            why = str(e)
+            why = str(e).removeprefix(f"{ds.root}: ")
         if why:
             bad.append(f"{entry['path']}: {why}")
     if bad:

@@ -26,11 +26,44 @@ import numpy as np
 from tqdm import tqdm
 
 from dan.datasets.reader import DatasetReader
-from dan.datasets.schema import TMP_PREFIX
+from dan.datasets.schema import IMAGE_SHAPE, TMP_PREFIX, env_features, step_features
 from dan.errors import DanError
 from dan.sim.tasks import task_spec
 
 FORMATS = ("hdf5",)
+
+
+def _load_block(ds: DatasetReader, split: str, shard: int, kind: str, with_image: bool) -> dict[str, np.ndarray]:
+    """One shard's arrays for export, checked before use: the index rows against the shard's own
+    episode table, every array's shape against the schema, and the values used as indices in range.
+
+    A dataset may come from elsewhere with a consistent checksum; a bad row or value here would
+    otherwise be an IndexError or, worse, silently wrong data in the HDF5 file.
+    """
+    ds.shard_rows(split, shard, kind)
+    entry = ds._entry(split, shard)
+    n, K = ds.info["grid"], ds.info["traj_per_env"]
+    n_env, n_steps = entry["env_stop"] - entry["env_start"], entry["n_steps"][kind]
+    steps = step_features(n)
+    want = {k: (n_steps, *steps[k].shape) for k in ("state", "next_state", "action", "reward", "bits_all",
+                                                     "bits_walls")}
+    if with_image:
+        want["image"] = (n_steps, *IMAGE_SHAPE)
+    envf = env_features(n, K, 1, 1)
+    block = {k: ds.read(split, shard, f"{kind}/data/{k}") for k in want}
+    for k in ("occupied", "walls", "goal", "init_belief"):
+        want[f"env_{k}"] = (n_env, *envf[k].shape)
+        block[f"env_{k}"] = ds.read(split, shard, f"envs/{k}")
+    for k, shape in want.items():
+        if block[k].shape != shape:
+            raise DanError(f"{ds.root}: shard {split}/{shard} array {k.removeprefix('env_')} has shape "
+                           f"{block[k].shape}, expected {shape}; run `danctl check {ds.root}`")
+    for k, hi in (("action", 4), ("state", 4 * n * n), ("next_state", 4 * n * n), ("env_goal", n)):
+        v = block[k]
+        if v.size and (v.min() < 0 or v.max() >= hi):
+            raise DanError(f"{ds.root}: shard {split}/{shard} has {k.removeprefix('env_')} values outside "
+                           f"0..{hi - 1}; run `danctl check {ds.root}`")
+    return block
 
 
 def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tuple[str, ...] = ("train", "val"),
@@ -63,12 +96,7 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                 split, shard = str(ep["split"][r]), int(ep["shard"][r])
                 if (split, shard) not in cache:
                     cache.clear()  # rows come shard by shard: keep one decoded shard
-                    keys = ["state", "next_state", "action", "reward", "bits_all", "bits_walls"]
-                    keys += ["image"] if with_image else []
-                    block = {k: ds.read(split, shard, f"{spec.traj_kind}/data/{k}") for k in keys}
-                    for k in ("occupied", "walls", "goal", "init_belief"):
-                        block[f"env_{k}"] = ds.read(split, shard, f"envs/{k}")
-                    cache[(split, shard)] = block
+                    cache[(split, shard)] = _load_block(ds, split, shard, spec.traj_kind, with_image)
                 b = cache[(split, shard)]
                 a, T = int(ep["offset"][r]), int(ep["length"][r])
                 sl = slice(a, a + T)

@@ -55,6 +55,13 @@ TMP_PREFIX = ".tmp-"          # in-progress shards: shards/{split}/.tmp-shard-xx
 TASK_TO_KIND: dict[str, str] = {t: s.traj_kind for t, s in TASK_SPECS.items()}
 IMAGE_SHAPE: tuple[int, int, int] = (40, 80, 3)  # (height, width, RGB)
 
+# What a shard's zarr metadata may name (reader.py refuses anything else before zarr parses it):
+# the writer's codec chain is sharding_indexed(bytes -> blosc; index: bytes -> crc32c). No
+# other codec, no zarr v2 metadata: a dataset is untrusted input, and codecs run code on read.
+ZARR_FORMAT = 3
+CODECS: tuple[str, ...] = ("sharding_indexed", "bytes", "blosc", "crc32c")
+DTYPES: tuple[str, ...] = ("bool", "int8", "int16", "int32", "int64", "uint8", "float32", "float64")
+
 MIN_CHUNK_BYTES = 1 << 20   # >= 1 MB uncompressed per chunk (issue 5), or the whole array
 
 

@@ -121,7 +121,12 @@ def tree_checksum(root: Path) -> tuple[str, int, int]:
     """(sha256 hex, total bytes, file count) over every file under ``root``, in sorted order."""
     h = hashlib.sha256()
     total = count = 0
-    files = sorted(p for p in Path(root).rglob("*") if p.is_file())
+    entries = list(Path(root).rglob("*"))
+    for p in entries:  # a link could make the checksum (and later reads) cover files outside the shard
+        if p.is_symlink():
+            raise DanError(f"{root}: {p.relative_to(root).as_posix()} is a symbolic link; a shard holds only "
+                           f"its own files")
+    files = sorted(p for p in entries if p.is_file())
     for p in files:
         rel = p.relative_to(root).as_posix().encode()
         data = p.read_bytes()
