@@ -46,5 +46,12 @@ def gen(
     steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())
     frames = sum(v["n_frames"] for v in info["splits"].values())
     mib = sum(s["bytes"] for s in info["shards"]) / 2**20
+    st = info["stats"]
+    resumed = ""
+    if st["shards_kept_verified"]:  # a resume: say what was trusted, and on what grounds
+        resumed = f"; resumed: {st['shards_kept_verified']} finished shards kept (checksums verified)"
+    if st["shards_rebuilt_damaged"]:
+        resumed += (f", {len(st['shards_rebuilt_damaged'])} damaged shard(s) rebuilt "
+                    f"({', '.join(st['shards_rebuilt_damaged'])})")
     print(f"wrote {out}: envs {splits}; {steps} steps, {frames} frames, {len(info['shards'])} shards, "
-          f"{mib:.1f} MiB in {info['stats']['wall_s_last_run']:.1f} s")
+          f"{mib:.1f} MiB in {st['wall_s_last_run']:.1f} s{resumed}")

@@ -9,6 +9,7 @@ So the bytes are identical whatever ``--workers`` is (tested).
 from __future__ import annotations
 
 import atexit
+import ctypes
 import errno
 import fcntl
 import json
@@ -16,6 +17,7 @@ import os
 import resource
 import shutil
 import signal
+import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -29,26 +31,50 @@ import dan
 from dan.datasets.config import GenConfig, shard_plan
 from dan.datasets.index import write_index
 from dan.datasets.records import EnvData, jsonable, shard_arrays
+from dan.datasets.manifest import confined
 from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PATH, LOCK_PATH, SCHEMA_VERSION,
-                                 SHARD_DIR, TMP_PREFIX, TRAJ_KINDS, done_path, env_features, shard_path,
-                                 step_features)
-from dan.datasets.writer import publish_shard, write_json_atomic
+                                 SHARD_DIR, TMP_PREFIX, TRAJ_KINDS, WORKERS_LOCK_PATH, done_path, env_features,
+                                 shard_path, step_features)
+from dan.datasets.writer import publish_shard, tree_checksum, write_json_atomic
 from dan.errors import DanError
 from dan.expert import ExpertCache, expert_trajectory
 from dan.sim import env_episodes
 from dan.worldgen import CATALOG
 
 # Per-process state of a worker: its renderer (one GL context per worker, created on first
-# use) and the queue its per-env progress goes to (set by the pool initializer).
+# use), the queue its per-env progress goes to, the pid of the gen that started it and its hold
+# on the workers' lock (all set by the pool initializer).
 _RENDERER = None
 _PROGRESS = None
+_PARENT_PID: int | None = None
+_WORKERS_LOCK = None
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _init_worker(queue) -> None:
-    global _PROGRESS
-    _PROGRESS = queue
+def _init_worker(queue, parent_pid: int, workers_lock: str) -> None:
+    global _PROGRESS, _PARENT_PID, _WORKERS_LOCK
+    _PROGRESS, _PARENT_PID = queue, parent_pid
+    # A worker dies with its gen: if only the parent is killed (kill -9 of its pid, not its group),
+    # the kernel kills the workers too, instead of leaving them to publish shards with no lock held.
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    _exit_if_orphaned()  # the parent may have died before prctl took effect
+    # Held shared for the worker's life: a later gen takes it exclusively to know no worker of an
+    # earlier run is still alive (the portable half of the guarantee; prctl is Linux only).
+    _WORKERS_LOCK = open(workers_lock, "a")
+    fcntl.flock(_WORKERS_LOCK, fcntl.LOCK_SH)
     # Ctrl-C: the parent reports it; a worker just stops (its temp shard is cleaned on resume).
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
+
+
+def _exit_if_orphaned() -> None:
+    """In a worker: stop at once if the gen that started it is gone (before writing anything more)."""
+    if _PARENT_PID is not None and os.getppid() != _PARENT_PID:
+        os._exit(1)
 
 
 def _renderer():
@@ -90,6 +116,7 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
     t0 = time.perf_counter()
     envs = []
     for i in range(start, stop):
+        _exit_if_orphaned()
         envs.append(build_env(cfg, split, i))
         if _PROGRESS is not None:  # per-env progress for the parent's bar
             imgs = envs[-1].images
@@ -101,6 +128,7 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
     n_frames = sum(len(p) for k in IMAGE_KINDS for p in arrays.get(f"{k}/data/image", []))
     marker = {"config_hash": cfg.identity_hash(), "env_start": start, "env_stop": stop, "n_steps": n_steps,
               "n_frames": n_frames, "episodes": episodes, "envs": env_rows}
+    _exit_if_orphaned()  # never publish for a gen that is gone: its successor may be writing this shard
     marker = publish_shard(Path(root), split, shard, arrays, attrs, marker)
     marker["stats"] = {"build_s": t_build, "total_s": time.perf_counter() - t0,
                        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -139,39 +167,82 @@ def _prepare_dir(cfg: GenConfig) -> Path:
 
 
 def _marker_ok(root: Path, split: str, shard: int, cfg_hash: str) -> dict | None:
-    """The shard's marker if it is finished (marker present, same config, files as recorded)."""
-    mpath = root / done_path(split, shard)
+    """The shard's marker if it is finished: marker present, same config, and the files' sha256
+    equal to the marker's (a shard damaged after it was finished is redone, not trusted)."""
+    mpath = confined(root, done_path(split, shard))
     try:
         marker = json.loads(mpath.read_text())
     except (OSError, ValueError):
         return None
-    d = root / shard_path(split, shard)
-    if marker.get("config_hash") != cfg_hash or not d.is_dir():
+    d = confined(root, shard_path(split, shard))
+    if (not isinstance(marker, dict) or marker.get("config_hash") != cfg_hash or not d.is_dir()
+            or marker.get("path") != shard_path(split, shard)):
         return None
     files = [p for p in d.rglob("*") if p.is_file()]
     if len(files) != marker.get("files") or sum(p.stat().st_size for p in files) != marker.get("bytes"):
         return None
+    if tree_checksum(d)[0] != marker.get("sha256"):
+        marker["damaged"] = True
     return marker
 
 
-def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> dict[tuple[str, int], dict]:
-    """Remove temp dirs and unmarked shards; return the markers of finished shards."""
+def _remove(root: Path, p: Path) -> None:
+    """Remove a stale temp or unfinished shard; one line if something keeps writing into it."""
+    for attempt in range(5):
+        try:
+            if p.is_symlink() or not p.is_dir():
+                p.unlink(missing_ok=True)  # a link is removed, never followed
+            else:
+                shutil.rmtree(p)
+            return
+        except FileNotFoundError:
+            return
+        except OSError:  # ENOTEMPTY: a dying writer's last files landed while we removed it
+            time.sleep(0.2 * (attempt + 1))
+    raise DanError(f"cannot remove {p.relative_to(root).as_posix()} under {root}: another process keeps "
+                   f"writing into it; stop it and rerun the same command")
+
+
+def _no_live_workers(root: Path) -> None:
+    """Refuse to start while a worker of an earlier gen on ``root`` is still alive.
+
+    Workers hold the workers' lock shared for their lives; they die with their parent (Linux),
+    so a short wait covers one killed a moment ago.
+    """
+    with open(root / WORKERS_LOCK_PATH, "a") as f:
+        for _ in range(20):
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(f, fcntl.LOCK_UN)
+                return
+            except BlockingIOError:
+                time.sleep(0.25)
+    raise DanError(f"worker processes of an earlier `danctl gen` are still writing {root}; stop them "
+                   f"(`fuser -k {root / WORKERS_LOCK_PATH}`) and rerun the same command")
+
+
+def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> tuple[dict[tuple[str, int], dict], list[str]]:
+    """Remove temp dirs, unmarked and damaged shards; return the finished shards' markers and
+    the paths of the damaged ones (finished once, their bytes changed since: rebuilt)."""
     for split in cfg.split_sizes():
-        d = root / SHARD_DIR.format(split=split)
+        d = confined(root, SHARD_DIR.format(split=split))
         d.mkdir(parents=True, exist_ok=True)
         for p in d.iterdir():
             if p.name.startswith(TMP_PREFIX):
-                shutil.rmtree(p) if p.is_dir() else p.unlink()
-    done = {}
+                _remove(root, p)
+    done, damaged = {}, []
     h = cfg.identity_hash()
     for split, shard, _, _ in plan:
+        final = confined(root, shard_path(split, shard))  # a shard replaced by a link: one line
         m = _marker_ok(root, split, shard, h)
-        if m is not None:
+        if m is not None and not m.get("damaged"):
             done[(split, shard)] = m
-        else:
-            (root / done_path(split, shard)).unlink(missing_ok=True)
-            shutil.rmtree(root / shard_path(split, shard), ignore_errors=True)
-    return done
+            continue
+        if m is not None:
+            damaged.append(shard_path(split, shard))
+        _remove(root, root / done_path(split, shard))
+        _remove(root, final)
+    return done, damaged
 
 
 def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
@@ -189,7 +260,7 @@ def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
             _PROGRESS = None
         return
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(queue,)) as pool:
+                             initargs=(queue, os.getpid(), str(root / WORKERS_LOCK_PATH))) as pool:
         futures = {pool.submit(build_shard, identity, str(root), *job) for job in todo}
         try:
             while futures:
@@ -238,8 +309,12 @@ def generate(cfg: GenConfig) -> dict:
 def _generate_locked(cfg: GenConfig, root: Path) -> dict:
     t0 = time.perf_counter()
     plan = shard_plan(cfg)
-    done = _clean_unfinished(root, cfg, plan)
+    _no_live_workers(root)  # before touching temp shards: none may still be written into
+    done, damaged = _clean_unfinished(root, cfg, plan)
     todo = [job for job in plan if (job[0], job[1]) not in done]
+    kept = len(done)
+    if todo:  # a finished dataset that lost or damaged a shard is unfinished until it is rebuilt
+        _remove(root, root / INFO_PATH)
     total_envs = sum(b - a for _, _, a, b in plan)
     resumed = sum(b - a for s, i, a, b in plan if (s, i) in done)
     frames = 0
@@ -264,7 +339,7 @@ def _generate_locked(cfg: GenConfig, root: Path) -> dict:
     markers = [done[(s, i)] for s, i, _, _ in plan]
     return finalize(cfg, root, markers, {
         "wall_s_last_run": time.perf_counter() - t0, "envs_built_last_run": total_envs - resumed,
-        "frames_built_last_run": frames,
+        "frames_built_last_run": frames, "shards_kept_verified": kept, "shards_rebuilt_damaged": damaged,
         "peak_rss_mb_max": max((s.get("peak_rss_mb", 0.0) for s in stats), default=None)})
 
 

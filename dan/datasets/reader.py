@@ -53,6 +53,8 @@ class DatasetReader:
         self._paths = {key: confined(self.root, s["path"]) for key, s in self._shards.items()}
         self._verified: set[tuple[str, int]] = set()
         self._vetted: set[tuple[str, int]] = set()
+        self._groups: dict[tuple[str, int], zarr.Group] = {}  # opened once per process
+        self._arrays: dict[tuple[str, int, str], zarr.Array | None] = {}
 
     # --- index ------------------------------------------------------------------------
     def _table(self, rel: str, schema: pa.Schema) -> dict[str, np.ndarray]:
@@ -143,38 +145,39 @@ class DatasetReader:
                 raise DanError(f"{self.root}: shard {entry['path']} is missing; run `danctl check {self.root}`")
             vet_shard_metadata(path, f"{self.root}: shard {entry['path']}")
             self._vetted.add(key)
-        try:
-            return zarr.open_group(str(path), mode="r", zarr_format=ZARR_FORMAT)
-        except Exception as e:  # zarr raises several types on damaged metadata
-            raise DanError(f"{self.root}: shard {split}/{index} cannot be opened ({type(e).__name__}); "
-                           f"run `danctl check`") from None
+        if key not in self._groups:
+            try:
+                self._groups[key] = zarr.open_group(str(path), mode="r", zarr_format=ZARR_FORMAT)
+            except Exception as e:  # zarr raises several types on damaged metadata
+                raise DanError(f"{self.root}: shard {split}/{index} cannot be opened ({type(e).__name__}); "
+                               f"run `danctl check`") from None
+        return self._groups[key]
+
+    def _array(self, split: str, index: int, path: str) -> zarr.Array | None:
+        """The opened array (cached per process), None if the shard has no such array."""
+        key = (split, index, path)
+        if key not in self._arrays:
+            g = self.shard(split, index)
+            try:
+                arr = g.get(path)
+            except Exception as e:
+                raise DanError(f"{self.root}: shard {split}/{index} array {path} is damaged ({type(e).__name__}); "
+                               f"run `danctl check`") from None
+            self._arrays[key] = arr if isinstance(arr, zarr.Array) else None
+        return self._arrays[key]
 
     def array_meta(self, split: str, index: int, path: str) -> tuple[tuple[int, ...], str] | None:
         """(shape, dtype) of one array of a shard, None if it has no such array."""
-        g = self.shard(split, index)
-        try:
-            if path not in g:
-                return None
-            arr = g[path]
-            if not isinstance(arr, zarr.Array):
-                return None
-            return tuple(arr.shape), str(arr.dtype)
-        except Exception as e:
-            raise DanError(f"{self.root}: shard {split}/{index} array {path} is damaged ({type(e).__name__}); "
-                           f"run `danctl check`") from None
+        arr = self._array(split, index, path)
+        return None if arr is None else (tuple(arr.shape), str(arr.dtype))
 
     def read(self, split: str, index: int, path: str, sl: slice | None = None) -> np.ndarray:
         """One array (or a row slice of it) of a shard, as numpy: the one way data is read."""
-        g = self.shard(split, index)
+        arr = self._array(split, index, path)
+        if arr is None:
+            raise DanError(f"{self.root}: shard {split}/{index} has no array {path!r}")
         try:
-            arr = g[path]
-            if not isinstance(arr, zarr.Array):
-                raise KeyError(path)
             return arr[...] if sl is None else arr[sl]
-        except KeyError:
-            raise DanError(f"{self.root}: shard {split}/{index} has no array {path!r}") from None
-        except DanError:
-            raise
         except Exception as e:  # zarr: "Stored and computed checksum do not match", blosc errors, ...
             raise DanError(f"{self.root}: shard {split}/{index} array {path} is damaged ({type(e).__name__}); "
                            f"run `danctl check`") from None
@@ -186,6 +189,8 @@ class DatasetReader:
         d = dict(self.__dict__)
         d["_verified"] = set()
         d["_vetted"] = set()
+        d["_groups"] = {}
+        d["_arrays"] = {}
         return d
 
 

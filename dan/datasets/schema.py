@@ -43,6 +43,7 @@ MIGRATIONS: dict[int, str] = {}
 CONFIG_PATH = "meta/config.json"
 INFO_PATH = "meta/info.json"
 LOCK_PATH = "meta/.gen.lock"
+WORKERS_LOCK_PATH = "meta/.gen.workers.lock"   # held shared by every live gen worker process
 EPISODES_INDEX_PATH = "index/episodes.parquet"
 ENVS_INDEX_PATH = "index/envs.parquet"
 SHARD_DIR = "shards/{split}"
