@@ -68,3 +68,33 @@ def sim_env_data(split: str, index: int, n_traj: int = 2, seed: int = 0, max_ste
 def sim_envs():
     """Factory: ``sim_envs(split, start, stop)`` -> list of EnvData."""
     return lambda split="train", start=0, stop=3, **kw: [sim_env_data(split, i, **kw) for i in range(start, stop)]
+
+
+@pytest.fixture
+def danctl(capsys, monkeypatch):
+    """Run ``danctl ARGS`` in this process (no interpreter start-up): (exit code, stdout, stderr)."""
+    import sys
+
+    from dan.cli.main import main
+
+    def run(*args) -> tuple[int, str, str]:
+        capsys.readouterr()
+        monkeypatch.setattr(sys, "argv", ["danctl", *map(str, args)])
+        try:
+            main()
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        out, err = capsys.readouterr()
+        return code, out, err
+    return run
+
+
+def one_error_line(err: str) -> str:
+    """The single ``danctl: error:`` line of a failed command's stderr (progress bars aside)."""
+    assert "Traceback" not in err, err
+    import re
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not re.search(r"\d+%\|", ln)]
+    errors = [ln for ln in lines if ln.startswith("danctl: error: ")]
+    assert len(errors) == 1 and lines[-1] == errors[0], err[-2000:]
+    return errors[0]

@@ -316,3 +316,95 @@ def test_docs_snippet_reads_the_dataset_without_dan(image_dataset):
     code += "assert not any(m == 'dan' or m.startswith('dan.') for m in sys.modules)\n"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/")
     assert r.returncode == 0, r.stderr
+
+
+# --- crash safety with a killed parent, a damaged finished shard, a symlinked shard (issue 9) ---
+
+def _children(pid: int) -> list[int]:
+    """Pids whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:  # a zombie (dead, not yet reaped by whoever adopted it) counts as dead
+        return (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]) != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process tree from /proc")
+def test_parent_only_kill_9_with_2_workers_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
+    root = tmp_path / "orphans"
+    args = [sys.executable, "-m", "dan.cli.main", "gen", "--out", str(root), "--workers", "2", "--no-images",
+            *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items())]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    kids: list[int] = []
+    try:
+        deadline = time.time() + 120
+        # Kill when a worker is mid-publish (its temp shard exists): 2 workers, 4 shards, work left.
+        while not list(root.glob("shards/*/.tmp-*")) and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.01)
+        kids = _children(proc.pid)
+        assert proc.poll() is None and len(kids) >= 2, "the kill should land while the workers run"
+        os.kill(proc.pid, signal.SIGKILL)  # the parent only, not its process group
+        proc.wait()
+        deadline = time.time() + 10
+        while any(_alive(k) for k in kids) and time.time() < deadline:
+            time.sleep(0.05)
+        assert not [k for k in kids if _alive(k)], "workers (and the resource tracker) die with their parent"
+    finally:
+        for k in kids:  # never leave an orphan behind, whatever failed above
+            if _alive(k):
+                os.kill(k, signal.SIGKILL)
+    assert not (root / INFO_PATH).exists()
+    r = _run_cli(*args[3:])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _arrays_digest(root) == _arrays_digest(noimg_w1)
+    assert not list(root.glob("shards/*/.tmp-*"))
+    check_dataset(root, progress=False)
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_resume_catches_a_shard_damaged_after_it_was_finished(noimg_w1, tmp_path, danctl):
+    root = _copy(noimg_w1, tmp_path / "damaged")
+    victim = sorted(p for p in (root / "shards/train/shard-00001.zarr/BC/data/action").rglob("*")
+                    if p.is_file() and p.name != "zarr.json")[0]
+    raw = bytearray(victim.read_bytes())
+    raw[len(raw) // 2] ^= 0x01  # same size, same file count: only the checksum can tell
+    victim.write_bytes(bytes(raw))
+    code, out, err = danctl("gen", "--out", root, "--workers", "1", "--no-images",
+                            *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))
+    assert code == 0, err[-3000:]
+    assert "3 finished shards kept (checksums verified), 1 damaged shard(s) rebuilt " \
+           "(shards/train/shard-00001.zarr)" in out.strip().splitlines()[-1]
+    assert _arrays_digest(root) == _arrays_digest(noimg_w1)
+    check_dataset(root, progress=False)
+
+
+def test_resume_refuses_a_shard_replaced_by_a_symlink(noimg_w1, tmp_path, danctl):
+    from tests.conftest import one_error_line
+
+    root = _copy(noimg_w1, tmp_path / "linked")
+    elsewhere = tmp_path / "elsewhere.zarr"
+    (root / "shards/val/shard-00000.zarr").rename(elsewhere)
+    (root / "shards/val/shard-00000.zarr").symlink_to(elsewhere)
+    before = sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*"))
+    code, _, err = danctl("gen", "--out", root, "--workers", "1", "--no-images",
+                          *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))
+    assert code == 2
+    assert "shards/val/shard-00000.zarr is a symbolic link" in one_error_line(err)
+    assert sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*")) == before  # never followed
