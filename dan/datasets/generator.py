@@ -59,7 +59,9 @@ def _init_worker(queue, parent_pid: int, workers_lock: str) -> None:
     # the kernel kills the workers too, instead of leaving them to publish shards with no lock held.
     if sys.platform.startswith("linux"):
         try:
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+            zero = ctypes.c_ulong(0)  # prctl is variadic: pass the kernel's unsigned longs explicitly
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, ctypes.c_ulong(signal.SIGKILL), zero, zero,
+                                                    zero)
         except (OSError, AttributeError):
             pass
     _exit_if_orphaned()  # the parent may have died before prctl took effect
