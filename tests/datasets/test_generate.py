@@ -408,3 +408,20 @@ def test_resume_refuses_a_shard_replaced_by_a_symlink(noimg_w1, tmp_path, danctl
     assert code == 2
     assert "shards/val/shard-00000.zarr is a symbolic link" in one_error_line(err)
     assert sorted(p.relative_to(elsewhere) for p in elsewhere.rglob("*")) == before  # never followed
+
+
+def test_gen_refuses_while_a_worker_of_an_earlier_run_is_alive(noimg_w1, tmp_path, danctl):
+    """Where no PR_SET_PDEATHSIG kills an orphan, the workers' lock still keeps it from writing beside us."""
+    import fcntl
+
+    from dan.datasets.schema import WORKERS_LOCK_PATH
+    from tests.conftest import one_error_line
+
+    root = _copy(noimg_w1, tmp_path / "orphaned")
+    (root / INFO_PATH).unlink()  # unfinished: a resume would have work to do
+    with open(root / WORKERS_LOCK_PATH, "a") as orphan:
+        fcntl.flock(orphan, fcntl.LOCK_SH)  # what a live worker of an earlier gen holds
+        code, _, err = danctl("gen", "--out", root, "--workers", "1", "--no-images",
+                              *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))
+    assert code == 2 and "worker processes of an earlier `danctl gen` are still writing" in one_error_line(err)
+    assert not (root / INFO_PATH).exists()
