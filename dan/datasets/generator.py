@@ -30,8 +30,8 @@ from tqdm import tqdm
 import dan
 from dan.datasets.config import GenConfig, shard_plan
 from dan.datasets.index import write_index
-from dan.datasets.records import EnvData, jsonable, shard_arrays
 from dan.datasets.manifest import confined
+from dan.datasets.records import EnvData, jsonable, shard_arrays
 from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PATH, LOCK_PATH, SCHEMA_VERSION,
                                  SHARD_DIR, TMP_PREFIX, TRAJ_KINDS, WORKERS_LOCK_PATH, done_path, env_features,
                                  shard_path, step_features)
@@ -169,8 +169,11 @@ def _prepare_dir(cfg: GenConfig) -> Path:
 
 
 def _marker_ok(root: Path, split: str, shard: int, cfg_hash: str) -> dict | None:
-    """The shard's marker if it is finished: marker present, same config, and the files' sha256
-    equal to the marker's (a shard damaged after it was finished is redone, not trusted)."""
+    """The shard's marker if it was finished: marker present, same config, files as recorded.
+
+    Its files are re-hashed too: one whose sha256 differs (damaged after it was finished) comes
+    back with ``damaged`` set, to be rebuilt and reported rather than trusted.
+    """
     mpath = confined(root, done_path(split, shard))
     try:
         marker = json.loads(mpath.read_text())
