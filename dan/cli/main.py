@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> None:
         _fail(" ".join(e.format_message().split()) + where)
     except typer.Abort:
         _fail("aborted")
-    sys.exit(rc if isinstance(rc, int) else 0)
+    sys.exit(rc if isinstance(rc, int) else 0)  # an int here is typer.Exit's code (--help: 0); commands return None
 
 
 if __name__ == "__main__":
