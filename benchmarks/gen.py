@@ -44,10 +44,11 @@ def _breakdown(n: int, solver: SolverConfig) -> dict:
 
     G.expert_trajectory = timed_expert  # measurement only: wraps the real expert
     try:
-        G.build_env(cfg, "train", 10_000)  # warm the renderer and imports
+        renderer = G.ShardBuilder().renderer(cfg)  # one per process, as a gen worker holds it
+        G.build_env(cfg, "train", 10_000, renderer)  # warm the renderer and imports
         t["expert"] = 0.0
         t0 = time.perf_counter()
-        envs = [G.build_env(cfg, "train", i) for i in range(n)]
+        envs = [G.build_env(cfg, "train", i, renderer) for i in range(n)]
         build = time.perf_counter() - t0
     finally:
         G.expert_trajectory = orig

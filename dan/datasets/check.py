@@ -8,7 +8,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dan.datasets.reader import DatasetReader
-from dan.datasets.schema import IMAGE_SHAPE, TRAJ_KINDS, step_features
+from dan.datasets.schema import TRAJ_KINDS, render_settings, step_features
 from dan.datasets.writer import tree_checksum
 from dan.errors import DanError
 
@@ -58,7 +58,7 @@ def _check_shard(ds: DatasetReader, entry: dict) -> str | None:
             features["image"] = None
         for name, f in features.items():
             meta = ds.array_meta(split, shard, f"{kind}/data/{name}")
-            shape = (int(ends[-1]), *(IMAGE_SHAPE if f is None else f.shape))
+            shape = (int(ends[-1]), *(render_settings(ds.info).camera.image_shape if f is None else f.shape))
             dtype = "uint8" if f is None else f.dtype
             if meta != (shape, dtype):
                 got = "missing" if meta is None else f"shape {meta[0]} {meta[1]}"
@@ -107,6 +107,8 @@ def dataset_info(root: str | Path) -> dict:
            "seed": ds.info["config"]["seed"], "images": ds.info["images"],
            "bytes": sum(s["bytes"] for s in ds.info["shards"]), "files": sum(s["files"] for s in ds.info["shards"]),
            "shards": len(ds.info["shards"]), "splits": {}}
+    rs = render_settings(ds.info)
+    out["camera"] = rs.camera.as_dict() if rs.recorded else None  # None: v1.0, not recorded (v1.0 defaults)
     order = [s for s in ("train", "val", "test500") if s in ds.info["splits"]]  # JSON keys come back sorted
     for split in order + sorted(set(ds.info["splits"]) - set(order)):
         s = ds.info["splits"][split]
@@ -142,6 +144,11 @@ def format_info(info: dict) -> str:
              f"{info['package_version']}, expert {info['expert']}, seed {info['seed']}, images "
              f"{'yes' if info['images'] else 'no'}; {info['shards']} shards, {info['files']} files, "
              f"{info['bytes'] / 2**20:.1f} MiB"]
+    if info["images"]:
+        c = info.get("camera")
+        lines.append(f"  camera: {c['width']} x {c['image_height']}, fovy {c['fovy_deg']}°, pitch {c['pitch_deg']}°, "
+                     f"{c['height']} m up" if c else "  camera: not recorded (schema v1.0: rendered with the v1.0 "
+                     "default camera)")
     for split, s in info["splits"].items():
         lines.append(f"  {split}: {s['envs']} envs, {s['frames']} image frames, {s['bytes'] / 2**20:.1f} MiB")
         for kind, k in s["kinds"].items():

@@ -12,6 +12,7 @@ from typing import Literal
 
 from dan.errors import DanError
 from dan.expert import SolverConfig
+from dan.render.settings import CameraSpec, SceneOptions
 from dan.sim import MAX_STEPS, BeliefConfig
 from dan.worldgen import SPLIT_SIZES, WorldConfig
 
@@ -63,6 +64,8 @@ class GenConfig:
     # the expert's own 0.1 % default; returns differ by < 0.1 % on average (README, performance).
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(epsilon=1e-2))
     d_bounds: bool = False                 # Task D: also solve at b0 for bounds (~40 % of its time; training needs none)
+    camera: CameraSpec = field(default_factory=CameraSpec)    # the robot camera the images are rendered with
+    scene: SceneOptions = field(default_factory=SceneOptions)  # the scene's tessellation and effects
 
     def validate(self) -> None:
         _int_in("envs", self.envs, 1, MAX_ENVS, "10x the paper's dataset")
@@ -94,6 +97,8 @@ class GenConfig:
         self.world.validate()
         self.belief.validate()
         self.solver.validate()
+        self.camera.validate()
+        self.scene.validate()
 
     # --- derived values (one place) --------------------------------------------------
     @property
@@ -115,16 +120,31 @@ class GenConfig:
         return d
 
     def identity_hash(self) -> str:
-        return hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()[:16]
+        # A field added after v1.0 enters the hash only when it differs from the value every
+        # older dataset was built with, so their hashes (in done markers) stay valid on resume.
+        d = {k: v for k, v in self.identity().items() if LEGACY_IDENTITY.get(k, _NONE) != v}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+    @staticmethod
+    def upgrade_identity(d: dict) -> dict:
+        """An identity as stored by any version, with the fields it predates filled in."""
+        return {**LEGACY_IDENTITY, **d}
 
     @classmethod
     def from_identity(cls, d: dict, **overrides) -> "GenConfig":
-        d = dict(d)
+        d = cls.upgrade_identity(d)
         d["world"] = WorldConfig(**d["world"])
         d["belief"] = BeliefConfig(**d["belief"])
         d["solver"] = SolverConfig(**d["solver"])
+        d["camera"] = CameraSpec(**d["camera"])
+        d["scene"] = SceneOptions(**d["scene"])
         d.update(overrides)
         return cls(**d)
+
+
+_NONE = object()
+# Identity fields added in schema v1.1, with the value every v1.0 dataset was built with.
+LEGACY_IDENTITY: dict = {"camera": dataclasses.asdict(CameraSpec()), "scene": dataclasses.asdict(SceneOptions())}
 
 
 def shard_plan(cfg: GenConfig) -> list[tuple[str, int, int, int]]:

@@ -19,6 +19,7 @@ import shutil
 import signal
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
@@ -34,27 +35,58 @@ from dan.datasets.manifest import confined
 from dan.datasets.records import EnvData, jsonable, shard_arrays
 from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PATH, LOCK_PATH, SCHEMA_VERSION,
                                  SHARD_DIR, TMP_PREFIX, TRAJ_KINDS, WORKERS_LOCK_PATH, done_path, env_features,
-                                 shard_path, step_features)
+                                 image_feature, shard_path, step_features)
 from dan.datasets.writer import publish_shard, tree_checksum, write_json_atomic
 from dan.errors import DanError
 from dan.expert import ExpertCache, expert_trajectory
 from dan.sim import env_episodes
 from dan.worldgen import CATALOG
 
-# Per-process state of a worker: its renderer (one GL context per worker, created on first
-# use), the queue its per-env progress goes to, the pid of the gen that started it and its hold
-# on the workers' lock (all set by the pool initializer).
-_RENDERER = None
-_PROGRESS = None
-_PARENT_PID: int | None = None
-_WORKERS_LOCK = None
-
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
+class ShardBuilder:
+    """What one process needs to build shards: where its per-env progress goes, its renderer
+    (one per process, made on first use and remade if the render settings change) and, in a
+    pool worker, the pid of the gen that started it and its hold on the workers' lock."""
+
+    def __init__(self, progress: Callable[[int], None] | None = None, parent_pid: int | None = None):
+        self.progress = progress
+        self.parent_pid = parent_pid
+        self.workers_lock = None
+        self._renderer = None
+        self._settings: tuple | None = None
+
+    def renderer(self, cfg: GenConfig):
+        if self._renderer is None or self._settings != (cfg.camera, cfg.scene):
+            from dan.render import CameraRenderer
+            self.close()
+            self._renderer, self._settings = CameraRenderer(cfg.camera, cfg.scene), (cfg.camera, cfg.scene)
+            atexit.register(self._renderer.close)  # its GL context must be released before interpreter teardown
+        return self._renderer
+
+    def exit_if_orphaned(self) -> None:
+        """In a worker: stop at once if the gen that started it is gone (before writing anything more)."""
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            os._exit(1)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+
+    def build_shard(self, identity: dict, root: str, split: str, shard: int, start: int, stop: int) -> dict:
+        return build_shard(identity, root, split, shard, start, stop, self)
+
+
+# The pool's worker processes each hold one builder, made by the pool initializer: the only
+# process-level state, because a ProcessPoolExecutor hands a worker nothing else between jobs.
+_WORKER_BUILDER: ShardBuilder | None = None
+
+
 def _init_worker(queue, parent_pid: int, workers_lock: str) -> None:
-    global _PROGRESS, _PARENT_PID, _WORKERS_LOCK
-    _PROGRESS, _PARENT_PID = queue, parent_pid
+    global _WORKER_BUILDER
+    builder = _WORKER_BUILDER = ShardBuilder(queue.put, parent_pid)
     # A worker dies with its gen: if only the parent is killed (kill -9 of its pid, not its group),
     # the kernel kills the workers too, instead of leaving them to publish shards with no lock held.
     if sys.platform.startswith("linux"):
@@ -64,28 +96,18 @@ def _init_worker(queue, parent_pid: int, workers_lock: str) -> None:
                                                     zero)
         except (OSError, AttributeError):
             pass
-    _exit_if_orphaned()  # the parent may have died before prctl took effect
+    builder.exit_if_orphaned()  # the parent may have died before prctl took effect
     # Held shared for the worker's life: a later gen takes it exclusively to know no worker of an
     # earlier run is still alive (the portable half of the guarantee; prctl is Linux only).
-    _WORKERS_LOCK = open(workers_lock, "a")
-    fcntl.flock(_WORKERS_LOCK, fcntl.LOCK_SH)
+    builder.workers_lock = open(workers_lock, "a")
+    fcntl.flock(builder.workers_lock, fcntl.LOCK_SH)
     # Ctrl-C: the parent reports it; a worker just stops (its temp shard is cleaned on resume).
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
 
 
-def _exit_if_orphaned() -> None:
-    """In a worker: stop at once if the gen that started it is gone (before writing anything more)."""
-    if _PARENT_PID is not None and os.getppid() != _PARENT_PID:
-        os._exit(1)
-
-
-def _renderer():
-    global _RENDERER
-    if _RENDERER is None:
-        from dan.render import CameraRenderer
-        _RENDERER = CameraRenderer()
-        atexit.register(_RENDERER.close)  # its GL context must be released before interpreter teardown
-    return _RENDERER
+def _build_shard_in_worker(*job) -> dict:
+    assert _WORKER_BUILDER is not None, "runs only in a pool worker made with _init_worker"
+    return _WORKER_BUILDER.build_shard(*job)
 
 
 def padding(cfg: GenConfig) -> tuple[int, int]:
@@ -93,8 +115,9 @@ def padding(cfg: GenConfig) -> tuple[int, int]:
     return cfg.world.furniture_max, max(len(t.rects) for t in CATALOG)
 
 
-def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
-    """World, beliefs, the three kinds of expert trajectories, and their images, of one env."""
+def build_env(cfg: GenConfig, split: str, index: int, renderer=None) -> EnvData:
+    """World, beliefs, the three kinds of expert trajectories, and their images, of one env.
+    ``renderer``: a ``CameraRenderer`` with ``cfg``'s camera to reuse (default: a one-off one)."""
     eps = env_episodes(split, index, cfg.traj_per_env, cfg.seed, cfg.belief, cfg.world)
     world, beliefs, starts = eps.world, eps.beliefs, eps.starts
     cache = ExpertCache(world)  # the world's MDP and set-belief tables, shared by its trajectories
@@ -105,24 +128,30 @@ def build_env(cfg: GenConfig, split: str, index: int) -> EnvData:
     if cfg.images:
         # An image is a function of (world, state): render each distinct state once.
         seen = np.unique(np.concatenate([np.asarray(t.states[:-1]) for k in IMAGE_KINDS for t in trajs[k]]))
-        r = _renderer()
-        r.set_world(world)
-        views = r.render(seen)
+        if renderer is None:
+            from dan.render import render_views
+            views = render_views(world, seen, cfg.camera, cfg.scene)
+        else:
+            renderer.set_world(world)
+            views = renderer.render(seen)
         images = {k: [views[np.searchsorted(seen, np.asarray(t.states[:-1]))] for t in trajs[k]] for k in IMAGE_KINDS}
     return EnvData(split=split, index=index, world=world, beliefs=beliefs, starts=starts, trajs=trajs, images=images)
 
 
-def build_shard(identity: dict, root: str, split: str, shard: int, start: int, stop: int) -> dict:
-    """Build, verify and publish one shard; returns its done marker. Runs in a worker process."""
+def build_shard(identity: dict, root: str, split: str, shard: int, start: int, stop: int,
+                builder: ShardBuilder | None = None) -> dict:
+    """Build, verify and publish one shard; returns its done marker."""
     cfg = GenConfig.from_identity(identity, out=Path(root))
+    builder = builder or ShardBuilder()
+    renderer = builder.renderer(cfg) if cfg.images else None
     t0 = time.perf_counter()
     envs = []
     for i in range(start, stop):
-        _exit_if_orphaned()
-        envs.append(build_env(cfg, split, i))
-        if _PROGRESS is not None:  # per-env progress for the parent's bar
+        builder.exit_if_orphaned()
+        envs.append(build_env(cfg, split, i, renderer))
+        if builder.progress is not None:  # per-env progress for the parent's bar
             imgs = envs[-1].images
-            _PROGRESS.put(sum(len(x) for v in imgs.values() for x in v) if imgs else 0)
+            builder.progress(sum(len(x) for v in imgs.values() for x in v) if imgs else 0)
     t_build = time.perf_counter() - t0
     arrays, attrs, episodes, env_rows = shard_arrays(envs, cfg.traj_per_env, cfg.images, split, shard, *padding(cfg))
     del envs  # their images have moved into ``arrays`` (streamed into the store, piece by piece)
@@ -130,7 +159,7 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
     n_frames = sum(len(p) for k in IMAGE_KINDS for p in arrays.get(f"{k}/data/image", []))
     marker = {"config_hash": cfg.identity_hash(), "env_start": start, "env_stop": stop, "n_steps": n_steps,
               "n_frames": n_frames, "episodes": episodes, "envs": env_rows}
-    _exit_if_orphaned()  # never publish for a gen that is gone: its successor may be writing this shard
+    builder.exit_if_orphaned()  # never publish for a gen that is gone: its successor may be writing this shard
     marker = publish_shard(Path(root), split, shard, arrays, attrs, marker)
     marker["stats"] = {"build_s": t_build, "total_s": time.perf_counter() - t0,
                        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -150,8 +179,8 @@ def _prepare_dir(cfg: GenConfig) -> Path:
         if not cfg_file.is_file():
             raise DanError(f"{root} is not empty and is not a danctl dataset (no {CONFIG_PATH}); choose another --out")
         try:
-            old = json.loads(cfg_file.read_text())["identity"]
-        except (ValueError, KeyError, OSError):
+            old = GenConfig.upgrade_identity(json.loads(cfg_file.read_text())["identity"])
+        except (ValueError, KeyError, OSError, TypeError):
             raise DanError(f"{root}/{CONFIG_PATH} is damaged; delete {root} or choose another --out") from None
         new = jsonable(cfg.identity())
         if old != new:
@@ -254,19 +283,18 @@ def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
     identity = cfg.identity()
     workers = min(cfg.n_workers(), max(1, len(todo)))
     ctx = get_context("spawn")  # fork would copy GL and thread state; spawn is safe everywhere
-    queue = ctx.SimpleQueue() if workers > 1 else _InlineQueue(on_env)
     if workers == 1:
-        global _PROGRESS
-        _PROGRESS = queue
+        builder = ShardBuilder(on_env)
         try:
             for split, shard, a, b in todo:
-                on_done(build_shard(identity, str(root), split, shard, a, b))
+                on_done(builder.build_shard(identity, str(root), split, shard, a, b))
         finally:
-            _PROGRESS = None
+            builder.close()
         return
+    queue = ctx.SimpleQueue()
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(queue, os.getpid(), str(root / WORKERS_LOCK_PATH))) as pool:
-        futures = {pool.submit(build_shard, identity, str(root), *job) for job in todo}
+        futures = {pool.submit(_build_shard_in_worker, identity, str(root), *job) for job in todo}
         try:
             while futures:
                 finished, futures = wait(futures, timeout=0.5, return_when=FIRST_COMPLETED)
@@ -281,13 +309,6 @@ def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
             for f in futures:
                 f.cancel()
             raise
-
-
-class _InlineQueue:
-    """workers=1: progress goes straight to the bar."""
-
-    def __init__(self, on_env):
-        self.put = on_env
 
 
 def generate(cfg: GenConfig) -> dict:
@@ -366,7 +387,8 @@ def manifest(cfg: GenConfig, markers: list[dict]) -> dict:
     for k, f in step_features(n).items():
         features[f"{{kind}}/data/{k}"] = {"dtype": f.dtype, "shape": list(f.shape), "doc": f.doc}
     if cfg.images:
-        features["{BC,D}/data/image"] = {"dtype": "uint8", "shape": [40, 80, 3], "doc": "80 x 40 RGB at s_t"}
+        f = image_feature(cfg.camera)
+        features["{BC,D}/data/image"] = {"dtype": f.dtype, "shape": list(f.shape), "doc": f.doc}
     splits = {}
     for split, n_envs in cfg.split_sizes().items():
         ms = [m for m in markers if m["split"] == split]
@@ -378,5 +400,6 @@ def manifest(cfg: GenConfig, markers: list[dict]) -> dict:
     return {"format": FORMAT_NAME, "schema_version": list(SCHEMA_VERSION), "package_version": dan.__version__,
             "config": jsonable(cfg.identity()), "config_hash": cfg.identity_hash(),
             "images": cfg.images, "image_kinds": list(IMAGE_KINDS) if cfg.images else [],
+            "camera": cfg.camera.as_dict(), "scene": cfg.scene.as_dict(),
             "traj_kinds": list(TRAJ_KINDS), "grid": n, "n_states": 4 * n * n, "traj_per_env": cfg.traj_per_env,
             "splits": splits, "features": features, "shards": shards}

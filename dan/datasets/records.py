@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dan.datasets.schema import IMAGE_KINDS, IMAGE_SHAPE, TRAJ_KINDS, env_features, step_features
+from dan.datasets.schema import IMAGE_KINDS, TRAJ_KINDS, env_features, step_features
 from dan.sim import NavPOMDP
 from dan.worldgen import World
 
@@ -131,7 +131,7 @@ def shard_arrays(envs: list[EnvData], n_traj: int, with_images: bool, split: str
                 cols["unexpected"].append(np.asarray(t.unexpected))
                 if with_images and kind in IMAGE_KINDS:
                     img = e.images[kind][k]
-                    assert img.shape == (T, *IMAGE_SHAPE) and img.dtype == np.uint8, img.shape
+                    assert img.ndim == 4 and img.shape[0] == T and img.shape[-1] == 3 and img.dtype == np.uint8, img.shape
                     images.append(img)
                     e.images[kind][k] = None  # moved into the shard's list of pieces
                 episode_rows.append({

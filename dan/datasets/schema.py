@@ -24,6 +24,9 @@ image), the expert's action values at s_t and Task D's unexpected-obstacle flag.
 
 Version rule (LeRobot's): a minor bump is additive; a major bump means old readers would
 misread. Writers stamp SCHEMA_VERSION; readers refuse an unknown major with one line.
+v1.1 (additive): the manifest records the camera (``CameraSpec``) and scene options the images
+were rendered with; v1.0 datasets lack them and were all rendered with the v1.0 defaults
+(:func:`render_settings` says so).
 """
 
 from __future__ import annotations
@@ -32,9 +35,10 @@ import math
 from dataclasses import dataclass
 
 from dan.errors import DanError
+from dan.render.settings import CAMERA, CameraSpec, SceneOptions
 from dan.sim.tasks import IMAGE_KINDS, TASK_SPECS, TRAJ_KINDS  # noqa: F401  (re-exported: the group names)
 
-SCHEMA_VERSION: tuple[int, int] = (1, 0)
+SCHEMA_VERSION: tuple[int, int] = (1, 1)
 FORMAT_NAME = "danctl-dataset"
 # Old major version -> the script that converts it to this one (LeRobot's convert_dataset_*); a
 # refusal names only a script listed here, and a test checks each exists. v1 is the first schema.
@@ -54,7 +58,7 @@ TMP_PREFIX = ".tmp-"          # in-progress shards: shards/{split}/.tmp-shard-xx
 # The stored groups are the task table's trajectory kinds (dan.sim.tasks; re-exported here
 # because they name the groups of the on-disk layout).
 TASK_TO_KIND: dict[str, str] = {t: s.traj_kind for t, s in TASK_SPECS.items()}
-IMAGE_SHAPE: tuple[int, int, int] = (40, 80, 3)  # (height, width, RGB)
+IMAGE_SHAPE: tuple[int, int, int] = CAMERA.image_shape  # the default camera's (height, width, RGB)
 
 # What a shard's zarr metadata may name (reader.py refuses anything else before zarr parses it):
 # the writer's codec chain is sharding_indexed(bytes -> blosc; index: bytes -> crc32c). No
@@ -98,8 +102,36 @@ def step_features(n: int) -> dict[str, Feature]:
     }
 
 
-# The image: uint8 RGB; byte shuffle is a no-op at typesize 1, zstd alone does the work.
-IMAGE_FEATURE = Feature("uint8", IMAGE_SHAPE, "80 x 40 RGB camera image at s_t", clevel=3, shuffle="noshuffle")
+def image_feature(camera: CameraSpec = CAMERA) -> Feature:
+    """The image of a dataset rendered with ``camera``: uint8 RGB; byte shuffle is a no-op at
+    typesize 1, zstd alone does the work."""
+    h, w, _ = camera.image_shape
+    return Feature("uint8", camera.image_shape, f"{w} x {h} RGB camera image at s_t", clevel=3, shuffle="noshuffle")
+
+
+IMAGE_FEATURE = image_feature()
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How a dataset's images were rendered."""
+
+    camera: CameraSpec
+    scene: SceneOptions
+    recorded: bool      # False: a v1.0 manifest, which predates recording them (the v1.0 defaults)
+
+
+def render_settings(info: dict) -> RenderSettings:
+    """The camera and scene options of a dataset, from its manifest (or config.json identity)."""
+    cam, scene = info.get("camera"), info.get("scene")
+    if cam is None and isinstance(info.get("config"), dict):
+        cam, scene = info["config"].get("camera"), info["config"].get("scene")
+    if cam is None:
+        return RenderSettings(CAMERA, SceneOptions(), recorded=False)
+    try:
+        return RenderSettings(CameraSpec(**cam), SceneOptions(**(scene or {})), recorded=True)
+    except TypeError as e:
+        raise DanError(f"meta/info.json has a malformed camera or scene entry ({e})") from None
 
 EPISODE_META: dict[str, Feature] = {
     "episode_ends": Feature("int64", (), "exclusive end row of each episode in data/*"),

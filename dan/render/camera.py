@@ -11,33 +11,10 @@ two cells ahead up to 1.2 m. ``tests/render/test_camera.py`` checks it by projec
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from dan.render.settings import CAMERA, HEIGHT, WIDTH, CameraSpec  # noqa: F401  (re-exported)
 from dan.worldgen import CELL_SIZE, HEADING_DXY, cell_to_xy
-
-WIDTH, HEIGHT = 80, 40  # SPEC §1: 80 wide, 40 high
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    """The robot camera (ours: chosen so the three observed cells are in view)."""
-
-    height: float = 0.5      # metres above the floor
-    pitch_deg: float = 10.0  # downward tilt
-    fovy_deg: float = 72.0   # vertical field of view
-    width: int = WIDTH
-    image_height: int = HEIGHT
-    znear: float = 0.05      # metres; nothing comes closer than 0.4 m (the robot box margin)
-    zfar: float = 40.0       # metres; beyond the 19 m grid's diagonal
-
-    @property
-    def aspect(self) -> float:
-        return self.width / self.image_height
-
-
-CAMERA = CameraSpec()
 
 
 def camera_pose(x: float, y: float, theta: int, cam: CameraSpec = CAMERA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

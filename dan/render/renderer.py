@@ -261,8 +261,8 @@ class CameraRenderer:
         return img[::-1].copy()
 
 
-def render_views(world: World, states) -> np.ndarray:
-    """uint8 (N, 40, 80, 3): a one-off ``CameraRenderer`` for ``world`` (create, render, close)."""
-    with CameraRenderer() as r:
+def render_views(world: World, states, camera: CameraSpec = CAMERA, options: SceneOptions = SceneOptions()) -> np.ndarray:
+    """uint8 (N, H, W, 3), (40, 80) by default: a one-off ``CameraRenderer`` for ``world``."""
+    with CameraRenderer(camera, options) as r:
         r.set_world(world)
         return r.render(states)

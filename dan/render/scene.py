@@ -14,47 +14,17 @@ MuJoCo's defaults would draw it (shadows off), the benchmark's baseline.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-
 import mujoco
 import numpy as np
 
 from dan.errors import DanError
 from dan.render.furniture import add_furniture
+from dan.render.settings import SceneOptions
 from dan.worldgen import HEADING_DXY, Picture, World
 
 _BUILTIN = {"checker": mujoco.mjtBuiltin.mjBUILTIN_CHECKER, "gradient": mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
             "flat": mujoco.mjtBuiltin.mjBUILTIN_FLAT}
 _RGB_ROLE = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)
-
-
-@dataclass(frozen=True)
-class SceneOptions:
-    """How the scene is tessellated and which effects are on. Defaults: ours, tuned for speed."""
-
-    merge_walls: bool = True   # one box per straight run of wall cells (else one per cell)
-    floor_grid: float = 50.0   # the floor plane's third size: its grid spacing when drawn (m)
-    numquads: int = 1          # <quality numquads>: quads per box face side
-    numslices: int = 10        # <quality numslices>: cylinder/sphere slices
-    numstacks: int = 4         # <quality numstacks>
-    offsamples: int = 0        # multisampling of the off-screen buffer
-    offwidth: int = 640        # off-screen buffer size (camera images use 80 x 40 of it; the
-    offheight: int = 640       # top-down view at most this)
-    texture_size: int = 128    # pixels per side of the procedural floor/wall textures
-
-    def validate(self) -> None:
-        for name in ("numquads", "numslices", "numstacks", "offwidth", "offheight", "texture_size"):
-            if getattr(self, name) < 1:
-                raise DanError(f"scene option {name} must be >= 1, got {getattr(self, name)}")
-        if self.floor_grid <= 0 or self.offsamples < 0:
-            raise DanError("scene options floor_grid must be > 0 and offsamples >= 0")
-
-    @classmethod
-    def mujoco_defaults(cls) -> SceneOptions:
-        """The same scene as MuJoCo would draw it by default: per-cell walls, a 0.1 m floor grid,
-        default tessellation and multisampling (shadows stay off: the benchmark's baseline)."""
-        return replace(cls(), merge_walls=False, floor_grid=0.1, numquads=4, numslices=28, numstacks=16,
-                       offsamples=4)
 
 
 def wall_boxes(walls: np.ndarray, merge: bool = True) -> list[tuple[int, int, int, int]]:

@@ -88,9 +88,12 @@ def test_env_images_do_not_depend_on_what_the_worker_rendered_before():
     from dan.datasets.generator import build_env
 
     cfg = GenConfig(**TOY)
-    first = build_env(cfg, "val", 0).images
-    build_env(cfg, "train", 1)
-    again = build_env(cfg, "val", 0).images
+    from dan.render import CameraRenderer
+
+    with CameraRenderer(cfg.camera, cfg.scene) as r:
+        first = build_env(cfg, "val", 0, r).images
+        build_env(cfg, "train", 1, r)
+        again = build_env(cfg, "val", 0, r).images
     for kind in first:
         for a, b in zip(first[kind], again[kind]):
             assert np.array_equal(a, b)
@@ -425,3 +428,70 @@ def test_gen_refuses_while_a_worker_of_an_earlier_run_is_alive(noimg_w1, tmp_pat
                               *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))
     assert code == 2 and "worker processes of an earlier `danctl gen` are still writing" in one_error_line(err)
     assert not (root / INFO_PATH).exists()
+
+
+# --- the camera is part of a dataset's identity (schema v1.1) ---------------------------------
+
+def test_config_hash_of_default_camera_datasets_is_unchanged():
+    # Recorded before the camera joined the identity (main at 542cb06): older datasets resume.
+    assert GenConfig().identity_hash() == "1640edf10d01cded"
+    assert GenConfig(seed=3).identity_hash() == "0b86ed2e6635a97d"
+    from dan.render import CameraSpec
+
+    assert GenConfig(camera=CameraSpec(pitch_deg=12.0)).identity_hash() != GenConfig().identity_hash()
+
+
+def test_manifest_records_the_camera(image_dataset):
+    from dan.datasets import format_info
+    from dan.datasets.check import dataset_info
+    from dan.datasets.schema import render_settings
+    from dan.render import CAMERA, SceneOptions
+
+    info = json.loads((image_dataset / INFO_PATH).read_text())
+    assert info["schema_version"] == [1, 1] and info["features"]["{BC,D}/data/image"]["shape"] == [40, 80, 3]
+    rs = render_settings(info)
+    assert rs.recorded and rs.camera == CAMERA and rs.scene == SceneOptions()
+    assert "camera: 80 x 40, fovy 72.0°" in format_info(dataset_info(image_dataset))
+
+
+def test_v1_0_dataset_is_readable_says_what_it_lacks_and_resumes(noimg_w1, tmp_path):
+    import shutil
+
+    from dan.datasets import format_info
+    from dan.datasets.check import dataset_info
+    from dan.datasets.schema import CONFIG_PATH, render_settings
+
+    root = tmp_path / "v10"
+    shutil.copytree(noimg_w1, root)
+    info = json.loads((root / INFO_PATH).read_text())
+    info["schema_version"] = [1, 0]
+    for k in ("camera", "scene"):
+        info.pop(k)
+        info["config"].pop(k)
+    (root / INFO_PATH).write_text(json.dumps(info))
+    cfg_json = json.loads((root / CONFIG_PATH).read_text())
+    for k in ("camera", "scene"):
+        cfg_json["identity"].pop(k)
+    (root / CONFIG_PATH).write_text(json.dumps(cfg_json))
+    assert not render_settings(info).recorded
+    check_dataset(root, progress=False)
+    s = dataset_info(root)
+    assert s["camera"] is None
+    markers = {p: p.stat().st_mtime_ns for p in (root / "shards").glob("*/*.done.json")}
+    _gen(root, images=False)  # same config: every shard is kept, none rebuilt
+    assert {p: p.stat().st_mtime_ns for p in markers} == markers
+    assert json.loads((root / INFO_PATH).read_text())["schema_version"] == [1, 1]
+    assert "not recorded" in format_info({**s, "images": True})
+
+
+def test_another_camera_is_another_dataset(tmp_path):
+    from dan.render import CameraSpec
+
+    cam = CameraSpec(width=40, image_height=20)
+    root = tmp_path / "small-cam"
+    generate(GenConfig(envs=1, val=1, test=1, traj_per_env=1, out=root, workers=1, camera=cam))
+    ds = DatasetReader(root)
+    assert ds.shard("train", 0)["BC/data/image"].shape[1:] == (20, 40, 3)
+    check_dataset(root, progress=False)
+    with pytest.raises(DanError, match="differs in: camera"):
+        generate(GenConfig(envs=1, val=1, test=1, traj_per_env=1, out=root, workers=1))
