@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from dan.errors import DanError
+from dan.worldgen import HEADINGS
 
 
 def check_writable(path: Path) -> Path:
@@ -54,7 +55,7 @@ def parse_state(text: str) -> tuple[int, int, int]:
     except ValueError:
         raise DanError(f"state {text!r}: x and y must be integers") from None
     t = parts[2].upper()
-    theta = "ENWS".index(t) if t in ("E", "N", "W", "S") else (int(t) if t.lstrip("-").isdigit() else -1)
+    theta = HEADINGS.index(t) if t in HEADINGS else (int(t) if t.lstrip("-").isdigit() else -1)
     if theta not in range(4):
         raise DanError(f"state {text!r}: theta must be 0..3 or one of E, N, W, S")
     return x, y, theta

@@ -68,8 +68,9 @@ def export_pomdp(split: str = typer.Option("test500", help="train | val | test50
                  out: Path = typer.Option(..., "-o", "--out", help="output .pomdp file")) -> None:
     """Write the POMDP and initial belief that ``solve`` uses, in Cassandra's .pomdp format."""
     from dan.expert.solve import export_pomdp as run
+    from dan.sim import GAMMA
 
     check_writable(out)
     n_states, n_b0 = run(_episode(split, index, episode, belief, seed), out)
     print(f"wrote {out}: {n_states} states ({n_b0} in b0), 4 actions, 8 observations; "
-          "its value at start is 0.99 x ours at b0")
+          f"its value at start is {GAMMA} x ours at b0")

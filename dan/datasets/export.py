@@ -28,6 +28,7 @@ from tqdm import tqdm
 from dan.datasets.reader import DatasetReader
 from dan.datasets.schema import IMAGE_SHAPE, TMP_PREFIX, env_features, step_features
 from dan.errors import DanError
+from dan.sim import state_xyt
 from dan.sim.tasks import task_spec
 
 FORMATS = ("hdf5",)
@@ -106,7 +107,7 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                 obs, nobs = demo.create_group("obs"), demo.create_group("next_obs")
                 for g, st in ((obs, s), (nobs, s1)):
                     g["state"] = st[:, None]
-                    g["state_xyt"] = np.stack([st % n_grid, (st // n_grid) % n_grid, st // n_grid**2], 1)
+                    g["state_xyt"] = np.stack(state_xyt(st, n_grid), 1)
                 # Bits and images exist at stored steps; the next step's are the following row's.
                 for k in ("bits_all", "bits_walls") + (("image",) if with_image else ()):
                     v = b[k][sl]
@@ -119,7 +120,8 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                 demo["rewards"] = b["reward"][sl].astype(np.float32)
                 local = int(ep["local"][r])
                 goal = b["env_goal"][local]
-                demo["dones"] = (((s1 % n_grid) == goal[0]) & (((s1 // n_grid) % n_grid) == goal[1])).astype(np.uint8)
+                x1, y1, _ = state_xyt(s1, n_grid)
+                demo["dones"] = ((x1 == goal[0]) & (y1 == goal[1])).astype(np.uint8)
                 demo["states"] = s[:, None]
                 env = demo.create_group("env")
                 env["occupied"] = b["env_occupied"][local]

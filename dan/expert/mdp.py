@@ -54,9 +54,11 @@ def solve_mdp(pomdp: NavPOMDP, gamma: float = GAMMA) -> MDPSolution:
     """The optimal MDP solution of ``pomdp``'s map (its ``next_state``/``reward`` tables)."""
     terminal = pomdp.is_goal | ~pomdp.valid
     V, Q, it = value_iteration(pomdp.next_state, pomdp.reward, terminal, gamma)
+    # Read off V when it is the pure step-cost form (exact; 15x cheaper than a search), else the
+    # definition, NavPOMDP.goal_distance (tests check both agree).
     dist = _distances_from_values(V, pomdp, gamma)
     if dist is None:
-        dist = _distances_by_sweep(pomdp)
+        dist = pomdp.goal_distance
     optimal = Q >= V[:, None] - TIE_TOL
     optimal[:, STAY] = False
     optimal[terminal] = False
@@ -76,18 +78,6 @@ def _distances_from_values(V: np.ndarray, pomdp: NavPOMDP, gamma: float) -> np.n
     if not (fits | ~live).all():
         return None
     return np.where(live, d, np.where(pomdp.is_goal, 0, -1)).astype(np.int64)
-
-
-def _distances_by_sweep(pomdp: NavPOMDP) -> np.ndarray:
-    """Shortest action counts by a fixed-point sweep on (min, +1); -1 where unreachable."""
-    ns = pomdp.next_state[:, :STAY]
-    dist = np.where(pomdp.is_goal, 0, np.iinfo(np.int64).max // 4)
-    for _ in range(ns.shape[0] + 1):
-        new = np.where(pomdp.is_goal, 0, np.minimum(dist, 1 + dist[ns].min(1)))
-        if np.array_equal(new, dist):
-            break
-        dist = new
-    return np.where(dist >= np.iinfo(np.int64).max // 8, -1, dist)
 
 
 def qmdp_action_values(Q: np.ndarray, belief: np.ndarray) -> np.ndarray:

@@ -48,11 +48,11 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.expert.mdp import TIE_TOL, MDPSolution, solve_mdp
-from dan.sim import FORWARD, GAMMA, N_ACTIONS, STAY, NavPOMDP, ObsVariant
+from dan.sim import FORWARD, GAMMA, N_ACTIONS, R_COLLISION, R_STEP, STAY, NavPOMDP, ObsVariant
 
 # Lowest set bit of a 3-bit action mask -> action index (F, L, R preference order).
 _FIRST_BIT = np.array([-1, 0, 1, 0, 2, 0, 1, 0], dtype=np.int64)
-_WORST = -0.1 / (1 - GAMMA)  # per-member value of never reaching the goal (staying forever)
+_WORST = R_STEP / (1 - GAMMA)  # per-member value of never reaching the goal (staying forever)
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,6 +79,18 @@ class SetModel:
         return cls(pomdp=pomdp, mdp=mdp, next_state=pomdp.next_state, reward=pomdp.reward,
                    obs=pomdp.obs(variant), is_goal=pomdp.is_goal, optbits=optbits,
                    hyp_key=dist.astype(np.int64) * S + np.arange(S), gamma=gamma)
+
+    # The set-belief update, the one copy every expert steps with (beliefs are uniform over sets).
+    def observe_first(self, members: np.ndarray, o: int) -> np.ndarray:
+        """b0's members consistent with the first observation ``o`` (the robot observes before acting)."""
+        b = members[self.pomdp.valid[members]]
+        return b[self.obs[b] == o]
+
+    def update(self, b: np.ndarray, a: int, o: int) -> np.ndarray:
+        """The set after action ``a`` then observation ``o``: the members' successors, less those
+        at the goal (their episode has ended), that would have seen ``o``."""
+        b = self.next_state[b, a]
+        return b[~self.is_goal[b] & (self.obs[b] == o)]
 
 
 # A chooser gets the members of the acting classes (sorted by class, then state), the class of
@@ -178,8 +190,8 @@ def lookahead_chooser(depth: int) -> Chooser:
         size = np.diff(np.r_[starts, n])
         q_out = np.empty((K, N_ACTIONS))
         q_out[:, :STAY] = qL
-        q_out[:, STAY] = -0.1 * size + m.gamma * w
-        q_out[blocked, FORWARD] = -10.0 * size[blocked] + m.gamma * w[blocked]
+        q_out[:, STAY] = R_STEP * size + m.gamma * w
+        q_out[blocked, FORWARD] = R_COLLISION * size[blocked] + m.gamma * w[blocked]
         return a, _alt_max(qU_all, a), cap, q_out
 
     return choose

@@ -10,8 +10,8 @@ import numpy as np
 
 from dan.expert.pomdp_io import PomdpModel, write_pomdp
 from dan.expert.trajectory import Expert, ExpertCache, SolverConfig, expert_trajectory
-from dan.sim import GAMMA, N_ACTIONS, N_OBS, Episode, NavPOMDP, probe_episode, state_xyt
-from dan.worldgen import World
+from dan.sim import ACTION_NAMES, GAMMA, N_ACTIONS, N_OBS, Episode, NavPOMDP, probe_episode, state_xyt
+from dan.worldgen import HEADINGS, World
 
 BeliefKind = Literal["full", "subset"]
 
@@ -85,10 +85,10 @@ def nav_pomdp_model(pomdp: NavPOMDP, belief: np.ndarray) -> PomdpModel:
     b0 = np.zeros(S)
     b0[nv:] = 1.0 / nb
     x, y, t = state_xyt(valid, pomdp.n)
-    names = [f"x{a}y{b}{'ENWS'[c]}" for a, b, c in zip(x, y, t)]
+    names = [f"x{a}y{b}{HEADINGS[c]}" for a, b, c in zip(x, y, t)]
     names += [f"pre_{names[pos[s]]}" for s in members]
     return PomdpModel(T=T, Z=Z, R=R, gamma=GAMMA, b0=b0, states=tuple(names),
-                      actions=("forward", "left", "right", "stay"),
+                      actions=ACTION_NAMES,
                       observations=tuple(f"o{o}" for o in range(N_OBS)))
 
 

@@ -29,7 +29,8 @@ from dan.expert.mdp import MDPSolution, solve_mdp
 from dan.expert.search import SearchResult, search
 from dan.expert.setbelief import (SetModel, check_belief, choose_one, evaluate_traced, lookahead_chooser,
                                   lookahead_q, qmdp_chooser, root_classes)
-from dan.sim import GAMMA, MAX_STEPS, TRAJ_KINDS, NavPOMDP, TrajKind, front_cells, state_xyt
+from dan.sim import (FORWARD, GAMMA, MAX_STEPS, R_COLLISION, R_STEP, STAY, TRAJ_KINDS, NavPOMDP, TrajKind,
+                     front_cells, state_xyt)
 from dan.worldgen import World
 
 Task = TrajKind        # the trajectory kinds of dan.sim.tasks: "A", "BC" (Tasks B and C), "D"
@@ -242,9 +243,9 @@ def _pi0_values(m: SetModel, b: np.ndarray) -> tuple[int, np.ndarray]:
     w = qL[0, a0]
     q = np.empty(4)
     q[:3] = qL[0]
-    q[3] = -0.1 * n + m.gamma * w
+    q[STAY] = R_STEP * n + m.gamma * w
     if blocked[0]:
-        q[0] = -10.0 * n + m.gamma * w
+        q[FORWARD] = R_COLLISION * n + m.gamma * w
     return a0, q / n
 
 
@@ -266,8 +267,8 @@ def _task_bc_search(cache: ExpertCache, members: np.ndarray, start: int, max_ste
             a, q = _pi0_values(m, b)
         else:
             n = len(b)
-            q = np.full(4, (-0.1 * n + g * tree.L[node]) / n)
-            q[0] = (-10.0 * n + g * tree.L[node]) / n
+            q = np.full(4, (R_STEP * n + g * tree.L[node]) / n)
+            q[FORWARD] = (R_COLLISION * n + g * tree.L[node]) / n
             for a2, (r, ch) in tree.kids[node].items():
                 q[a2] = (r + g * sum(tree.L[c] for c in ch)) / n
         actions.append(int(a))
@@ -280,8 +281,7 @@ def _task_bc_search(cache: ExpertCache, members: np.ndarray, start: int, max_ste
             node = tree.child(node, a, int(m.obs[s2]))
             b = tree.members[node]
         else:
-            b = m.next_state[b, a]
-            b = b[~m.is_goal[b] & (m.obs[b] == m.obs[s2])]
+            b = m.update(b, a, int(m.obs[s2]))
     if not m.is_goal[states[-1]]:
         _greedy_tail(cache.pomdp, cache.mdp, states, actions, values, max_steps)
     n = len(members)
@@ -291,11 +291,9 @@ def _task_bc_search(cache: ExpertCache, members: np.ndarray, start: int, max_ste
 
 def _replay(m: SetModel, members: np.ndarray, actions: list[int], observations: list[int]) -> np.ndarray:
     """The set-belief after the history under model ``m``'s map (members that reached the goal drop)."""
-    b = members[m.pomdp.valid[members]]
-    b = b[m.obs[b] == observations[0]]
+    b = m.observe_first(members, observations[0])
     for a, o in zip(actions, observations[1:]):
-        b = m.next_state[b, a]
-        b = b[~m.is_goal[b] & (m.obs[b] == o)]
+        b = m.update(b, a, o)
     return b
 
 
@@ -353,8 +351,4 @@ def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert,
 
 def _step(m: SetModel, members: np.ndarray, belief: np.ndarray, actions: list[int], o: int) -> np.ndarray:
     """The belief after seeing ``o``: b0's members at the first step, else the last action's image."""
-    if not actions:
-        b = members[m.pomdp.valid[members]]
-        return b[m.obs[b] == o]
-    b = m.next_state[belief, actions[-1]]
-    return b[~m.is_goal[b] & (m.obs[b] == o)]
+    return m.observe_first(members, o) if not actions else m.update(belief, actions[-1], o)

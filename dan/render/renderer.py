@@ -21,6 +21,7 @@ from dan.render.camera import CAMERA, CameraSpec, camera_poses
 from dan.render.gl import gl_context, register_user
 from dan.render.scene import SceneOptions, build_scene
 from dan.render.visibility import geom_cells, in_wedge, visible_cells, wedge_half_angle
+from dan.sim import state_xyt
 from dan.worldgen import World
 
 _HIDDEN = 5  # the geom group culled geoms are moved to; the scene option leaves it out
@@ -40,7 +41,7 @@ def as_states(world: World, states) -> np.ndarray:
     if a.ndim == 1:
         if a.size and (a.min() < 0 or a.max() >= 4 * n * n):
             raise DanError(f"state index out of range 0..{4 * n * n - 1}: {int(a[(a < 0) | (a >= 4 * n * n)][0])}")
-        a = np.stack([a % n, (a // n) % n, a // (n * n)], axis=1)
+        a = np.stack(state_xyt(a, n), axis=1)
     if a.ndim != 2 or a.shape[1] != 3:
         raise DanError(f"states must be flat indices (N,) or (N, 3) rows x, y, theta; got shape {a.shape}")
     x, y, t = a[:, 0], a[:, 1], a[:, 2]

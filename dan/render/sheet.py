@@ -2,44 +2,33 @@
 
 from __future__ import annotations
 
-from collections import deque
-
 import cv2
 import numpy as np
 
 from dan.errors import DanError
 from dan.render.renderer import CameraRenderer, as_states
 from dan.sim import NavPOMDP, state_index, state_xyt
-from dan.worldgen import World
+from dan.worldgen import HEADING_DXY, HEADINGS, World
 
 _PATH_RGB = (230, 40, 40)
 
 
 def path_to_goal(world: World, start: tuple[int, int, int], max_len: int = 12) -> np.ndarray:
-    """(k, 3) states of a shortest action sequence from ``start`` towards the goal (BFS over the
-    world's deterministic transitions), at most ``max_len`` states, ``start`` first."""
+    """(k, 3) states of a shortest action sequence from ``start`` towards the goal, at most
+    ``max_len`` states, ``start`` first: down ``NavPOMDP.goal_distance``, the first action (in
+    action order) that gets one step closer (the lexicographically first shortest sequence)."""
     start_xyt = as_states(world, np.asarray([start]))[0]
     pomdp = NavPOMDP.from_world(world)
-    n = pomdp.n
-    s0 = int(state_index(*start_xyt, n))
-    parent = {s0: -1}
-    queue, goal_s = deque([s0]), None
-    while queue:
-        s = queue.popleft()
-        if pomdp.is_goal[s]:
-            goal_s = s
-            break
-        for s2 in pomdp.next_state[s]:
-            if int(s2) not in parent:
-                parent[int(s2)] = s
-                queue.append(int(s2))
-    if goal_s is None:  # cannot happen in a generated world (free space is connected)
+    dist = pomdp.goal_distance
+    s = int(state_index(*start_xyt, pomdp.n))
+    if dist[s] < 0:  # cannot happen in a generated world (free space is connected)
         raise DanError(f"the goal cannot be reached from state {tuple(start_xyt)}")
-    path = [goal_s]
-    while parent[path[-1]] != -1:
-        path.append(parent[path[-1]])
-    path = np.asarray(path[::-1][:max_len])
-    return np.stack(state_xyt(path, n), axis=1)
+    path = [s]
+    while dist[s] > 0 and len(path) < max_len:
+        nxt = pomdp.next_state[s]
+        s = int(nxt[np.argmax(dist[nxt] == dist[s] - 1)])
+        path.append(s)
+    return np.stack(state_xyt(np.asarray(path), pomdp.n), axis=1)
 
 
 def _label(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.4) -> None:
@@ -87,7 +76,7 @@ def contact_sheet(world: World, states, renderer: CameraRenderer | None = None, 
     for a, b in zip(centres[:-1], centres[1:]):
         cv2.line(top, a, b, _PATH_RGB, 1, cv2.LINE_AA)
     for x, y, t in xyt:
-        d = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])[t] * 0.38
+        d = HEADING_DXY[t] * 0.38
         cv2.arrowedLine(top, px(x + 0.5, y + 0.5), px(x + 0.5 + d[0], y + 0.5 + d[1]), _PATH_RGB, 2,
                         cv2.LINE_AA, tipLength=0.45)
     for k, (x, y, _) in enumerate(xyt):
@@ -101,7 +90,7 @@ def contact_sheet(world: World, states, renderer: CameraRenderer | None = None, 
         rr, cc = divmod(k, cols)
         y0, x0 = pad + rr * cell_h, pad + cc * (vw + pad)
         x, y, t = xyt[k]
-        cv2.putText(grid, f"{k}: ({x}, {y}, {'ENWS'[t]})", (x0 + 1, y0 + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+        cv2.putText(grid, f"{k}: ({x}, {y}, {HEADINGS[t]})", (x0 + 1, y0 + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
                     (0, 0, 0), 1, cv2.LINE_AA)
         grid[y0 + strip:y0 + strip + vh, x0:x0 + vw] = cv2.resize(v, (vw, vh), interpolation=cv2.INTER_NEAREST)
     h = max(map_size, grid.shape[0])

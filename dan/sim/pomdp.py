@@ -138,6 +138,30 @@ class NavPOMDP:
         """(S,) bool: valid, non-goal states (where an episode may start)."""
         return self.valid & ~self.is_goal
 
+    @cached_property
+    def goal_distance(self) -> np.ndarray:
+        """(S,) int64: the fewest actions from each state to the goal (0 at the goal, -1 where
+        it cannot be reached, e.g. invalid states): a breadth-first search backwards from the
+        goal over the deterministic transitions, one vectorised frontier per distance."""
+        S = self.n_states
+        src = np.repeat(np.arange(S), STAY)           # stay never brings the goal closer
+        dst = self.next_state[:, :STAY].ravel()
+        order = np.argsort(dst, kind="stable")
+        preds_of = src[order]                         # predecessors of s: preds_of[first[s]:first[s + 1]]
+        first = np.searchsorted(dst[order], np.arange(S + 1))
+        dist = np.full(S, -1, np.int64)
+        frontier = np.flatnonzero(self.is_goal)
+        dist[frontier] = 0
+        d = 0
+        while frontier.size:
+            d += 1
+            lo, cnt = first[frontier], first[frontier + 1] - first[frontier]
+            idx = np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(cnt.sum())
+            p = np.unique(preds_of[idx])
+            frontier = p[dist[p] < 0]
+            dist[frontier] = d
+        return dist
+
     # --- model tensors for solvers and the independent regime --------------------------
     def transition_dense(self, dtype=np.float32) -> np.ndarray:
         """T[a, s, s'] (A, S, S), one-hot rows."""

@@ -179,3 +179,28 @@ def test_search_closes_the_gap_around_the_exact_optimum():
     n = len(members)
     assert res.lower / n - 1e-9 <= opt <= res.upper / n + 1e-9
     assert res.upper - res.lower <= 1e-4 * abs(res.lower) + 1e-9
+
+
+def test_set_update_is_the_bayes_update_of_a_uniform_set_belief():
+    """SetModel.update / observe_first: the one set-belief update (issue 8), against the
+    histogram Bayes update it stands for (uniform over the result)."""
+    m = _model(2)
+    members = _belief(m, 2, "subset")
+    S = m.pomdp.n_states
+    o = int(m.obs[members[0]])
+    b = m.observe_first(members, o)
+    dense = np.zeros(S)
+    dense[members] = 1.0
+    dense *= m.obs == o
+    assert set(b) == set(np.flatnonzero(dense))
+    for a in (0, 1, 0, 2, 0, 0):
+        if len(b) == 0:
+            break
+        s2 = m.next_state[b[0], a]
+        o = int(m.obs[s2])
+        new = m.update(b, a, o)
+        pred = np.zeros(S)
+        np.add.at(pred, m.next_state[b, a], 1.0)
+        pred *= (m.obs == o) & ~m.is_goal
+        assert set(new) == set(np.flatnonzero(pred)) and len(new) == len(set(new))
+        b = new

@@ -133,3 +133,44 @@ def test_initial_belief(pomdps):
     assert np.array_equal(a[0], b[0]) and a[1] == b[1]
     with pytest.raises(DanError):
         sample_initial_belief(make_rng(0), p, BeliefConfig(p_all=2.0))
+
+
+def _bfs_distance(p: NavPOMDP, s: int) -> int:
+    """Plain forward BFS from s to the goal (the oracle for goal_distance)."""
+    seen, frontier, d = {s}, [s], 0
+    while frontier:
+        if any(p.is_goal[u] for u in frontier):
+            return d
+        nxt = {int(v) for u in frontier for v in p.next_state[u]} - seen
+        seen |= nxt
+        frontier, d = list(nxt), d + 1
+    return -1
+
+
+def test_goal_distance_is_the_shortest_path(pomdps):
+    for p in pomdps[:3]:
+        d = p.goal_distance
+        for s in range(0, p.n_states, 11):
+            assert d[s] == _bfs_distance(p, s), s
+        assert (d[p.is_goal] == 0).all() and (d[~p.valid] == -1).all() and (d[p.start_states] > 0).all()
+
+
+def test_domain_constants_are_defined_once():
+    """−0.1, −10, +20, 0.99 and the heading letters live in dan.sim / dan.worldgen only."""
+    import ast
+    from pathlib import Path
+
+    dan = Path(__file__).resolve().parents[2] / "dan"
+    homes = {"dan/sim/pomdp.py", "dan/worldgen/world.py"}
+    found = []
+    for path in dan.rglob("*.py"):
+        rel = str(path.relative_to(dan.parent))
+        if rel in homes:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub) and isinstance(node.operand, ast.Constant):
+                if node.operand.value in (0.1, 10, 10.0):
+                    found.append(f"{rel}:{node.lineno}")
+            elif isinstance(node, ast.Constant) and (node.value in (0.99, "ENWS") and not isinstance(node.value, bool)):
+                found.append(f"{rel}:{node.lineno}")
+    assert found == []
