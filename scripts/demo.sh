@@ -11,7 +11,7 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 OUT=${OUT:-out/demo}
 mkdir -p "$OUT"
 DANCTL=.venv/bin/danctl
-"$DANCTL" gen --envs 20 --val 2 --test 10 --out "$OUT/data"
+"$DANCTL" gen --envs 20 --val 2 --test 10 -o "$OUT/data"
 "$DANCTL" check "$OUT/data"
 "$DANCTL" info "$OUT/data"
 "$DANCTL" show env --split test500 --index 0 -o "$OUT/env_test500_0.png"

@@ -13,6 +13,22 @@ from dan.errors import DanError
 from dan.worldgen import HEADINGS
 
 
+def plain_flags_in_help() -> None:
+    """Show boolean flags (``--json``, ``--help``, ``--images/--no-images``) without typer's
+    ``<bool>`` value placeholder: they take no value. Idempotent."""
+    from typer.core import TyperOption
+
+    if getattr(TyperOption.display_type_rich, "_dan_plain_flags", False):
+        return
+    original = TyperOption.display_type_rich
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else original(self, ctx)
+
+    display_type_rich._dan_plain_flags = True
+    TyperOption.display_type_rich = display_type_rich
+
+
 def check_writable(path: Path) -> Path:
     """Fail early (before any work) when ``path`` cannot be written."""
     path = Path(path)

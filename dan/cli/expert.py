@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import typer
 
 from dan.cli.common import check_writable
 from dan.errors import DanError
+from dan.expert.trajectory import SolverConfig
+
+_D = SolverConfig()  # the flags' defaults are the config's
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="The clairvoyant expert: solve, export.")
 
@@ -36,17 +40,16 @@ def solve(split: str = typer.Option("test500", help="train | val | test500"),
           belief: str | None = BeliefOpt,
           seed: int = SeedOpt,
           expert: str = typer.Option("pomdp", help="pomdp (set-belief expert) | qmdp (weak baseline)"),
-          solver: str = typer.Option("search", help="search (bounded AO*, gap <= epsilon) | rollout (fast)"),
-          epsilon: float = typer.Option(0.001, help="search: stop at this relative bound gap"),
-          max_nodes: int = typer.Option(60_000, help="search: node budget"),
+          solver: str = typer.Option(_D.solver, help="search (bounded AO*, gap <= epsilon) | rollout (fast)"),
+          epsilon: float = typer.Option(_D.epsilon, help="search: stop at this relative bound gap"),
+          max_nodes: int = typer.Option(_D.max_nodes, help="search: node budget"),
           as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """Solve the Task B/C expert at the episode's initial belief and roll it out."""
-    from dan.expert import SolverConfig
     from dan.expert.solve import solve_env
 
     if expert not in ("pomdp", "qmdp"):
         raise DanError(f"unknown expert {expert!r}; choose pomdp or qmdp")
-    cfg = SolverConfig(solver=solver, epsilon=epsilon, max_nodes=max_nodes)  # type: ignore[arg-type]
+    cfg = replace(_D, solver=solver, epsilon=epsilon, max_nodes=max_nodes)  # type: ignore[arg-type]
     cfg.validate()
     r = solve_env(_episode(split, index, episode, belief, seed), expert, cfg)  # type: ignore[arg-type]
     if as_json:
@@ -65,12 +68,12 @@ def export_pomdp(split: str = typer.Option("test500", help="train | val | test50
                  episode: int = EpisodeOpt,
                  belief: str | None = BeliefOpt,
                  seed: int = SeedOpt,
-                 out: Path = typer.Option(..., "-o", "--out", help="output .pomdp file")) -> None:
+                 output: Path = typer.Option(..., "-o", "--output", "--out", help="output .pomdp file")) -> None:
     """Write the POMDP and initial belief that ``solve`` uses, in Cassandra's .pomdp format."""
     from dan.expert.solve import export_pomdp as run
     from dan.sim import GAMMA
 
-    check_writable(out)
-    n_states, n_b0 = run(_episode(split, index, episode, belief, seed), out)
-    print(f"wrote {out}: {n_states} states ({n_b0} in b0), 4 actions, 8 observations; "
+    check_writable(output)
+    n_states, n_b0 = run(_episode(split, index, episode, belief, seed), output)
+    print(f"wrote {output}: {n_states} states ({n_b0} in b0), 4 actions, 8 observations; "
           f"its value at start is {GAMMA} x ours at b0")

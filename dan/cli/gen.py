@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from dan.datasets.config import GenConfig
 from dan.errors import DanError
 
 
@@ -19,28 +21,31 @@ def _workers(text: str) -> int | str:
         raise DanError(f"--workers must be a positive integer or 'auto', got {text!r}") from None
 
 
+_D = GenConfig()  # every flag's default is the config's (stated once, in dan/datasets/config.py)
+
+
 def gen(
-    envs: Annotated[int, typer.Option(help="train environments")] = 10000,
-    val: Annotated[int | None, typer.Option(help="val environments (default envs/10, at least 1)")] = None,
-    test: Annotated[int, typer.Option(help="keep the first K of the 500 fixed test500 worlds")] = 500,
-    traj_per_env: Annotated[int, typer.Option(help="trajectories per environment")] = 5,
-    out: Annotated[Path, typer.Option(help="dataset directory (resumed if it holds the same config)")] = Path("data/dan"),
-    workers: Annotated[str, typer.Option(help="worker processes, or auto (= core count)")] = "auto",
-    expert: Annotated[str, typer.Option(help="expert for Tasks B/C and D: pomdp | qmdp")] = "pomdp",
-    images: Annotated[bool, typer.Option("--images/--no-images", help="render Task C/D images")] = True,
-    seed: Annotated[int, typer.Option(help="root seed of train/val worlds and beliefs (test500 is fixed)")] = 0,
-    shard_envs: Annotated[int, typer.Option(help="environments per shard (memory per worker grows with it)")] = 100,
-    solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = "search",
-    gap: Annotated[float, typer.Option(help="search: stop when the bound gap at b0 is this fraction of |lower|")] = 1e-2,
-    d_bounds: Annotated[bool, typer.Option("--d-bounds/--no-d-bounds", help="Task D: also report bounds at b0 (slower)")] = False,
+    envs: Annotated[int, typer.Option(help="train environments")] = _D.envs,
+    val: Annotated[int | None, typer.Option(help="val environments (default envs/10, at least 1)")] = _D.val,
+    test: Annotated[int, typer.Option(help="keep the first K of the 500 fixed test500 worlds")] = _D.test,
+    traj_per_env: Annotated[int, typer.Option(help="trajectories per environment")] = _D.traj_per_env,
+    output: Annotated[Path, typer.Option("-o", "--output", "--out",
+                                         help="dataset directory (resumed if it holds the same config)")] = _D.out,
+    workers: Annotated[str, typer.Option(help="worker processes, or auto (= core count)")] = str(_D.workers),
+    expert: Annotated[str, typer.Option(help="expert for Tasks B/C and D: pomdp | qmdp")] = _D.expert,
+    images: Annotated[bool, typer.Option("--images/--no-images", help="render Task C/D images")] = _D.images,
+    seed: Annotated[int, typer.Option(help="root seed of train/val worlds and beliefs (test500 is fixed)")] = _D.seed,
+    shard_envs: Annotated[int, typer.Option(help="environments per shard (memory per worker grows with it)")] = _D.shard_envs,
+    solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = _D.solver.solver,
+    gap: Annotated[float, typer.Option(help="search: stop when the bound gap at b0 is this fraction of |lower|")] = _D.solver.epsilon,
+    d_bounds: Annotated[bool, typer.Option("--d-bounds/--no-d-bounds", help="Task D: also report bounds at b0 (slower)")] = _D.d_bounds,
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""
-    from dan.datasets import GenConfig, generate
-    from dan.expert import SolverConfig
+    from dan.datasets import generate
 
-    cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=out, workers=_workers(workers),
+    cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=output, workers=_workers(workers),
                     expert=expert, images=images, seed=seed, shard_envs=shard_envs,
-                    solver=SolverConfig(solver=solver, epsilon=gap), d_bounds=d_bounds)
+                    solver=replace(_D.solver, solver=solver, epsilon=gap), d_bounds=d_bounds)
     info = generate(cfg)
     splits = ", ".join(f"{k} {v['n_envs']}" for k, v in info["splits"].items())
     steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())
@@ -53,5 +58,5 @@ def gen(
     if st["shards_rebuilt_damaged"]:
         resumed += (f", {len(st['shards_rebuilt_damaged'])} damaged shard(s) rebuilt "
                     f"({', '.join(st['shards_rebuilt_damaged'])})")
-    print(f"wrote {out}: envs {splits}; {steps} steps, {frames} frames, {len(info['shards'])} shards, "
+    print(f"wrote {output}: envs {splits}; {steps} steps, {frames} frames, {len(info['shards'])} shards, "
           f"{mib:.1f} MiB in {st['wall_s_last_run']:.1f} s{resumed}")

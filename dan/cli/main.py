@@ -6,10 +6,25 @@ import sys
 
 import typer
 
+import dan
+from dan.cli.common import plain_flags_in_help
 from dan.errors import DanError
 
+plain_flags_in_help()
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="Differentiable Algorithm Networks: generate datasets, train, evaluate.")
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"danctl {dan.__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print danctl's version and exit")) -> None:
+    """Differentiable Algorithm Networks: generate datasets, train, evaluate."""
 
 
 def _register() -> None:

@@ -169,7 +169,7 @@ def build_shard(identity: dict, root: str, split: str, shard: int, start: int, s
 
 # --- directory management -----------------------------------------------------------------
 
-def _prepare_dir(cfg: GenConfig) -> Path:
+def prepare_dir(cfg: GenConfig) -> Path:
     """Create a new dataset dir or accept one made by the same config; refuse anything else."""
     root = Path(cfg.out)
     if root.exists() and not root.is_dir():
@@ -314,7 +314,7 @@ def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
 def generate(cfg: GenConfig) -> dict:
     """Build (or resume) the dataset of ``cfg`` under ``cfg.out``; returns the manifest."""
     cfg.validate()
-    root = _prepare_dir(cfg)
+    root = prepare_dir(cfg)
     lock = open(root / LOCK_PATH, "w")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -109,6 +110,13 @@ class ExpertCache:
 
     def __post_init__(self) -> None:
         self.pomdp = NavPOMDP.from_world(self.world)
+
+    def solve_once(self, key: tuple, solve: Callable[[], tuple]) -> tuple:
+        """``solve()``'s result for ``key`` (a solve at one b0: search, or Task D's bounds),
+        computed the first time only; trajectories that share a b0 share it."""
+        if key not in self._searches:
+            self._searches[key] = solve()
+        return self._searches[key]
 
     @property
     def mdp(self) -> MDPSolution:
@@ -225,13 +233,13 @@ def _task_bc(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert
 
 def solve_search(cache: ExpertCache, members: np.ndarray, config: SolverConfig = SolverConfig()) -> tuple[SearchResult, float]:
     """The (cached) bounded search at b0 = ``members``, and the seconds it took when first run."""
-    key = (np.asarray(members, np.int64).tobytes(), config.epsilon, config.max_nodes)
-    if key not in cache._searches:
+    def run() -> tuple[SearchResult, float]:
         m = cache.model
         t0 = time.perf_counter()
         res = search(m, np.asarray(members, np.int64), config.epsilon, config.max_nodes)
-        cache._searches[key] = (res, time.perf_counter() - t0 + cache.mdp_time)
-    return cache._searches[key]
+        return res, time.perf_counter() - t0 + cache.mdp_time
+
+    return cache.solve_once((np.asarray(members, np.int64).tobytes(), config.epsilon, config.max_nodes), run)
 
 
 def _pi0_values(m: SetModel, b: np.ndarray) -> tuple[int, np.ndarray]:
@@ -306,16 +314,15 @@ def _task_d(cache: ExpertCache, members: np.ndarray, start: int, expert: Expert,
     if bounds:
         # The solve at b0 on the walls-only map (what the expert believes before it sees any
         # furniture), cached per b0 like the Task B/C search.
-        key = ("D", members.tobytes(), expert, depth, max_steps)
-        if key not in cache._searches:
+        def run() -> tuple[float, float, float]:
             t0 = time.perf_counter()
             cls, K = root_classes(m, members)
             chooser = lookahead_chooser(depth) if expert == "pomdp" else qmdp_chooser
             L, U, _ = evaluate_traced(m, members, cls, chooser, K,
                                       horizon=4 * truth.n_states if expert == "pomdp" else max_steps)
-            cache._searches[key] = (float(L.sum() / len(members)), float(U.sum() / len(members)),
-                                    time.perf_counter() - t0)
-        lb, ub, solve_time = cache._searches[key]
+            return float(L.sum() / len(members)), float(U.sum() / len(members)), time.perf_counter() - t0
+
+        lb, ub, solve_time = cache.solve_once(("D", members.tobytes(), expert, depth, max_steps), run)
     known = world.walls.copy()
     n = world.walls.shape[0]
     states, actions, values, unexpected, observations = [int(start)], [], [], [], []

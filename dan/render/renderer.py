@@ -115,10 +115,11 @@ class CameraRenderer:
             raise DanError("this CameraRenderer is closed")
         if world is self._world:
             return
-        self._load(build_scene(world, self.options), world)
+        self.set_scene(build_scene(world, self.options), world)
 
-    def _load(self, spec: mujoco.MjSpec, world: World) -> None:
-        """Compile ``spec`` (the scene of ``world``, possibly with extra geoms) and make it current."""
+    def set_scene(self, spec: mujoco.MjSpec, world: World) -> None:
+        """Compile ``spec``, the scene of ``world`` (e.g. ``build_scene(world)`` with extra marker
+        geoms, as the camera test uses), and make it current."""
         self._gl.make_current()
         if self._con is not None:
             self._con.free()
@@ -158,7 +159,7 @@ class CameraRenderer:
                                mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
         self._all_shown = not groups.any()
 
-    def _visible_geoms(self, xyt: np.ndarray) -> np.ndarray:
+    def visible_geoms(self, xyt: np.ndarray) -> np.ndarray:
         """(k, ngeom) bool: the geoms each state (x, y, θ) can see (conservative, exact in pixels)."""
         w = self._world
         n_y, n_x = w.walls.shape
@@ -213,7 +214,7 @@ class CameraRenderer:
             self._show_geoms(np.ones(self._model.ngeom, bool))
         groups = None
         if cull:
-            groups = np.where(self._visible_geoms(xyt), 0, _HIDDEN).astype(self._model.geom_group.dtype)
+            groups = np.where(self.visible_geoms(xyt), 0, _HIDDEN).astype(self._model.geom_group.dtype)
         poses = camera_poses(xyt, self.camera)
         for k in range(len(xyt)):
             if groups is not None:

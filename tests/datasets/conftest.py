@@ -9,7 +9,7 @@ import pytest
 
 from dan.datasets import GenConfig
 from dan.datasets.config import shard_plan
-from dan.datasets.generator import _prepare_dir, finalize, padding
+from dan.datasets.generator import finalize, padding, prepare_dir
 from dan.datasets.records import shard_arrays
 from dan.datasets.schema import TRAJ_KINDS
 from dan.datasets.writer import publish_shard
@@ -19,7 +19,7 @@ from tests.conftest import sim_env_data
 def build_sim_dataset(root: Path, envs=3, val=2, test=1, shard_envs=2, n_traj=2) -> GenConfig:
     """A dataset whose trajectories are sim rollouts: exercises the storage layer alone."""
     cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=n_traj, shard_envs=shard_envs, out=root, images=False)
-    _prepare_dir(cfg)
+    prepare_dir(cfg)
     markers = []
     for split, shard, a, b in shard_plan(cfg):
         data = [sim_env_data(split, i, n_traj=n_traj) for i in range(a, b)]

@@ -57,7 +57,7 @@ def test_renderer_matches_projection(renderer):
     for i, p in enumerate(pts):
         spec.worldbody.add_geom(name=f"marker{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.03, 0, 0], pos=p,
                                 rgba=[1, 0, 1, 1])
-    renderer._load(spec, world)
+    renderer.set_scene(spec, world)
     seg = renderer.segment(np.array([[x, y, theta]]))[0]
     checked = 0
     for i, (u, v, _) in enumerate(uvd):

@@ -36,5 +36,5 @@ def test_culled_images_equal_unculled():
             xyt = free_states(w, 150, seed=10 + i)
             fast.set_world(w)
             full.set_world(w)
-            assert fast._visible_geoms(xyt).sum(1).mean() < 0.5 * fast.model.ngeom  # culling does cull
+            assert fast.visible_geoms(xyt).sum(1).mean() < 0.5 * fast.model.ngeom  # culling does cull
             assert np.array_equal(fast.render(xyt), full.render(xyt))

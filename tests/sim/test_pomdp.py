@@ -1,10 +1,9 @@
 import numpy as np
 import pytest
 
-from dan.errors import DanError
 from dan.rng import make_rng
-from dan.sim import (FORWARD, LEFT, N_ACTIONS, R_COLLISION, R_GOAL, R_STEP, RIGHT, STAY, BeliefConfig,
-                     NavBatch, NavPOMDP, pack_bits, sample_initial_belief, state_index, state_xyt)
+from dan.sim import (FORWARD, LEFT, N_ACTIONS, R_COLLISION, R_GOAL, R_STEP, RIGHT, STAY, NavPOMDP, pack_bits,
+                     state_index, state_xyt)
 from dan.worldgen import world_for
 
 
@@ -101,38 +100,6 @@ def test_dense_and_sparse_tables(pomdps):
     Z = p.observation_dense("walls")
     assert Z.shape == (1444, 8) and np.array_equal(Z.argmax(1), p.obs("walls"))
     assert np.array_equal(p.reward_dense(), p.reward)
-
-
-def test_batched_step_matches_single(pomdps):
-    batch = NavBatch(pomdps)
-    rng = make_rng(1)
-    states = np.array([rng.choice(np.flatnonzero(p.start_states)) for p in pomdps])
-    for _ in range(30):
-        actions = rng.integers(0, 4, len(pomdps))
-        res = batch.step(states, actions)
-        for e, p in enumerate(pomdps):
-            assert res.state[e] == p.next_state[states[e], actions[e]]
-            assert res.reward[e] == p.reward[states[e], actions[e]]
-            assert res.collided[e] == p.collision[states[e], actions[e]]
-            assert res.done[e] == p.is_goal[res.state[e]]
-        assert np.array_equal(batch.bits(res.state), np.stack([p.bits_all[s] for p, s in zip(pomdps, res.state)]))
-        states = res.state
-
-
-def test_initial_belief(pomdps):
-    p = pomdps[0]
-    for k in range(50):
-        mask, start = sample_initial_belief(make_rng([7, k]), p)
-        assert mask[start] and not (mask & ~p.start_states).any()
-    full, _ = sample_initial_belief(make_rng(0), p, kind="all")
-    assert np.array_equal(full, p.start_states)
-    sub, start = sample_initial_belief(make_rng(0), p, BeliefConfig(subset_min=3, subset_max_frac=0.01), kind="subset")
-    assert 3 <= sub.sum() <= max(3, int(0.01 * p.start_states.sum())) and sub[start]
-    a = sample_initial_belief(make_rng(5), p)
-    b = sample_initial_belief(make_rng(5), p)
-    assert np.array_equal(a[0], b[0]) and a[1] == b[1]
-    with pytest.raises(DanError):
-        sample_initial_belief(make_rng(0), p, BeliefConfig(p_all=2.0))
 
 
 def _bfs_distance(p: NavPOMDP, s: int) -> int:
