@@ -46,7 +46,13 @@ def _register() -> None:
     app.command("table")(table_cli.table)
 
 
-_register()
+# A stage module's import can fail on the user's environment (e.g. a bad MUJOCO_GL, checked
+# when dan.render is first imported): report it in main() as the one-line error it is.
+_STARTUP_ERROR: DanError | None = None
+try:
+    _register()
+except DanError as e:
+    _STARTUP_ERROR = e
 
 
 def _fail(message: str) -> None:
@@ -57,6 +63,8 @@ def _fail(message: str) -> None:
 def main(argv: list[str] | None = None) -> None:
     """Run ``danctl``; a user's mistake, whoever finds it, is one line on stderr and exit 2."""
     try:
+        if _STARTUP_ERROR is not None:
+            raise _STARTUP_ERROR
         rc = app(args=argv, prog_name="danctl", standalone_mode=False)
     except DanError as e:
         _fail(str(e))
