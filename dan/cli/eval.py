@@ -18,7 +18,8 @@ def eval_cmd(
     workers: Annotated[int, typer.Option(help="worker processes")] = 1,
     batch: Annotated[int, typer.Option(help="envs stepped in lockstep per process")] = 50,
     video: Annotated[int, typer.Option(help="write the first K episodes as MP4 (camera, belief map, action)")] = 0,
-    out: Annotated[Path | None, typer.Option(help="output directory (default <run>/eval_<split> or "
+    out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
+                                             help="output directory (default <run>/eval_<split> or "
                                                   "runs/ref_<policy>_<task>/eval_<split>)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the random policy")] = 0,
 ) -> None:

@@ -39,12 +39,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from dan.errors import DanError
+from dan.render.settings import CAMERA, CameraSpec, SceneOptions
 from dan.sim import GAMMA, MAX_STEPS, NavBatch, TaskSpec, env_episodes, front_cells, state_xyt, task_spec
 from dan.worldgen import SPLIT_SIZES, World
 
 ENV_ID = "dan/Maze-v0"
 N = 19                     # grid size of every generated world
-IMAGE_SHAPE = (40, 80, 3)
+IMAGE_SHAPE = CAMERA.image_shape   # the default camera's (dan.render.settings: one CameraSpec)
 # Envs reset() draws from when no index is given and the split has no fixed size (ours: gen's defaults).
 DEFAULT_SPLIT_ENVS = {"train": 10_000, "val": 1_000}
 DEFAULT_EPISODES_PER_ENV = 5   # what `danctl gen` stores per env by default
@@ -75,7 +76,8 @@ class ImageSource:
     """Robot-camera images of many worlds: one ``CameraRenderer`` per world (compiled once),
     each (world, state) rendered once. Renderers share the process's GL context."""
 
-    def __init__(self) -> None:
+    def __init__(self, camera: CameraSpec = CAMERA, scene: SceneOptions = SceneOptions()) -> None:
+        self.camera, self.scene = camera, scene   # a dataset's are in its manifest (dan.datasets.schema.render_settings)
         self._renderers: dict[int, Any] = {}      # id(world) -> CameraRenderer
         self._worlds: dict[int, World] = {}
         self._cache: dict[int, dict[int, np.ndarray]] = {}
@@ -93,13 +95,13 @@ class ImageSource:
         """(E, 40, 80, 3) uint8: world e's camera at state e, new states rendered world by world."""
         from dan.render import CameraRenderer  # imported lazily: tasks A and B never need GL
 
-        out = np.empty((len(worlds), *IMAGE_SHAPE), np.uint8)
+        out = np.empty((len(worlds), *self.camera.image_shape), np.uint8)
         by_world: dict[int, list[int]] = {}
         for e, w in enumerate(worlds):
             by_world.setdefault(id(w), []).append(e)
         for key, rows in by_world.items():
             if key not in self._renderers:
-                r = CameraRenderer()
+                r = CameraRenderer(self.camera, self.scene)
                 r.set_world(worlds[rows[0]])
                 self._renderers[key], self._worlds[key], self._cache[key] = r, worlds[rows[0]], {}
             cache = self._cache[key]
