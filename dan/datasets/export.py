@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dan.datasets.reader import DatasetReader
-from dan.datasets.schema import IMAGE_SHAPE, TMP_PREFIX, env_features, step_features
+from dan.datasets.schema import TMP_PREFIX, env_features, render_settings, step_features
 from dan.errors import DanError
 from dan.sim import state_xyt
 from dan.sim.tasks import task_spec
@@ -49,7 +49,7 @@ def _load_block(ds: DatasetReader, split: str, shard: int, kind: str, with_image
     want = {k: (n_steps, *steps[k].shape) for k in ("state", "next_state", "action", "reward", "bits_all",
                                                      "bits_walls")}
     if with_image:
-        want["image"] = (n_steps, *IMAGE_SHAPE)
+        want["image"] = (n_steps, *render_settings(ds.info).camera.image_shape)
     envf = env_features(n, K, 1, 1)
     block = {k: ds.read(split, shard, f"{kind}/data/{k}") for k in want}
     for k in ("occupied", "walls", "goal", "init_belief"):
