@@ -23,13 +23,13 @@ import zarr
 from torch.utils.data import DataLoader
 
 from dan.datasets import DatasetReader, GenConfig, generate
-from dan.datasets.loaders import DEFAULT_SEGMENT, STEP_KEYS, TrajectorySegments, segments
-from dan.datasets.schema import TASK_TO_KIND
+from dan.datasets.loaders import STEP_KEYS, TrajectorySegments, segments
+from dan.sim import task_spec
 
 
 def naive(root: Path, split: str, task: str, L: int, max_traj: int) -> tuple[int, float]:
     ds = DatasetReader(root)
-    ep, kind = ds.episodes, TASK_TO_KIND[task]
+    ep, kind = ds.episodes, task_spec(task).traj_kind
     keys = STEP_KEYS + (("image",) if task in ("C", "D") else ())
     t0 = time.perf_counter()
     windows = 0
@@ -74,7 +74,7 @@ def main() -> None:
         root = tmp / "ds"
         generate(GenConfig(envs=args.envs, val=1, test=1, shard_envs=max(1, args.envs // 2), out=root))
     try:
-        L = DEFAULT_SEGMENT[args.task]
+        L = task_spec(args.task).segment_len
         res = {"data": str(root), "task": args.task, "segment_len": L, "batch": args.batch}
         n_naive, t_naive = naive(root, "train", args.task, L, args.naive_traj)
         res["naive_windows_per_s"] = n_naive / t_naive
