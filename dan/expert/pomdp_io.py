@@ -5,6 +5,17 @@ Conventions of the format: ``T: a : s : s' p`` is P(s' | s, a); ``O: a : s' : o 
 P(o | s', a) (the observation follows the action); ``R: a : s : s' : o v``. We reduce rewards to
 the expected R(s, a) = sum_{s', o} T O R, which is all a solver needs. Later lines override
 earlier ones, as in the reference parser.
+
+A file is untrusted input: the reader refuses, in one ``DanError`` line and before allocating
+anything large, a file over ``MAX_FILE_BYTES``, a count over ``MAX_COUNT``, a model whose dense
+tables (T and Z) would exceed ``MAX_CELLS`` entries, and wildcard lines that together assign more
+than ``MAX_WORK`` entries. Counts and indices are ASCII digits only, numbers are finite decimal
+literals, names follow Cassandra's lexer (an ASCII letter, then letters, digits, ``_`` or ``-``).
+
+Tolerance (common practice): a probability row (of T, O or the start belief) whose sum is within
+``READ_TOL`` = 1e-5 of 1 -- the tolerance of Cassandra's reference parser (``EPSILON`` in
+pomdp-solve's ``parser.y``), so files written with 6 decimals such as 0.166667 x 3 + 0.5 read --
+is renormalised to sum to 1; a row further off, or with a negative entry, is refused.
 """
 
 from __future__ import annotations
@@ -17,7 +28,16 @@ import numpy as np
 
 from dan.errors import DanError
 
-PROB_TOL = 1e-6
+PROB_TOL = 1e-6      # what solvers accept from code (learned models: float32 rows sum to 1 +- 1e-7)
+READ_TOL = 1e-5      # what the reader renormalises (Cassandra's parser.y EPSILON)
+MAX_FILE_BYTES = 16 * 2**20   # 16 MiB: a 1,400-state navigation export is ~0.5 MiB
+MAX_COUNT = 2**16             # states, actions or observations
+MAX_CELLS = 2**24             # A*S*S + A*S*O dense entries (128 MiB of float64)
+MAX_WORK = 2**27              # entries assigned by all lines together (a few seconds of numpy)
+
+_INT = re.compile(r"[0-9]+")
+_NUM = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
+_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_\-]*")
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,6 +70,10 @@ def validate_model(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0
         raise DanError(f"initial belief must have {S} entries, got {b0.shape}")
     if not 0.0 < gamma <= 1.0:
         raise DanError(f"discount must be in (0, 1], got {gamma}")
+    if S == 0 or A == 0 or Z.shape[2] == 0:
+        raise DanError(f"a model needs at least one state, action and observation, got {(S, A, Z.shape[2])}")
+    if not (np.isfinite(T).all() and np.isfinite(Z).all()):
+        raise DanError("T and Z must be finite")
     for name, arr, axis in (("T", T, 2), ("Z", Z, 2)):
         if (arr < -PROB_TOL).any():
             raise DanError(f"{name} has negative probabilities")
@@ -57,11 +81,14 @@ def validate_model(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0
         bad = np.argwhere(np.abs(sums - 1) > PROB_TOL)
         if len(bad):
             a, s = bad[0]
-            raise DanError(f"{name}[action {a}, state {s}] sums to {sums[a, s]:.6g}, not 1")
-    if (b0 < -PROB_TOL).any() or abs(b0.sum() - 1) > PROB_TOL:
-        raise DanError(f"initial belief sums to {b0.sum():.6g}, not 1")
+            raise DanError(f"{name}[action {a}, state {s}] sums to {sums[a, s]:.12g}, not 1 "
+                           f"(tolerance {PROB_TOL:g})")
     if not (np.isfinite(T).all() and np.isfinite(Z).all() and np.isfinite(R).all()):
         raise DanError("T, Z and R must be finite")
+    if not np.isfinite(b0).all():
+        raise DanError("initial belief must be finite")
+    if (b0 < -PROB_TOL).any() or abs(b0.sum() - 1) > PROB_TOL:
+        raise DanError(f"initial belief sums to {b0.sum():.12g}, not 1 (tolerance {PROB_TOL:g})")
 
 
 _KEYS = ("discount", "values", "states", "actions", "observations", "start", "T", "O", "R")
@@ -77,6 +104,10 @@ class _Tokens:
 
     def err(self, msg: str) -> DanError:
         return DanError(f"malformed .pomdp file {self.path}: {msg} (near token {self.i})")
+
+    def bad(self, msg: str) -> DanError:
+        """An error found after parsing (no token to point at)."""
+        return DanError(f"malformed .pomdp file {self.path}: {msg}")
 
     def peek(self) -> str | None:
         return self.tok[self.i] if self.i < len(self.tok) else None
@@ -97,50 +128,117 @@ class _Tokens:
             (t == "start" and self.i + 1 < len(self.tok) and self.tok[self.i + 1] in ("include", "exclude"))
 
     def numbers(self, n: int) -> np.ndarray:
-        out = []
-        for _ in range(n):
-            t = self.next()
-            try:
-                out.append(float(t))
-            except ValueError:
-                raise self.err(f"expected a number, got {t!r}") from None
-        return np.array(out)
+        if n > len(self.tok) - self.i:
+            raise self.err(f"expected {n} numbers, the file has only {len(self.tok) - self.i} tokens left")
+        out = self.tok[self.i:self.i + n]
+        for t in out:
+            if not _NUM.fullmatch(t):
+                raise self.err(f"expected a number, got {t[:40]!r}")
+        self.i += n
+        arr = np.array(out, dtype=float)
+        if not np.isfinite(arr).all():          # e.g. 1e999
+            raise self.err("numbers must be finite")
+        return arr
 
 
-def _names(tk: _Tokens) -> tuple[int, tuple[str, ...]]:
+def _names(tk: _Tokens, key: str) -> tuple[int, tuple[str, ...]]:
     first = tk.next()
-    if first.isdigit() and tk.at_key():
+    if _INT.fullmatch(first) and tk.at_key():
+        if len(first) > 6 or int(first) > MAX_COUNT:
+            raise tk.err(f"{key}: {first[:12]} is over the limit of {MAX_COUNT}")
         n = int(first)
+        if n == 0:
+            raise tk.err(f"{key}: 0; a model needs at least one")
         return n, tuple(str(i) for i in range(n))
-    names = [first]
+    tk.i -= 1
+    names: list[str] = []
     while not tk.at_key():
-        names.append(tk.next())
+        t = tk.next()
+        if not _NAME.fullmatch(t):
+            raise tk.err(f"{key}: {t[:40]!r} is neither a count (ASCII digits) nor a name "
+                         "(an ASCII letter, then letters, digits, _ or -)")
+        names.append(t)
+        if len(names) > MAX_COUNT:
+            raise tk.err(f"{key}: more than {MAX_COUNT} names")
+    if not names:
+        raise tk.err(f"{key}: no count or names")
+    if len(set(names)) != len(names):
+        raise tk.err(f"{key}: a name is declared twice")
     return len(names), tuple(names)
 
 
+def _renormalise(arr: np.ndarray, what: str, tk: _Tokens) -> np.ndarray:
+    """Rows within READ_TOL of summing to 1 are divided by their sum, in place; others are
+    refused. Rows already within 1e-9 stay bit-exact (so write -> read round-trips exactly)."""
+    neg = np.argwhere(np.atleast_1d(arr < 0))
+    if len(neg):
+        raise tk.bad(f"{what}[{', '.join(map(str, neg[0]))}] is a negative probability")
+    sums = arr.sum(-1)
+    off = np.abs(sums - 1)
+    bad = np.argwhere(np.atleast_1d(off > READ_TOL))
+    if len(bad):
+        row = tuple(bad[0]) if arr.ndim > 1 else ()
+        where = "[" + ", ".join(map(str, row)) + "]" if row else ""
+        raise tk.bad(f"{what}{where} sums to {float(sums[row]):.12g}, not 1 (tolerance {READ_TOL:g})")
+    fix = off > 1e-9
+    if arr.ndim == 1:
+        return arr / sums if fix else arr
+    arr[fix] /= sums[fix][:, None]
+    return arr
+
+
 def read_pomdp(path: str | Path) -> PomdpModel:
-    """Parse a Cassandra ``.pomdp`` file; DanError naming the problem if it is malformed."""
+    """Parse a Cassandra ``.pomdp`` file; DanError naming the problem if it is malformed, too
+    large (see the module's limits) or not UTF-8 text."""
     path = Path(path)
     try:
-        text = path.read_text()
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise DanError(f"{path} is {size} bytes, over the .pomdp reader's limit of {MAX_FILE_BYTES}")
+        data = path.read_bytes()
     except OSError as e:
         raise DanError(f"cannot read {path}: {e.strerror}") from None
-    tk = _Tokens(text, str(path))
+    if len(data) > MAX_FILE_BYTES:            # it grew since stat
+        raise DanError(f"{path} is over the .pomdp reader's limit of {MAX_FILE_BYTES} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DanError(f"{path} is not UTF-8 text (byte {e.start})") from None
+    return parse_pomdp(text, str(path))
+
+
+def parse_pomdp(text: str, path: str = "<string>") -> PomdpModel:
+    """Parse the text of a ``.pomdp`` file (``path`` only names it in errors)."""
+    if len(text) > MAX_FILE_BYTES:
+        raise DanError(f"{path} is over the .pomdp reader's limit of {MAX_FILE_BYTES} bytes")
+    tk = _Tokens(text, path)
     gamma, values = None, "reward"
     S = A = O = None
     snames = anames = onames = ()
     T = Z = None
     b0 = None
     rspecs = []
+    work = [0]
+
+    def charge(n: int) -> None:
+        work[0] += n
+        if work[0] > MAX_WORK:
+            raise tk.err(f"its lines assign more than {MAX_WORK} table entries in all (the reader's limit)")
 
     def index(tok: str, names: tuple[str, ...], what: str) -> slice | int:
         if tok == "*":
             return slice(None)
         if tok in names:
             return names.index(tok)
-        if tok.isdigit() and int(tok) < len(names):
+        if _INT.fullmatch(tok) and len(tok) <= 6 and int(tok) < len(names):
             return int(tok)
-        raise tk.err(f"unknown {what} {tok!r}")
+        raise tk.err(f"unknown {what} {tok[:40]!r}")
+
+    def size(*idx) -> int:
+        n = 1
+        for i, full in idx:
+            n *= full if isinstance(i, slice) else 1
+        return n
 
     while tk.peek() is not None:
         key = tk.next()
@@ -149,25 +247,28 @@ def read_pomdp(path: str | Path) -> PomdpModel:
             tk.colon()
             if S is None:
                 raise tk.err("start before states")
-            chosen = []
-            while not tk.at_key():
-                chosen.append(index(tk.next(), snames, "state"))
             mask = np.zeros(S, bool)
-            mask[chosen] = True
+            while not tk.at_key():
+                charge(S)
+                mask[index(tk.next(), snames, "state")] = True
             mask = mask if mode == "include" else ~mask
+            if not mask.any():
+                raise tk.err(f"start {mode}: leaves no state in the initial belief")
             b0 = mask / mask.sum()
             continue
         if key not in _KEYS:
-            raise tk.err(f"unknown keyword {key!r}")
+            raise tk.err(f"unknown keyword {key[:40]!r}")
         tk.colon()
         if key == "discount":
             gamma = float(tk.numbers(1)[0])
         elif key == "values":
             values = tk.next()
             if values not in ("reward", "cost"):
-                raise tk.err(f"values must be reward or cost, got {values!r}")
+                raise tk.err(f"values must be reward or cost, got {values[:40]!r}")
         elif key in ("states", "actions", "observations"):
-            n, names = _names(tk)
+            if T is not None:
+                raise tk.err(f"{key} declared again after the tables began")
+            n, names = _names(tk, key)
             if key == "states":
                 S, snames = n, names
             elif key == "actions":
@@ -178,6 +279,10 @@ def read_pomdp(path: str | Path) -> PomdpModel:
             if S is None or A is None or O is None:
                 raise tk.err(f"{key} before states, actions and observations are declared")
             if T is None:
+                cells = A * S * (S + O)
+                if cells > MAX_CELLS:
+                    raise tk.err(f"{S} states, {A} actions and {O} observations need {cells} dense entries, "
+                                 f"over the reader's limit of {MAX_CELLS}")
                 T, Z = np.zeros((A, S, S)), np.zeros((A, S, O))
             if key == "start":
                 t = tk.next()
@@ -198,15 +303,17 @@ def read_pomdp(path: str | Path) -> PomdpModel:
                     if tk.peek() == ":":
                         tk.colon()
                         s2 = index(tk.next(), last_names, "observation" if key == "O" else "state")
+                        charge(size((a, A), (s, S), (s2, n_last)))
                         arr[a, s, s2] = tk.numbers(1)[0]
                     else:
-                        t = tk.peek()
-                        if t == "uniform":
+                        charge(size((a, A), (s, S)) * n_last)
+                        if tk.peek() == "uniform":
                             tk.next()
                             arr[a, s, :] = 1.0 / n_last
                         else:
                             arr[a, s, :] = tk.numbers(n_last)
                 else:
+                    charge(size((a, A)) * S * n_last)
                     t = tk.peek()
                     if t == "identity":
                         tk.next()
@@ -228,22 +335,25 @@ def read_pomdp(path: str | Path) -> PomdpModel:
                     if tk.peek() == ":":
                         tk.colon()
                         o = index(tk.next(), onames, "observation")
+                        charge(size((a, A), (s, S), (s2, S), (o, O)))
                         rspecs.append((a, s, s2, o, tk.numbers(1)[0]))
                     else:
+                        charge(size((a, A), (s, S), (s2, S)) * O)
                         rspecs.append((a, s, s2, slice(None), tk.numbers(O)))
                 else:
+                    charge(size((a, A), (s, S)) * S * O)
                     rspecs.append((a, s, slice(None), slice(None), tk.numbers(S * O).reshape(S, O)))
     if gamma is None or S is None or A is None or O is None:
         raise tk.err("missing discount, states, actions or observations")
     if T is None:
         raise tk.err("no transition or observation probabilities")
-    if b0 is None:
-        b0 = np.full(S, 1.0 / S)
+    T = _renormalise(T, "T", tk)
+    Z = _renormalise(Z, "O", tk)
+    b0 = np.full(S, 1.0 / S) if b0 is None else _renormalise(np.asarray(b0, float), "start", tk)
     R = _expected_reward(rspecs, T, Z, tk)
     if values == "cost":
         R = -R
-    return PomdpModel(T=T, Z=Z, R=R, gamma=gamma, b0=np.asarray(b0, float), states=snames, actions=anames,
-                      observations=onames)
+    return PomdpModel(T=T, Z=Z, R=R, gamma=gamma, b0=b0, states=snames, actions=anames, observations=onames)
 
 
 def _expected_reward(specs, T, Z, tk) -> np.ndarray:
@@ -255,8 +365,8 @@ def _expected_reward(specs, T, Z, tk) -> np.ndarray:
         for a, s, _, _, v in specs:
             R[a, s] = v
         return R.T.copy()
-    if A * S * S * O > 5e7:
-        raise tk.err("rewards that depend on s' or o are only supported for small models")
+    if A * S * S * O > MAX_CELLS:
+        raise tk.err(f"rewards that depend on s' or o need A*S*S*O <= {MAX_CELLS} dense entries")
     R4 = np.zeros((A, S, S, O))
     for a, s, s2, o, v in specs:
         R4[a, s, s2, o] = v

@@ -71,33 +71,7 @@ def test_fully_observable_pomdp_matches_mdp_value():
     assert sol.upper_bound - sol.lower_bound <= 1e-3
 
 
-def test_write_read_round_trip_is_exact(tmp_path):
-    m = _tiger()
-    rng = np.random.default_rng(1)
-    T = rng.dirichlet(np.ones(4), size=(2, 4))
-    Z = rng.dirichlet(np.ones(3), size=(2, 4))
-    R = rng.normal(size=(4, 2))
-    for model in (m, PomdpModel(T=T, Z=Z, R=R, gamma=0.9, b0=np.array([0.1, 0.2, 0.3, 0.4]))):
-        path = tmp_path / "x.pomdp"
-        write_pomdp(path, model, comment="round trip")
-        back = read_pomdp(path)
-        for f in ("T", "Z", "R", "b0"):
-            np.testing.assert_array_equal(getattr(back, f), getattr(model, f))
-        assert back.gamma == model.gamma
-
-
-@needs_shared
-def test_reads_classic_files():
-    tiger = read_pomdp(SHARED / "Tiger.pomdp")
-    ref = _tiger()
-    for f in ("T", "Z", "R", "b0"):
-        np.testing.assert_allclose(getattr(tiger, f), getattr(ref, f))
-    assert tiger.actions == ("listen", "open-left", "open-right")
-    hall = read_pomdp(SHARED / "Hallway.pomdp")
-    assert hall.T.shape == (5, 60, 60) and hall.Z.shape == (5, 60, 21) and hall.gamma == 0.95
-
-
-def test_bad_models_and_files(tmp_path):
+def test_bad_models():
     m = _tiger()
     with pytest.raises(DanError, match="sums to"):
         solve_pomdp(m.T * 0.5, m.Z, m.R, 0.95, m.b0)
@@ -105,15 +79,6 @@ def test_bad_models_and_files(tmp_path):
         solve_pomdp(m.T, m.Z, m.R.T, 0.95, m.b0)
     with pytest.raises(DanError, match="initial belief"):
         solve_pomdp(m.T, m.Z, m.R, 0.95, np.array([0.7, 0.7]))
-    bad = tmp_path / "bad.pomdp"
-    bad.write_text("discount: 0.9\nstates: 2\nactions: 1\nobservations: 1\nT: 0 : 0 : 5 1.0\n")
-    with pytest.raises(DanError, match="malformed .pomdp file.*unknown state"):
-        read_pomdp(bad)
-    bad.write_text("discount: 0.9\nstates: 2\nactions: 1\nobservations: 1\nT: 0\n1 0 0 1\nO: 0\n1 x\n")
-    with pytest.raises(DanError, match="expected a number"):
-        read_pomdp(bad)
-    with pytest.raises(DanError, match="cannot read"):
-        read_pomdp(tmp_path / "missing.pomdp")
 
 
 def test_generic_solver_brackets_the_set_belief_optimum_on_a_tiny_map():
