@@ -20,8 +20,9 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
   remembers how much of each log it has seen and folds in only what is new, batched over a
   node's successors with numpy (this, not the per-belief recomputation of the landed solver,
   is where the speed comes from).
-- **α-vector pruning at collected beliefs**: the returned policy keeps only the α-vectors that
-  are best at some node of the tree (plus the blind ones), then drops pointwise-dominated ones.
+- **α-vector pruning at collected beliefs** (as the solve goes and at the end): only the
+  α-vectors that are best at some node of the tree are kept, with every α they continue with
+  (so the kept set stays closed and its greedy policy is worth at least its bound).
 
 Both bounds are valid at every moment (every α ever made is the value of a policy; every
 sawtooth point is a backed-up upper bound), so an interrupted solve reports a correct bracket,
@@ -138,10 +139,13 @@ class _Solver:
 
         self.alphas = _Grow(S)
         self.alpha_act = _Grow(None, np.int64)
+        self.alpha_succ = _Grow(O, np.int64)     # the α each observation continues with
         for a in range(A):
             self.alphas.add(self._blind(a))
             self.alpha_act.add(a)
+            self.alpha_succ.add(np.full(O, a))
         self.corner = self._fib()
+        self.alive_at = A                   # α count after the last compaction
         # Sawtooth points: dense beliefs, their corner value, their value; ulog = point ids changed.
         self.pts = _Grow(S)
         self.pbase = _Grow(None)
@@ -260,6 +264,8 @@ class _Solver:
             self.nL.a[ids[better]] = mx[better]
             self.nLk.a[ids[better]] = k[better] + v0
             self.nlv.a[ids] = nA
+            if nA > max(1000, 3 * self.alive_at):
+                self.compact()
         if not upper:
             return
         nlog = self.ulog.n
@@ -303,6 +309,36 @@ class _Solver:
             np.minimum.at(best, rows, vals)
         return best
 
+    def closure(self, seeds: np.ndarray) -> np.ndarray:
+        """The α-vectors in ``seeds`` and every α they continue with, recursively (as a mask). A
+        set closed this way keeps the lower bound the value of its greedy policy: each α is
+        R_a + γ Σ_o T Z α_o with every α_o in the set."""
+        keep = np.zeros(self.alphas.n, bool)
+        keep[:self.A] = True
+        front = np.unique(seeds)
+        while len(front):
+            keep[front] = True
+            nxt = np.unique(self.alpha_succ.a[front])
+            front = nxt[~keep[nxt]]
+        return keep
+
+    def compact(self) -> None:
+        """α-vector pruning at collected beliefs: keep the α-vectors that are some node's best,
+        closed under continuation (see ``closure``); every cached node bound stays achievable.
+        Indices are remapped; each node's log position moves to the first survivor it has not seen."""
+        n_nodes = len(self.nodes)
+        keep = self.closure(self.nLk.a[:n_nodes])
+        new_of = np.cumsum(keep) - 1
+        seen = np.concatenate(([0], np.cumsum(keep)))          # survivors before each old index
+        self.nLk.a[:n_nodes] = new_of[self.nLk.a[:n_nodes]]
+        self.nlv.a[:n_nodes] = seen[self.nlv.a[:n_nodes]]
+        kept = np.flatnonzero(keep)
+        self.alphas.a[:len(kept)] = self.alphas.a[kept]
+        self.alpha_act.a[:len(kept)] = self.alpha_act.a[kept]
+        self.alpha_succ.a[:len(kept)] = new_of[self.alpha_succ.a[kept]]
+        self.alphas.n = self.alpha_act.n = self.alpha_succ.n = len(kept)
+        self.alive_at = len(kept)
+
     def refresh_kids(self, nd: _Node, upper: bool = True) -> None:
         self.refresh(nd.kids, nd.CB, nd.Uc, nd.cbase, upper)
 
@@ -345,13 +381,14 @@ class _Solver:
                 self.pval.a[pt] = u
             self.ulog.add(pt)
         a = int(np.argmax(ql))
-        if ql[a] > self.nL.a[nid] + 1e-12 * max(1.0, abs(ql[a])):
+        if ql[a] > self.nL.a[nid] + 1e-9 * max(1.0, abs(ql[a])):     # a real gain: fewer, closed α chains
             self.nL.a[nid] = self._alpha(nd, a)
 
     def _alpha(self, nd: _Node, a: int) -> float:
         """Point-based α backup at the node for action a: each observation's successor keeps its
         best α (impossible observations take the node's own best); appended, its value at b returned."""
-        best = np.full(self.O, self.nLk.a[nd.id])
+        best = np.empty(self.O, np.int64)
+        best.fill(int(self.nLk.a[nd.id]))
         sel = nd.ka == a
         best[nd.ko[sel]] = self.nLk.a[nd.kids[sel]]
         lo, hi = self.a_lo[a], self.a_hi[a]
@@ -360,6 +397,7 @@ class _Solver:
         alpha = self.R[:, a] + self.g * np.bincount(r, weights=w * self.alphas.a[best[o], c], minlength=self.S)
         k = self.alphas.add(alpha)
         self.alpha_act.add(a)
+        self.alpha_succ.add(best)
         self.nLk.a[nd.id] = k
         return float(alpha[nd.idx] @ nd.p)
 
@@ -400,20 +438,10 @@ class _Solver:
             self.backup(nd.id, upper=False)
 
     def policy(self, b0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """α-vectors best at some node (and the blind ones), pointwise-dominated ones dropped."""
-        keep = np.union1d(np.unique(self.nLk.v), np.arange(self.A))
+        """The returned policy: the α-vectors best at some node or at b0, closed under continuation."""
         k0 = int(np.argmax(self.alphas.v @ b0))
-        keep = np.union1d(keep, [k0])
-        al, act = self.alphas.v[keep], self.alpha_act.v[keep]
-        if len(al) ** 2 * self.S <= 2e8:
-            dom = np.zeros(len(al), bool)
-            for i in range(len(al)):
-                ge = np.all(al >= al[i] - 1e-12, axis=1)
-                ge[i] = False
-                strict = ge & (np.any(al > al[i] + 1e-12, axis=1) | (np.arange(len(al)) < i))
-                dom[i] = strict.any() and keep[i] != k0
-            al, act = al[~dom], act[~dom]
-        return al.copy(), act.copy()
+        keep = self.closure(np.append(self.nLk.a[:len(self.nodes)], k0))
+        return self.alphas.v[keep].copy(), self.alpha_act.v[keep].copy()
 
 
 def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: np.ndarray,
