@@ -1,25 +1,17 @@
-"""The generic point-based solver and the Cassandra .pomdp reader/writer."""
+"""The generic point-based solver: known values (Tiger exactly, a fully observable model, a tiny
+map), Hallway against a mark, the lower bound as the value of the returned policy (simulated),
+purity, the navigation POMDP exported from test500 worlds, and bad input."""
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dan.errors import DanError
+from dan.expert.learned import BeliefPolicy
 from dan.expert.pointbased import solve_pomdp
-from dan.expert.pomdp_io import PomdpModel, read_pomdp, write_pomdp
-
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "pomdp"
-needs_shared = pytest.mark.skipif(not (SHARED / "Tiger.pomdp").exists(), reason="../shared/pomdp absent")
-
-
-def _tiger() -> PomdpModel:
-    T = np.stack([np.eye(2), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    Z = np.stack([np.array([[0.85, 0.15], [0.15, 0.85]]), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    R = np.array([[-1.0, -100.0, 10.0], [-1.0, 10.0, -100.0]])
-    return PomdpModel(T=T, Z=Z, R=R, gamma=0.95, b0=np.array([0.5, 0.5]))
+from dan.expert.pomdp_io import PomdpModel, read_pomdp
+from test_pomdp_io import SHARED, needs_shared, tiger as _tiger
 
 
 def _exact_two_state(m: PomdpModel, iters: int = 400) -> float:
@@ -50,8 +42,10 @@ def test_tiger_matches_exact_solution():
     assert exact == pytest.approx(19.37, abs=0.01)          # the published Tiger value
     sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=20, epsilon=1e-3)
     assert sol.lower_bound - 1e-6 <= exact <= sol.upper_bound + 1e-6
-    assert sol.upper_bound - sol.lower_bound <= 2e-3
+    assert sol.upper_bound - sol.lower_bound <= 1e-3
+    assert sol.lower_bound == pytest.approx(exact, abs=1e-3)
     assert sol.action(m.b0) == 0                            # listen first
+    assert sol.cpu_time > 0 and sol.trace.shape[1] == 4 and sol.bounds_at(1e9) == (sol.lower_bound, sol.upper_bound)
 
 
 def test_fully_observable_pomdp_matches_mdp_value():
@@ -71,6 +65,69 @@ def test_fully_observable_pomdp_matches_mdp_value():
     assert sol.upper_bound - sol.lower_bound <= 1e-3
 
 
+def simulate(m: PomdpModel, sol, episodes: int, horizon: int, seed: int) -> np.ndarray:
+    """Discounted returns of the solver's policy (the α-greedy action, as ``BeliefPolicy.act``),
+    each episode filtering with its own exact belief, sampled in the model itself; all episodes
+    stepped at once."""
+    rng = np.random.default_rng(seed)
+    S = len(m.b0)
+    s = (rng.random(episodes)[:, None] > np.cumsum(m.b0)[None, :]).sum(1)
+    B = np.tile(m.b0, (episodes, 1))
+    ret, disc = np.zeros(episodes), 1.0
+    for _ in range(horizon):
+        a = sol.alpha_actions[np.argmax(B @ sol.alphas.T, axis=1)]
+        ret += disc * m.R[s, a]
+        disc *= m.gamma
+        s = np.minimum((rng.random(episodes)[:, None] > np.cumsum(m.T[a, s], 1)).sum(1), S - 1)
+        zs = m.Z[a, s]
+        o = np.minimum((rng.random(episodes)[:, None] > np.cumsum(zs, 1)).sum(1), m.Z.shape[2] - 1)
+        post = np.einsum("es,est->et", B, m.T[a]) * m.Z[a, :, o]
+        B = post / post.sum(1, keepdims=True)
+    return ret
+
+
+def test_lower_bound_is_the_value_of_the_returned_policy_tiger():
+    m = _tiger()
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=60)
+    r = simulate(m, sol, episodes=4000, horizon=150, seed=0)
+    se = r.std() / np.sqrt(len(r))
+    # At least the bound (the policy is worth it), and not far above it (the bound is tight here).
+    assert r.mean() >= sol.lower_bound - 3 * se, (r.mean(), se, sol.lower_bound)
+    assert r.mean() <= sol.upper_bound + 3 * se
+
+
+@needs_shared
+def test_hallway_passes_the_mark_and_its_policy_is_worth_its_bound():
+    m = read_pomdp(SHARED / "Hallway.pomdp")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40)
+    # The mark (benchmarks/expert.py, 2026-12-16, shared 2-core VM): 40 trials give [0.7493, 1.2249]
+    # in 1.5 s of CPU; the landed solver had 0.543 / 1.241 after 10 s, SARSOP 0.99 / 1.21 at 60 s.
+    assert sol.lower_bound >= 0.74 and sol.upper_bound <= 1.226, (sol.lower_bound, sol.upper_bound)
+    r = simulate(m, sol, episodes=1000, horizon=110, seed=1)
+    se = r.std() / np.sqrt(len(r))
+    assert r.mean() >= sol.lower_bound - 3 * se - 0.95 ** 110 * 20, (r.mean(), se, sol.lower_bound)
+
+
+def test_solve_is_a_pure_function_of_its_inputs():
+    m = _tiger()
+    rng = np.random.default_rng(3)
+    S, A, O = 6, 3, 4
+    T = rng.dirichlet(np.ones(S) * 0.3, size=(A, S))
+    Z = rng.dirichlet(np.ones(O) * 0.5, size=(A, S))
+    R = rng.normal(size=(S, A))
+    b0 = rng.dirichlet(np.ones(S))
+    for args in ((m.T, m.Z, m.R, m.gamma, m.b0), (T, Z, R, 0.9, b0)):
+        copies = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
+        one = solve_pomdp(*args, time_limit=1e9, max_trials=25)
+        two = solve_pomdp(*copies, time_limit=1e9, max_trials=25)
+        for x, y in zip(args, copies):
+            np.testing.assert_array_equal(x, y)                 # inputs untouched
+        assert (one.lower_bound, one.upper_bound, one.trials, one.backups, one.nodes) == \
+            (two.lower_bound, two.upper_bound, two.trials, two.backups, two.nodes)
+        np.testing.assert_array_equal(one.alphas, two.alphas)
+        np.testing.assert_array_equal(one.alpha_actions, two.alpha_actions)
+
+
 def test_bad_models():
     m = _tiger()
     with pytest.raises(DanError, match="sums to"):
@@ -79,6 +136,12 @@ def test_bad_models():
         solve_pomdp(m.T, m.Z, m.R.T, 0.95, m.b0)
     with pytest.raises(DanError, match="initial belief"):
         solve_pomdp(m.T, m.Z, m.R, 0.95, np.array([0.7, 0.7]))
+    with pytest.raises(DanError, match="initial belief must be finite"):
+        solve_pomdp(m.T, m.Z, m.R, 0.95, np.array([np.nan, 0.5]))
+    with pytest.raises(DanError, match="clock must be"):
+        solve_pomdp(m.T, m.Z, m.R, 0.95, m.b0, clock="gpu")
+    with pytest.raises(DanError, match="discount below 1"):
+        solve_pomdp(m.T, m.Z, m.R, 1.0, m.b0)
 
 
 def test_generic_solver_brackets_the_set_belief_optimum_on_a_tiny_map():
@@ -99,3 +162,39 @@ def test_generic_solver_brackets_the_set_belief_optimum_on_a_tiny_map():
     sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0, time_limit=3)
     assert sol.lower_bound - 1e-6 <= opt <= sol.upper_bound + 1e-6
     print(f"tiny nav map: generic [{sol.lower_bound:.3f}, {sol.upper_bound:.3f}] vs exact {opt:.3f}")
+
+
+def _nav_check(index: int, kind: str, seconds: float) -> None:
+    """The exported navigation POMDP: lower bound within 1 % of the set-belief expert's value
+    within ``seconds`` of CPU, and the policy, filtering with its own belief over the exported
+    model, reaches the goal from every start of b0 with the value it promised."""
+    from dan.expert.learned import rollout
+    from dan.expert.solve import episode, nav_pomdp_model, solve_env
+    from dan.sim import GAMMA, NavPOMDP
+
+    world, mask, _ = episode("test500", index, kind)
+    pomdp = NavPOMDP.from_world(world)
+    model = nav_pomdp_model(pomdp, mask)
+    expert = solve_env("test500", index, kind)
+    sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0, time_limit=seconds, clock="cpu",
+                      epsilon=1e-3)
+    ref = GAMMA * expert.lower_bound                        # the exported model's value is γ x ours
+    assert sol.lower_bound >= ref - 0.01 * abs(ref), (sol.lower_bound, ref)
+    assert sol.lower_bound <= GAMMA * expert.upper_bound + 1e-6 and sol.upper_bound >= GAMMA * expert.lower_bound - 1e-6
+    policy = BeliefPolicy(model, sol, np.flatnonzero(pomdp.valid))
+    runs = [rollout(policy, pomdp, int(s)) for s in np.flatnonzero(mask)]
+    assert all(r.success for r in runs) and sum(r.collisions for r in runs) == 0
+    # Deterministic model: the mean return over b0's members is the policy's exact value at b0.
+    value = GAMMA * np.mean([r.discounted_return for r in runs])
+    assert value >= sol.lower_bound - 1e-6, (value, sol.lower_bound)
+
+
+def test_exported_navigation_pomdp_subset_belief():
+    _nav_check(3, "subset", seconds=30)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [0, 1, 2])
+@pytest.mark.parametrize("kind", ["full", "subset"])
+def test_exported_navigation_pomdp_more_worlds(index, kind):
+    _nav_check(index, kind, seconds=30)
