@@ -6,9 +6,19 @@ For each env and belief kind (the episode ``danctl expert solve`` uses): the sea
 solve time at b0 (fresh tables, MDP VI included), its lower bound (exact value of its policy)
 and upper bound, then its success rate and mean steps over *every* start in b0 (each member
 rolled out; not timed); the same for the one-pass rollout expert and for QMDP (its exact value
-with the 238-step cut). Then our point-based solver on ``../shared/pomdp/`` Tiger and Hallway
-at SARSOP's time. Single-threaded numpy (one core). Claims: median <= 0.5 s, p99 <= 5 s,
-100 % success, gap reported (aim <= 1 %).
+with the 238-step cut). Claims: median <= 0.5 s, p99 <= 5 s, 100 % success, gap reported.
+
+Then the generic point-based solver (issue 13), per model -- Tiger and Hallway from
+``shared/pomdp`` beside the repository, and the navigation POMDP exported from the first
+``--nav-worlds`` test500 worlds (full and subset b0): lower / upper bound at b0 after 1, 10 and
+60 (navigation: 30) s of CPU, ours and the landed solver's (``baseline_pointbased.py``) in the
+same run, SARSOP's when a ``pomdpsol`` binary is on PATH (else "skipped"); for navigation also
+the expert's value, the CPU time to reach 1 % of it and our policy's success from every start.
+Then the B1/C1 path (``dan.expert.learned``) on the true models of ``--b1-worlds`` worlds.
+
+Single-threaded (OMP/OPENBLAS/MKL_NUM_THREADS=1, set below) and every limit in process CPU
+seconds, not wall seconds: the machine is shared with other jobs, so wall time would measure
+them too. Wall seconds are recorded in the JSON beside.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -32,7 +43,6 @@ from dan.expert.setbelief import evaluate_traced, lookahead_chooser, qmdp_choose
 from dan.expert.solve import episode  # noqa: E402
 from dan.sim import MAX_STEPS  # noqa: E402
 
-SARSOP = {"Tiger": (19.371, 19.372, 0.1), "Hallway": (0.994, 1.206, 60.0)}  # ../shared/pomdp/README.md
 
 
 def _rollouts(world, mask, cache, config):
@@ -105,22 +115,172 @@ def summary(recs: list[dict], who: str) -> dict:
     return out
 
 
-def classic(seconds: float) -> dict:
-    from dan.expert.pointbased import solve_pomdp
-    from dan.expert.pomdp_io import read_pomdp
+def _shared_pomdp() -> Path | None:
+    for up in Path(__file__).resolve().parents:
+        if (up / "shared" / "pomdp" / "Tiger.pomdp").exists():
+            return up / "shared" / "pomdp"
+    return None
 
-    shared = Path(__file__).resolve().parents[2] / "shared" / "pomdp"
-    out = {}
-    for name, (lo, hi, t_sarsop) in SARSOP.items():
-        path = shared / f"{name}.pomdp"
-        if not path.exists():
+
+def _baseline_cpu():
+    """The landed solver (benchmarks/baseline_pointbased.py) with its time limit read from the
+    process CPU clock instead of the wall clock, so both solvers get equal CPU on a shared machine."""
+    import importlib.util
+    import types
+
+    spec = importlib.util.spec_from_file_location("baseline_pointbased", Path(__file__).with_name("baseline_pointbased.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod                      # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    mod.time = types.SimpleNamespace(perf_counter=time.process_time)
+    return mod.solve_pomdp
+
+
+def _sarsop(path: Path, seconds: float) -> dict | None:
+    """SARSOP's bounds at b0 after ``seconds`` if a ``pomdpsol`` binary is on PATH (never shipped
+    with danctl). Reads the last row of its progress table (time, trials, backups, LB, UB, ...)."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    exe = shutil.which("pomdpsol")
+    if exe is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        r = subprocess.run([exe, str(path), "--timeout", str(seconds), "--precision", "1e-3", "-o",
+                            str(Path(tmp) / "out.policy")], capture_output=True, text=True, timeout=seconds * 3 + 60)
+        wall = time.perf_counter() - t0
+    rows = []
+    for line in r.stdout.splitlines():
+        parts = line.replace("|", " ").split()
+        try:
+            nums = [float(x) for x in parts]
+        except ValueError:
             continue
-        m = read_pomdp(path)
-        # Tiger: until the gap is 1e-3 (SARSOP: < 0.1 s; ours is slower); Hallway: SARSOP's 60 s.
-        limit = min(seconds, 20.0) if name == "Tiger" else seconds
-        sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=limit, epsilon=1e-3)
-        out[name] = {"ours_lower": sol.lower_bound, "ours_upper": sol.upper_bound, "ours_s": sol.solve_time,
-                     "sarsop_lower": lo, "sarsop_upper": hi, "sarsop_s": t_sarsop}
+        if len(nums) >= 6:
+            rows.append(nums)
+    return {"lower": rows[-1][3], "upper": rows[-1][4], "cpu_s": rows[-1][0], "wall_s": wall} if rows else None
+
+
+def pomdp_models(nav_worlds: int) -> list[tuple[str, object, Path | None]]:
+    """(name, PomdpModel, file for SARSOP) for Tiger, Hallway and the navigation POMDP exported from
+    the first ``nav_worlds`` test500 worlds with full and subset b0 (what ``export-pomdp`` writes)."""
+    import tempfile
+
+    from dan.expert.pomdp_io import read_pomdp, write_pomdp
+    from dan.expert.solve import episode, nav_pomdp_model
+    from dan.sim import NavPOMDP
+
+    out = []
+    shared = _shared_pomdp()
+    for name in ("Tiger", "Hallway"):
+        if shared is not None:
+            out.append((name, read_pomdp(shared / f"{name}.pomdp"), shared / f"{name}.pomdp"))
+    tmp = Path(tempfile.mkdtemp(prefix="dan-bench-"))
+    for i in range(nav_worlds):
+        for kind in ("full", "subset"):
+            world, mask, _ = episode("test500", i, kind)
+            model = nav_pomdp_model(NavPOMDP.from_world(world), mask)
+            path = tmp / f"nav{i}_{kind}.pomdp"
+            write_pomdp(path, model)
+            out.append((f"nav test500/{i} {kind}", model, path))
+    return out
+
+
+def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = True) -> dict:
+    """Per model: lower/upper bound at b0 after 1, 10 and ``seconds`` of single-threaded CPU, ours
+    (one solve, read from its trace) and the landed solver's (one solve per mark); SARSOP's when
+    ``pomdpsol`` is on PATH. Navigation models: ``nav_seconds``, the expert's value beside, the
+    CPU time to reach 1 % of it, and our policy rolled out from every start of b0."""
+    from dan.expert.learned import BeliefPolicy, rollout
+    from dan.expert.pointbased import solve_pomdp
+    from dan.expert.solve import episode, solve_env
+    from dan.sim import GAMMA, NavPOMDP
+
+    old_solve = _baseline_cpu() if old else None
+    out = {}
+    for name, m, path in pomdp_models(nav_worlds):
+        nav = name.startswith("nav")
+        limit = nav_seconds if nav else seconds
+        marks = [x for x in (1.0, 10.0, limit) if x <= limit]
+        marks = sorted(set(marks))
+        rec = {"states": m.T.shape[1], "actions": m.T.shape[0], "observations": m.Z.shape[2], "marks_cpu_s": marks}
+        sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=limit, epsilon=1e-3, clock="cpu")
+        rec["ours"] = {"at": [sol.bounds_at(x) for x in marks], "final": [sol.lower_bound, sol.upper_bound],
+                       "cpu_s": sol.cpu_time, "wall_s": sol.solve_time, "trials": sol.trials, "nodes": sol.nodes,
+                       "alphas": len(sol.alphas)}
+        if old_solve is not None:
+            rec["old"] = {"at": []}
+            for x in marks:
+                c0 = time.process_time()
+                o = old_solve(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=x, epsilon=1e-3)
+                rec["old"]["at"].append((o.lower_bound, o.upper_bound))
+                rec["old"].setdefault("cpu_s", []).append(time.process_time() - c0)
+        sar = _sarsop(path, limit) if path is not None else None
+        rec["sarsop"] = sar if sar is not None else "skipped: no pomdpsol on PATH"
+        if nav:
+            i, kind = int(name.split("/")[1].split()[0]), name.split()[-1]
+            world, mask, _ = episode("test500", i, kind)
+            pomdp = NavPOMDP.from_world(world)
+            ex = solve_env("test500", i, kind)
+            ref = GAMMA * ex.lower_bound
+            rows = sol.trace[sol.trace[:, 2] >= ref - 0.01 * abs(ref)]
+            runs = [rollout(BeliefPolicy(m, sol, np.flatnonzero(pomdp.valid)), pomdp, int(s)) for s in np.flatnonzero(mask)]
+            rec["nav"] = {"expert_lower": ref, "expert_upper": GAMMA * ex.upper_bound,
+                          "cpu_s_to_1pct": float(rows[0, 1]) if len(rows) else None,
+                          "success": float(np.mean([r.success for r in runs])),
+                          "collisions": int(sum(r.collisions for r in runs)),
+                          "policy_value": GAMMA * float(np.mean([r.discounted_return for r in runs]))}
+        out[name] = rec
+        print(_classic_row(name, rec), flush=True)
+    return out
+
+
+def _classic_row(name: str, rec: dict) -> str:
+    def fmt(pairs):
+        return " · ".join(f"{lo:.3f} / {hi:.3f}" for lo, hi in pairs)
+
+    old = fmt(rec["old"]["at"]) if "old" in rec else "-"
+    sar = rec["sarsop"] if isinstance(rec["sarsop"], str) else f"{rec['sarsop']['lower']:.3f} / {rec['sarsop']['upper']:.3f}"
+    extra = ""
+    if "nav" in rec:
+        n = rec["nav"]
+        t1 = "not reached" if n["cpu_s_to_1pct"] is None else f"{n['cpu_s_to_1pct']:.1f} s"
+        extra = (f" | expert {n['expert_lower']:.3f} / {n['expert_upper']:.3f}, 1 % at {t1}, "
+                 f"success {100 * n['success']:.0f} %, policy value {n['policy_value']:.3f}")
+    return (f"| {name} ({rec['states']} states) | {' · '.join(f'{x:g}' for x in rec['marks_cpu_s'])} s | "
+            f"{fmt(rec['ours']['at'])} | {old} | {sar}{extra} |")
+
+
+def b1_true_models(n_worlds: int, seconds: float) -> dict:
+    """The B1/C1 path on the true models of the first test500 worlds: success from every start of
+    the episode's b0, beside the set-belief expert's."""
+    from dan.expert.learned import rollout, solve_world
+    from dan.expert.solve import episode, solve_env
+    from dan.sim import NavPOMDP
+
+    out = {}
+    for i in range(n_worlds):
+        for kind in ("full", "subset"):
+            world, mask, _ = episode("test500", i, kind)
+            p = NavPOMDP.from_world(world)
+            c0 = time.process_time()
+            pol = solve_world(p.transition_dense(), p.observation_dense(), p.reward_dense(), mask.astype(float),
+                              time_limit=seconds)
+            cpu = time.process_time() - c0
+            runs = [rollout(pol, p, int(s)) for s in np.flatnonzero(mask)]
+            ex = solve_env("test500", i, kind)
+            cache = ExpertCache(world)
+            ex_ok = np.mean([expert_trajectory(world, "BC", mask, int(s), cache=cache).success for s in np.flatnonzero(mask)])
+            out[f"{i} {kind}"] = {"cpu_s": cpu, "lower": pol.lower_bound, "upper": pol.upper_bound,
+                                  "success": float(np.mean([r.success for r in runs])),
+                                  "mean_steps": float(np.mean([r.steps for r in runs])),
+                                  "expert_lower": ex.lower_bound, "expert_success": float(ex_ok)}
+            r = out[f"{i} {kind}"]
+            print(f"| B1 path, true models, test500/{i} {kind} | {r['cpu_s']:.1f} s | [{r['lower']:.3f}, {r['upper']:.3f}] | "
+                  f"expert {r['expert_lower']:.3f} | success {100 * r['success']:.0f} % (expert {100 * r['expert_success']:.0f} %) |",
+                  flush=True)
     return out
 
 
@@ -128,16 +288,28 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--envs", type=int, default=50)
     ap.add_argument("--kinds", nargs="+", default=["full", "subset"])
-    ap.add_argument("--pomdp-time", type=float, default=60.0, help="seconds for Hallway (SARSOP's time)")
+    ap.add_argument("--pomdp-time", type=float, default=60.0, help="CPU seconds for Tiger and Hallway (SARSOP's time); 0 skips")
+    ap.add_argument("--nav-worlds", type=int, default=3, help="test500 worlds whose exported POMDP (full, subset) is solved")
+    ap.add_argument("--nav-time", type=float, default=30.0, help="CPU seconds per navigation model")
+    ap.add_argument("--no-old", action="store_true", help="skip the landed solver (the baseline)")
+    ap.add_argument("--b1-worlds", type=int, default=3, help="test500 worlds for the B1/C1 path on true models")
     ap.add_argument("--out", type=Path, default=Path("bench_expert.json"))
     args = ap.parse_args()
-    recs = {k: [one_env(i, k) for i in tqdm(range(args.envs), desc=f"test500 {k}")] for k in args.kinds}
+    recs = {k: [one_env(i, k) for i in tqdm(range(args.envs), desc=f"test500 {k}")] for k in args.kinds} if args.envs else {}
+    if args.pomdp_time > 0:
+        print("| model | CPU marks | ours: lower / upper at each mark | landed solver, same marks | SARSOP |")
+        print("|---|---|---|---|---|")
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one thread",
               "command": "python benchmarks/expert.py " + " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
                                                                   for k, v in vars(args).items()),
               "summary": {k: {w: summary(r, w) for w in ("search", "rollout", "qmdp")} for k, r in recs.items()},
-              "classic": classic(args.pomdp_time) if args.pomdp_time > 0 else {}, "envs": recs}
-    args.out.write_text(json.dumps(result, indent=1))
+              "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old)
+              if args.pomdp_time > 0 else {},
+              "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds else {},
+              "envs": recs}
+    args.out.write_text(json.dumps(result, indent=1, default=float))
+    if not recs:
+        return
     print(f"| belief | expert | median s | p99 s | max s | lower | upper | gap mean (max) | success | mean steps | collisions |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for k, per in result["summary"].items():
@@ -152,9 +324,6 @@ def main() -> None:
         print(f"| {k} | {np.mean([x['seconds_per_trajectory'] for x in d]):.4f} | "
               f"{100 * np.mean([x['success'] for x in d]):.1f} % | {np.nanmean([x['steps'] for x in d]):.1f} | "
               f"{sum(x['collisions'] for x in d)} | {100 * np.mean([x['unexpected_rate'] for x in d]):.2f} % |")
-    for name, c in result["classic"].items():
-        print(f"{name}: ours [{c['ours_lower']:.3f}, {c['ours_upper']:.3f}] in {c['ours_s']:.1f} s; "
-              f"SARSOP [{c['sarsop_lower']:.3f}, {c['sarsop_upper']:.3f}] in {c['sarsop_s']} s")
 
 
 if __name__ == "__main__":
