@@ -196,7 +196,7 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
     from dan.expert.learned import BeliefPolicy, rollout
     from dan.expert.pointbased import solve_pomdp
     from dan.expert.solve import episode, solve_env
-    from dan.sim import GAMMA, NavPOMDP
+    from dan.sim import GAMMA, NavPOMDP, probe_episode
 
     old_solve = _baseline_cpu() if old else None
     out = {}
@@ -223,7 +223,7 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
             i, kind = int(name.split("/")[1].split()[0]), name.split()[-1]
             world, mask, _ = episode("test500", i, kind)
             pomdp = NavPOMDP.from_world(world)
-            ex = solve_env("test500", i, kind)
+            ex = solve_env(probe_episode("test500", i, kind))
             ref = GAMMA * ex.lower_bound
             rows = sol.trace[sol.trace[:, 2] >= ref - 0.01 * abs(ref)]
             runs = [rollout(BeliefPolicy(m, sol, np.flatnonzero(pomdp.valid)), pomdp, int(s)) for s in np.flatnonzero(mask)]
@@ -258,7 +258,7 @@ def b1_true_models(n_worlds: int, seconds: float) -> dict:
     the episode's b0, beside the set-belief expert's."""
     from dan.expert.learned import rollout, solve_world
     from dan.expert.solve import episode, solve_env
-    from dan.sim import NavPOMDP
+    from dan.sim import NavPOMDP, probe_episode
 
     out = {}
     for i in range(n_worlds):
@@ -270,7 +270,7 @@ def b1_true_models(n_worlds: int, seconds: float) -> dict:
                               time_limit=seconds)
             cpu = time.process_time() - c0
             runs = [rollout(pol, p, int(s)) for s in np.flatnonzero(mask)]
-            ex = solve_env("test500", i, kind)
+            ex = solve_env(probe_episode("test500", i, kind))
             cache = ExpertCache(world)
             ex_ok = np.mean([expert_trajectory(world, "BC", mask, int(s), cache=cache).success for s in np.flatnonzero(mask)])
             out[f"{i} {kind}"] = {"cpu_s": cpu, "lower": pol.lower_bound, "upper": pol.upper_bound,

@@ -5,17 +5,18 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
 - **Belief tree with merged nodes** (SARSOP): beliefs reached from b0 are nodes, identical
   beliefs (rounded to 1e-10) are one node, so cycles such as Tiger's open -> b0 are closed.
   A node's successors τ(b, a, o) and their probabilities are computed once, sparse.
-- **Sampling near the optimally reachable belief space** (SARSOP): trials descend from b0
-  taking the action greedy in the upper bound and the observation with the largest weighted
-  gap, with SARSOP's lower/upper *targets* (a trial stops at a node whose upper bound cannot
-  reach the lower target passed down, or whose gap is below ε γ^-t), then back both bounds
-  up on the way back (HSVI2 backups).
+- **Sampling near the optimally reachable belief space** (HSVI2 trials, as SARSOP samples):
+  trials descend from b0 taking the action greedy in the upper bound and the observation with
+  the largest weighted excess gap over ε γ^-t, and back both bounds up on the way back. (ours)
+  Adaptive precision: each trial's ε is ``zeta`` (0.9) x the current gap at b0, so trials are
+  as deep as the gap needs; a trial that would re-enter a node on its own path stops there.
 - **Lower bound**: α-vectors, started from the blind policies' values, improved by
   point-based backups at the nodes (one α per backup, for the action that the node's cached
   successor values say is best); every few trials a **PBVI-style sweep** backs up every node
   of the tree, deepest first, which carries rewards back over long horizons (γ = 0.99).
 - **Upper bound**: the **sawtooth** interpolation over the backed-up nodes, its corners the
-  **fast informed bound (FIB)**, never looser than QMDP.
+  **fast informed bound (FIB)**, never looser than QMDP; evaluated exactly, but each point is
+  first screened by its top state (ratio <= b(m)/p(m)) so few pairs are computed in full.
 - **Incremental bounds**: α-vectors and sawtooth points are append-only logs; each node
   remembers how much of each log it has seen and folds in only what is new, batched over a
   node's successors with numpy (this, not the per-belief recomputation of the landed solver,
@@ -26,7 +27,7 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
 
 Both bounds are valid at every moment (every α ever made is the value of a policy; every
 sawtooth point is a backed-up upper bound), so an interrupted solve reports a correct bracket,
-and the lower bound at b0 is the value of the returned policy executed with the exact filter.
+and the returned policy, executed with the exact filter, is worth at least the lower bound.
 Time limits count wall seconds by default or process CPU seconds (``clock="cpu"``); numpy's
 BLAS may use several threads, so compare single-threaded (OMP/OPENBLAS/MKL_NUM_THREADS=1).
 """
@@ -89,13 +90,6 @@ class _Grow:
         self.a[self.n] = row
         self.n += 1
         return self.n - 1
-
-    def grow_to(self, n: int) -> None:
-        while len(self.a) < n:
-            new = np.full((2 * len(self.a),) + self.a.shape[1:], self.fill, self.a.dtype)
-            new[:self.n] = self.a
-            self.a = new
-        self.n = max(self.n, n)
 
     @property
     def v(self) -> np.ndarray:
@@ -448,8 +442,8 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9) -> PomdpSolution:
-    """Point-based solve of a finite POMDP (SARSOP-style sampling, HSVI2 backups, sawtooth/FIB
-    upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
+    """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
+    sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
     ``time_limit`` seconds of ``clock`` ("wall" or process "cpu" time) or after ``max_trials``
     trials (a budget that makes the result independent of machine speed). Every
@@ -486,7 +480,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     while now() < time_limit and (max_trials is None or trials < max_trials):
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
-        # HSVI2's adaptive precision: each trial aims to shrink the gap at b0 by (1 - zeta).
+        # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta).
         sv.trial(root, max(epsilon, zeta * (sv.nU.a[root] - sv.nL.a[root])), max_depth)
         trials += 1
         if trials % sweep_every == 0:

@@ -9,7 +9,7 @@ import pytest
 from dan.errors import DanError
 from dan.expert.learned import observe_first_model, rollout, solve_world
 from dan.expert.solve import episode, solve_env
-from dan.sim import NavPOMDP
+from dan.sim import NavPOMDP, probe_episode
 
 
 def _true_models(index: int, kind: str):
@@ -18,11 +18,11 @@ def _true_models(index: int, kind: str):
     return p, mask, p.transition_dense(), p.observation_dense(), p.reward_dense()
 
 
-@pytest.mark.parametrize("index", [0, 4])
+@pytest.mark.parametrize("index", [4, pytest.param(0, marks=pytest.mark.slow)])
 def test_true_models_match_the_expert_from_every_start(index):
     p, mask, T, Z, R = _true_models(index, "subset")
     policy = solve_world(T, Z, R, mask.astype(float), time_limit=30)       # 30 s of CPU at most
-    expert = solve_env("test500", index, "subset")
+    expert = solve_env(probe_episode("test500", index, "subset"))
     runs = [rollout(policy, p, int(s)) for s in np.flatnonzero(mask)]
     assert all(r.success for r in runs) and expert.success                   # the expert's 100 %
     assert sum(r.collisions for r in runs) == 0

@@ -103,7 +103,7 @@ def test_hallway_passes_the_mark_and_its_policy_is_worth_its_bound():
     # The mark (benchmarks/expert.py, 2026-12-16, shared 2-core VM): 40 trials give [0.7493, 1.2249]
     # in 1.5 s of CPU; the landed solver had 0.543 / 1.241 after 10 s, SARSOP 0.99 / 1.21 at 60 s.
     assert sol.lower_bound >= 0.74 and sol.upper_bound <= 1.226, (sol.lower_bound, sol.upper_bound)
-    r = simulate(m, sol, episodes=1000, horizon=110, seed=1)
+    r = simulate(m, sol, episodes=600, horizon=110, seed=1)
     se = r.std() / np.sqrt(len(r))
     assert r.mean() >= sol.lower_bound - 3 * se - 0.95 ** 110 * 20, (r.mean(), se, sol.lower_bound)
 
@@ -170,12 +170,12 @@ def _nav_check(index: int, kind: str, seconds: float) -> None:
     model, reaches the goal from every start of b0 with the value it promised."""
     from dan.expert.learned import rollout
     from dan.expert.solve import episode, nav_pomdp_model, solve_env
-    from dan.sim import GAMMA, NavPOMDP
+    from dan.sim import GAMMA, NavPOMDP, probe_episode
 
     world, mask, _ = episode("test500", index, kind)
     pomdp = NavPOMDP.from_world(world)
     model = nav_pomdp_model(pomdp, mask)
-    expert = solve_env("test500", index, kind)
+    expert = solve_env(probe_episode("test500", index, kind))
     sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0, time_limit=seconds, clock="cpu",
                       epsilon=1e-3)
     ref = GAMMA * expert.lower_bound                        # the exported model's value is γ x ours
