@@ -441,12 +441,15 @@ class _Solver:
 def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: np.ndarray,
                 time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
-                max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9) -> PomdpSolution:
+                max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9,
+                max_nodes: int = 300_000) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
     ``time_limit`` seconds of ``clock`` ("wall" or process "cpu" time) or after ``max_trials``
-    trials (a budget that makes the result independent of machine speed). Every
+    trials (a budget that makes the result independent of machine speed), or once the belief
+    tree holds ``max_nodes`` nodes (memory: a node keeps its sparse belief, an expanded one its
+    successors'; dense beliefs of noisy learned models cost up to ~S x 16 bytes each). Every
     ``sweep_every`` trials a PBVI sweep backs up all nodes. ``sweeps`` and ``sweep_points``
     are accepted for compatibility with the landed solver and no longer used."""
     T = np.asarray(T, float)
@@ -477,7 +480,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
 
     record()
     trials = 0
-    while now() < time_limit and (max_trials is None or trials < max_trials):
+    while now() < time_limit and (max_trials is None or trials < max_trials) and len(sv.nodes) < max_nodes:
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
         # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta).

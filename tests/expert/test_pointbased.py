@@ -198,3 +198,16 @@ def test_exported_navigation_pomdp_subset_belief():
 @pytest.mark.parametrize("kind", ["full", "subset"])
 def test_exported_navigation_pomdp_more_worlds(index, kind):
     _nav_check(index, kind, seconds=30)
+
+
+def test_node_cap_stops_the_solve_with_valid_bounds():
+    rng = np.random.default_rng(5)
+    S, A, O = 30, 3, 5
+    T = rng.dirichlet(np.ones(S), size=(A, S))
+    Z = rng.dirichlet(np.ones(O), size=(A, S))
+    R = rng.normal(size=(S, A))
+    b0 = np.full(S, 1 / S)
+    capped = solve_pomdp(T, Z, R, 0.95, b0, time_limit=30, max_nodes=200)
+    free = solve_pomdp(T, Z, R, 0.95, b0, time_limit=1e9, max_trials=capped.trials + 20)
+    assert capped.nodes < 400 and free.nodes > capped.nodes    # checked between trials: one trial may overshoot
+    assert capped.lower_bound <= free.upper_bound + 1e-9 and free.lower_bound <= capped.upper_bound + 1e-9
