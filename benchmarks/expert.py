@@ -300,8 +300,10 @@ def main() -> None:
         print("| model | CPU marks | ours: lower / upper at each mark | landed solver, same marks | SARSOP |")
         print("|---|---|---|---|---|")
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one thread",
-              "command": "python benchmarks/expert.py " + " ".join(f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-                                                                  for k, v in vars(args).items()),
+              "command": "python benchmarks/expert.py " + " ".join(
+                  f"--{k.replace('_', '-')}" if v is True else
+                  f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+                  for k, v in vars(args).items() if v is not False),
               "summary": {k: {w: summary(r, w) for w in ("search", "rollout", "qmdp")} for k, r in recs.items()},
               "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old)
               if args.pomdp_time > 0 else {},
