@@ -114,10 +114,11 @@ def _build_policy(cfg: EvalConfig):
                    f"danctl does not have yet; use --policy")
 
 
-def _exact_belief(pomdp, b: np.ndarray, action: int, bits_all: np.ndarray) -> np.ndarray:
-    """Bayes update of a (S,) belief with the true model (for videos of beliefless policies)."""
-    nb = np.bincount(pomdp.next_state[:, action], weights=b, minlength=len(b))
-    nb *= (pomdp.bits_all == bits_all).all(1) & ~pomdp.is_goal
+def _exact_belief(pomdp, b: np.ndarray, action: int | None, bits_all: np.ndarray) -> np.ndarray:
+    """Bayes update of a (S,) belief with the true model and all-obstacle bits (what the
+    clairvoyant expert tracks; videos of beliefless policies). ``action`` None: correction only (t = 0)."""
+    nb = b if action is None else np.bincount(pomdp.next_state[:, action], weights=b, minlength=len(b))
+    nb = nb * ((pomdp.bits_all == bits_all).all(1) & ~pomdp.is_goal)
     s = nb.sum()
     return nb / s if s > 0 else nb
 
@@ -147,7 +148,8 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
         eng = env.engine
         recording = [r for r, p in enumerate(pairs) if p in video_pairs]
         frames = {r: [] for r in recording}
-        exact = {r: eng.beliefs[r].reshape(-1).astype(np.float64) for r in recording}
+        exact = {r: _exact_belief(eng.batch.pomdps[r], eng.beliefs[r].reshape(-1).astype(np.float64), None,
+                                  eng.batch.bits_all[r, eng.state[r]]) for r in recording}
         state = policy.reset(ctx)
         prev = torch.full((len(pairs),), -1, dtype=torch.long)
         with torch.no_grad():
