@@ -22,12 +22,14 @@ def eval_cmd(
                                              help="output directory (default <run>/eval_<split> or "
                                                   "runs/ref_<policy>_<task>/eval_<split>)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the random policy")] = 0,
+    threads: Annotated[int, typer.Option(help="torch threads per process")] = 1,
 ) -> None:
     """Evaluate a trained run or a reference policy in closed loop; per-episode CSV + summary JSON."""
     from dan.eval.evaluate import EvalConfig, evaluate
 
     cfg = EvalConfig(split=split, task=task, policy=policy, run=run, envs=envs, episodes_per_env=episodes_per_env,
-                     workers=workers, batch=batch, video=video, out=out, seed=seed)
+                     workers=workers, batch=batch, video=video, out=out, seed=seed,
+                     threads=threads)
     res = evaluate(cfg, progress=True)
     s = res.summary
 

@@ -31,6 +31,7 @@ def _register() -> None:
     # Each stage module owns a typer sub-app or commands; registering here keeps main thin.
     from dan.cli import show
     from dan.cli import show_render  # noqa: F401  (registers show view / show views)
+    from dan.cli import show_run  # noqa: F401  (registers show run)
     app.add_typer(show.app, name="show")
     from dan.cli import expert as expert_cli
     app.add_typer(expert_cli.app, name="expert")

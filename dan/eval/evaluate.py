@@ -37,7 +37,7 @@ import torch
 
 import dan
 from dan.errors import DanError
-from dan.eval._policies import REFERENCE_POLICIES, EpisodeContext, reference_policy
+from dan.eval.reference import REFERENCE_POLICIES, reference_policy
 from dan.eval.env import MazeVectorEnv, check_split
 from dan.eval.metrics import summarize
 from dan.sim import GAMMA, MAX_STEPS, task_spec
@@ -61,6 +61,7 @@ class EvalConfig:
     out: Path | None = None           # output dir (default: <run>/eval_<split>, or runs/ref_<policy>_<task>/eval_<split>)
     seed: int = 0                     # the random policy's seed
     max_steps: int = MAX_STEPS        # step limit (the paper's 238)
+    threads: int = 1                  # torch threads per process (ours: more oversubscribe a shared CPU)
 
     def validate(self) -> None:
         size = check_split(self.split)
@@ -88,6 +89,8 @@ class EvalConfig:
             raise DanError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.seed < 0:
             raise DanError(f"--seed must be >= 0, got {self.seed}")
+        if not 1 <= self.threads <= 64:
+            raise DanError(f"--threads must be in 1..64, got {self.threads}")
 
     def out_dir(self) -> Path:
         if self.out is not None:
@@ -109,9 +112,9 @@ class EvalResult:
 
 def _build_policy(cfg: EvalConfig):
     if cfg.policy is not None:
-        return reference_policy(cfg.policy, cfg.seed)
-    raise DanError(f"{cfg.run}: evaluating training runs needs dan.training's run loader, which this "
-                   f"danctl does not have yet; use --policy")
+        return reference_policy(cfg.policy, cfg.task, cfg.seed)
+    from dan.eval.runs import load_policy, open_run
+    return load_policy(open_run(cfg.run, cfg.task))
 
 
 def _exact_belief(pomdp, b: np.ndarray, action: int | None, bits_all: np.ndarray) -> np.ndarray:
@@ -135,6 +138,7 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
               video_pairs: frozenset = frozenset(), policy=None) -> tuple[list[dict], int]:
     """Evaluate episodes ``pairs`` [(env, episode), ...] in lockstep; (rows, frames rendered).
     ``policy``: any object with the Policy protocol (default: the one ``cfg`` names)."""
+    torch.set_num_threads(cfg.threads)
     policy = _build_policy(cfg) if policy is None else policy
     spec = task_spec(cfg.task)
     env = MazeVectorEnv(len(pairs), cfg.task, cfg.split, max_steps=cfg.max_steps)
@@ -142,9 +146,10 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
         idx = np.array([p[0] for p in pairs], np.int64)
         eps = np.array([p[1] for p in pairs], np.int64)
         obs, info = env.reset(options={"index": idx, "episode": eps})
-        ctx = EpisodeContext(task=cfg.task, map=torch.as_tensor(obs["map"], dtype=torch.float32),
-                             goal=torch.as_tensor(obs["goal"]), belief=torch.as_tensor(obs["belief"]),
-                             env_ids=torch.as_tensor(idx), episode_ids=torch.as_tensor(eps), episodes=env.episodes)
+        from dan.training.policy import EpisodeContext
+        ctx = EpisodeContext(map=torch.as_tensor(obs["map"]).bool(), goal=torch.as_tensor(obs["goal"]),
+                             init_belief=torch.as_tensor(obs["belief"]), env_ids=torch.as_tensor(idx), task=cfg.task,
+                             episodes=tuple(env.episodes))
         eng = env.engine
         recording = [r for r, p in enumerate(pairs) if p in video_pairs]
         frames = {r: [] for r in recording}
@@ -211,10 +216,6 @@ def plan_batches(cfg: EvalConfig) -> list[list[tuple[int, int]]]:
             for a in range(0, len(envs), cfg.batch)]
 
 
-def _worker_init() -> None:
-    torch.set_num_threads(1)   # processes are the parallelism; threads would oversubscribe the cores
-
-
 def _prepare_out(out: Path) -> Path:
     """A temp dir beside ``out`` (validated before any work)."""
     parent = out.parent if str(out.parent) else Path(".")
@@ -234,9 +235,12 @@ def _prepare_out(out: Path) -> Path:
 def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
     """Run the evaluation and publish its files into ``cfg.out_dir()``."""
     cfg.validate()
-    out = cfg.out_dir()
     if cfg.run is not None:
-        _build_policy(cfg)                        # a bad run dir fails before anything is written
+        from dan.eval.runs import open_run
+        info = open_run(cfg.run, cfg.task)        # a bad run dir fails before anything is written
+        cfg = dataclasses.replace(cfg, task=info.task)
+        _build_policy(cfg)                        # and so do weights that do not fit the row
+    out = cfg.out_dir()
     batches = plan_batches(cfg)
     order = [p for b in batches for p in b]
     video_pairs = frozenset(order[:cfg.video])
@@ -278,8 +282,7 @@ def _run_all(cfg, batches, vdir, video_pairs, progress):
                 out.append(run_batch(cfg, b, vdir, video_pairs))
                 bar.update(len(b))
             return out
-        with ProcessPoolExecutor(min(cfg.workers, len(batches)), mp_context=get_context("spawn"),
-                                 initializer=_worker_init) as pool:
+        with ProcessPoolExecutor(min(cfg.workers, len(batches)), mp_context=get_context("spawn")) as pool:
             futs = [pool.submit(run_batch, cfg, b, vdir, video_pairs) for b in batches]
             out = []
             for f in futs:                        # in order: results independent of scheduling
@@ -301,7 +304,8 @@ def table_row(cfg: EvalConfig) -> dict:
         return {"task": cfg.task, "map": spec.map, "observation": spec.observation, "id": cfg.policy,
                 "architecture": REFERENCE_ROWS[cfg.policy], "V": "", "F": "", "P": "", "C": "", "regime": "",
                 "seed": cfg.seed if cfg.policy == "random" else None, "train_scale": None, "reference": True}
-    raise DanError(f"{cfg.run}: no table row for training runs yet")
+    from dan.eval.runs import open_run, table_row as run_row
+    return run_row(open_run(cfg.run))
 
 
 def _summary(cfg: EvalConfig, rows: list[dict], wall: float, frames: int) -> dict:

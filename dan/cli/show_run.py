@@ -1,0 +1,35 @@
+"""``danctl show run DIR -o model.png``: a trained DAN's learned models beside the true ones."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from dan.cli.common import check_writable, write_image
+from dan.cli.show import IndexOpt, OutOpt, SplitOpt, app
+
+
+@app.command("run")
+def show_run(
+    run: Annotated[Path, typer.Argument(help="training run directory (runs/<arch>__<regime>__s<seed>)")],
+    output: OutOpt,
+    split: SplitOpt = "test500",
+    index: IndexOpt = 0,
+    episode: Annotated[int, typer.Option(help="fixed episode k of the env whose belief is shown")] = 0,
+) -> None:
+    """T kernels per action, R heat maps, Z for one observation and the belief over an episode, learned vs true."""
+    import torch
+
+    from dan.eval.inspect import model_sheet
+    from dan.eval.runs import load_policy, open_run
+    from dan.sim import episode as dataset_episode
+
+    check_writable(output)
+    info = open_run(run)
+    dataset_episode(split, index, episode)        # a bad split, index or episode fails before any work
+    torch.set_num_threads(1)
+    img = model_sheet(load_policy(info), split, index, episode)
+    write_image(output, img)
+    print(f"wrote {output}: {info.spec.id} on {split}[{index}] episode {episode}, {img.shape[1]} x {img.shape[0]} pixels")

@@ -1,0 +1,90 @@
+"""The reference rows of ``danctl eval``: expert, optimal, stay and random, as Policies
+(``dan.training.policy``'s protocol: reset(ctx) -> state, step(state, obs, prev_action) ->
+(action values (B, 4), state); argmax acts).
+
+- ``expert``, ``stay``: ``dan.training.policy.ExpertPolicy`` (the dataset's clairvoyant expert, run
+  as ``danctl gen`` ran it) and ``StayPolicy``.
+- ``optimal`` (here): the fully observed MDP policy, exact value iteration on the true full map
+  acting on the true state, for every task: the "fully observed optimum" of SPEC §6. It is
+  privileged (reads ``ctx.episodes``); transitions are deterministic, so its path from the true
+  start is traced once at reset (``dan.expert``'s Task A expert) and replayed.
+- ``random`` (here): uniform random actions, episode (env, k) drawing from its own stream
+  ``(seed, env, k)``, so what it does does not depend on eval's batching or workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dan.errors import DanError
+from dan.rng import make_rng
+from dan.sim import MAX_STEPS, N_ACTIONS, STAY
+
+REFERENCE_POLICIES = ("expert", "optimal", "stay", "random")
+
+
+def _episode_number(ep) -> int:
+    return int(ep.name.rsplit(" ", 1)[-1])        # dan.sim.Episode.name: "test500[3] episode 2"
+
+
+@dataclass(frozen=True)
+class RandomState:
+    rngs: tuple[np.random.Generator, ...]
+
+
+class RandomPolicy:
+    """Uniform random action values, one generator per episode (seed, env, episode)."""
+
+    def __init__(self, seed: int = 0):
+        self.seed = int(seed)
+
+    def reset(self, ctx) -> RandomState:
+        if not ctx.episodes:
+            raise DanError("the random reference policy needs the episodes (env, episode) in its context")
+        return RandomState(tuple(make_rng([self.seed, int(ep.index), _episode_number(ep)]) for ep in ctx.episodes))
+
+    def step(self, state: RandomState, obs: Tensor, prev_action: Tensor) -> tuple[Tensor, RandomState]:
+        return torch.as_tensor(np.stack([r.random(N_ACTIONS) for r in state.rngs]), dtype=torch.float32), state
+
+
+@dataclass(frozen=True)
+class PlanState:
+    plans: tuple[np.ndarray, ...]     # per row: the actions of its traced path
+    t: int = 0
+
+
+class OptimalPolicy:
+    """The fully observed MDP policy (privileged: reads the true worlds and starts)."""
+
+    def reset(self, ctx) -> PlanState:
+        from dan.expert import ExpertCache, expert_trajectory
+        if not ctx.episodes:
+            raise DanError("the optimal policy is fully observed: its context needs the episodes (true worlds, starts)")
+        caches: dict[int, ExpertCache] = {}
+        plans = []
+        for ep in ctx.episodes:
+            cache = caches.setdefault(id(ep.world), ExpertCache(ep.world))
+            plans.append(expert_trajectory(ep.world, "A", ep.belief, ep.start, max_steps=MAX_STEPS, cache=cache).actions)
+        return PlanState(tuple(plans))
+
+    def step(self, state: PlanState, obs: Tensor, prev_action: Tensor) -> tuple[Tensor, PlanState]:
+        a = [int(p[state.t]) if state.t < len(p) else STAY for p in state.plans]
+        return torch.nn.functional.one_hot(torch.tensor(a), N_ACTIONS).float(), replace(state, t=state.t + 1)
+
+
+def reference_policy(name: str, task: str, seed: int = 0):
+    """A reference policy by name for ``task``."""
+    from dan.training.policy import ExpertPolicy, StayPolicy
+    if name == "expert":
+        return ExpertPolicy(task)
+    if name == "stay":
+        return StayPolicy()
+    if name == "optimal":
+        return OptimalPolicy()
+    if name == "random":
+        return RandomPolicy(seed)
+    raise DanError(f"unknown policy {name!r}; choose one of {', '.join(REFERENCE_POLICIES)}")

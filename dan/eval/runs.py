@@ -1,0 +1,79 @@
+"""Training runs as policies: ``runs/<arch>__<regime>__s<seed>/`` (written by ``danctl train``).
+
+A run directory holds ``config.json`` (the architecture spec, the TrainConfig, the scale) and
+``best.pt`` (the best-validation model). ``open_run`` checks both before anything is loaded, so a
+bad directory is one line; ``load_policy`` builds the row's DAN and loads its weights: the DAN
+itself is the policy (``dan.training.policy``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from dan.errors import DanError
+from dan.sim import task_spec
+
+CONFIG, BEST = "config.json", "best.pt"
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    path: Path
+    record: dict             # config.json
+    spec: object             # dan.training.archs.ArchSpec
+
+    @property
+    def task(self) -> str:
+        return self.spec.task
+
+
+def open_run(path: str | Path, task: str | None = None) -> RunInfo:
+    """Validate a run directory (and that its row can run ``task``) without loading weights."""
+    from dan.training.archs import spec_from_dict
+
+    p = Path(path)
+    if not p.is_dir():
+        raise DanError(f"run directory {p} does not exist")
+    try:
+        record = json.loads((p / CONFIG).read_text())
+        spec_dict = record["spec"]
+    except OSError:
+        raise DanError(f"{p} is not a training run (no {CONFIG}); give a directory made by danctl train") from None
+    except (ValueError, KeyError, TypeError):
+        raise DanError(f"{p}/{CONFIG} is damaged (no architecture spec); retrain or pick another run") from None
+    spec = spec_from_dict(spec_dict)
+    if not (p / BEST).is_file():
+        raise DanError(f"{p} has no trained model ({BEST}); finish its training with danctl train, or pick another run")
+    if task is not None and task != spec.task:
+        own, other = task_spec(spec.task), task_spec(task)
+        raise DanError(f"{spec.id} is a Task {spec.task} row (map {own.map}, observes {own.observation}); it cannot "
+                       f"run Task {task} (map {other.map}, observes {other.observation})")
+    return RunInfo(p, record, spec)
+
+
+def load_policy(info: RunInfo):
+    """The run's DAN with its best weights, in eval mode (a ``dan.training.policy`` Policy)."""
+    from dan.training.checkpoint import load_checkpoint
+    from dan.training.dan import build
+
+    net = build(info.spec)
+    ck = load_checkpoint(info.path / BEST, arch=info.spec.id, model=net, kind="best")
+    net.load_state_dict(ck["model"])
+    return net.eval()
+
+
+def table_row(info: RunInfo) -> dict:
+    """The run's row of ``danctl table``: the paper's columns and the training scale."""
+    spec, rec = info.spec, info.record
+    rid, task, arch, v, f, p, c = spec.columns()
+    t = task_spec(task)
+    cfg, scale = rec.get("config", {}), rec.get("scale", {})
+    train_envs = scale.get("train_envs")
+    train = (f"{train_envs} envs × {scale.get('traj_per_env', '?')}" if train_envs else "?")
+    if cfg.get("max_epochs") is not None:
+        train += f", ≤ {cfg['max_epochs']} epochs"
+    return {"task": task, "map": t.map, "observation": t.observation, "id": rid, "architecture": arch, "V": v,
+            "F": f, "P": p, "C": c, "regime": cfg.get("regime", ""), "seed": cfg.get("seed"), "train_scale": train,
+            "reference": False}
