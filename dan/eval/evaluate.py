@@ -216,8 +216,8 @@ def plan_batches(cfg: EvalConfig) -> list[list[tuple[int, int]]]:
             for a in range(0, len(envs), cfg.batch)]
 
 
-def _prepare_out(out: Path) -> Path:
-    """A temp dir beside ``out`` (validated before any work)."""
+def _prepare_out(out: Path) -> tuple[Path, list[Path]]:
+    """A temp dir beside ``out`` (validated before any work) and the parent dirs it created."""
     parent = out.parent if str(out.parent) else Path(".")
     if out.exists() and not out.is_dir():
         raise DanError(f"output path {out} exists and is not a directory")
@@ -228,8 +228,13 @@ def _prepare_out(out: Path) -> Path:
         anc = anc.parent
     if not os.access(anc, os.W_OK):
         raise DanError(f"output directory {parent} is not writable")
+    made = []
+    d = parent
+    while not d.exists():
+        made.append(d)
+        d = d.parent
     parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}.tmp-"))
+    return Path(tempfile.mkdtemp(dir=parent, prefix=f".{out.name}.tmp-")), made
 
 
 def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
@@ -244,7 +249,7 @@ def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
     batches = plan_batches(cfg)
     order = [p for b in batches for p in b]
     video_pairs = frozenset(order[:cfg.video])
-    tmp = _prepare_out(out)
+    tmp, made = _prepare_out(out)
     try:
         vdir = tmp / "videos"
         if cfg.video:
@@ -267,6 +272,11 @@ def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        for d in made:                            # parents this run created, innermost first
+            try:
+                d.rmdir()
+            except OSError:
+                break
         raise
     return EvalResult(out, rows, summary)
 

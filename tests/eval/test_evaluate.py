@@ -160,3 +160,21 @@ def test_cli_writes_summary(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "success 100.0%" in r.stdout
     assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == ["config.json", "episodes.csv", "summary.json"]
+
+
+def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
+    import dan.eval.evaluate as ev
+
+    real = ev.run_batch
+    calls = []
+
+    def failing(*a, **k):                      # the second batch fails (fault injection)
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("disk on fire")
+        return real(*a, **k)
+
+    monkeypatch.setattr(ev, "run_batch", failing)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        evaluate(EvalConfig(policy="stay", task="B", envs=4, batch=2, out=tmp_path / "a" / "b" / "ev"))
+    assert list(tmp_path.iterdir()) == []
