@@ -130,7 +130,7 @@ class _Engine:
             raise DanError(f"max_steps must be >= 1, got {max_steps}")
         self.max_steps = max_steps
         self.images = ImageSource() if self.task.observation == "image" else None
-        self._env_cache: dict[tuple[int, int], Any] = {}   # (index, n episodes) -> EnvEpisodes of live envs
+        self._env_cache: dict[int, Any] = {}   # env index -> its EnvEpisodes (kept while the env is live)
 
     # --- episodes -----------------------------------------------------------------------
     def load(self, index: np.ndarray, episode: np.ndarray) -> None:
