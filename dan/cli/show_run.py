@@ -22,13 +22,13 @@ def show_run(
     """T kernels per action, R heat maps, Z for one observation and the belief over an episode, learned vs true."""
     import torch
 
-    from dan.eval.inspect import model_sheet
     from dan.eval.runs import load_policy, open_run
     from dan.sim import episode as dataset_episode
 
     check_writable(output)
     info = open_run(run)
     dataset_episode(split, index, episode)        # a bad split, index or episode fails before any work
+    from dan.eval.inspect import model_sheet
     torch.set_num_threads(1)
     img = model_sheet(load_policy(info), split, index, episode)
     write_image(output, img)
