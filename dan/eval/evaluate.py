@@ -37,7 +37,7 @@ import torch
 
 import dan
 from dan.errors import DanError
-from dan.eval.reference import REFERENCE_POLICIES, reference_policy
+from dan.eval.reference import REFERENCE_POLICIES, EpisodeContext, reference_policy
 from dan.eval.env import MazeVectorEnv, check_split
 from dan.eval.metrics import summarize
 from dan.sim import GAMMA, MAX_STEPS, task_spec
@@ -146,7 +146,6 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
         idx = np.array([p[0] for p in pairs], np.int64)
         eps = np.array([p[1] for p in pairs], np.int64)
         obs, info = env.reset(options={"index": idx, "episode": eps})
-        from dan.training.policy import EpisodeContext
         ctx = EpisodeContext(map=torch.as_tensor(obs["map"]).bool(), goal=torch.as_tensor(obs["goal"]),
                              init_belief=torch.as_tensor(obs["belief"]), env_ids=torch.as_tensor(idx), task=cfg.task,
                              episodes=tuple(env.episodes))

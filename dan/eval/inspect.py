@@ -60,11 +60,12 @@ def _stack(rows: list[np.ndarray]) -> np.ndarray:
 
 
 def _context(ep: Episode, task: str):
-    from dan.training.policy import EpisodeContext, normalise_belief
+    from dan.eval.reference import EpisodeContext
     w, spec = ep.world, task_spec(task)
     n = w.walls.shape[0]
     m = torch.as_tensor(spec.robot_map(w.occupied, w.walls))[None]
-    b0 = normalise_belief(torch.as_tensor(ep.belief).view(1, 4, n, n))
+    b0 = torch.as_tensor(ep.belief, dtype=torch.float32).view(1, 4, n, n)
+    b0 = b0 / b0.sum()
     return EpisodeContext(map=m, goal=torch.as_tensor([w.goal]), init_belief=b0, env_ids=torch.zeros(1, dtype=torch.long),
                           task=task, episodes=(ep,))
 

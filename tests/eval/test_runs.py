@@ -14,6 +14,9 @@ from dan.eval.evaluate import EvalConfig, evaluate
 from dan.eval.runs import open_run
 from tests.eval.test_evaluate import main_in_process
 
+pytest.importorskip("dan.training.dan", reason="the training stage (dan.training.dan, train) is not on this branch yet")
+pytest.importorskip("dan.training.train", reason="the training stage (danctl train) is not on this branch yet")
+
 
 @pytest.fixture(scope="session")
 def b4_run(gen_dataset, tmp_path_factory):
