@@ -14,6 +14,7 @@ import torch
 
 from dan.sim import ACTION_NAMES, Episode, episode, state_xyt, task_spec
 from dan.sim.kernels import true_kernels, true_reward_map
+from dan.worldgen import HEADINGS
 
 PANEL = 152              # pixels of one 19 x 19 heat map (8 per cell)
 KERNEL = 96              # pixels of one 3 x 3 kernel
@@ -88,7 +89,7 @@ def _kernel_panel(K: np.ndarray) -> np.ndarray:
     for dy in range(3):
         for dx in range(3):
             if mass[dy, dx] > 0.05:
-                th = "ENWS"[int(K[:, dy, dx].argmax())]
+                th = HEADINGS[int(K[:, dy, dx].argmax())]
                 _label(img, f"{th} {mass[dy, dx]:.2f}", (dx * s + 3, (2 - dy) * s + s // 2 + 4), 0.34)
     return img
 
@@ -138,7 +139,7 @@ def model_sheet(net, split: str = "test500", index: int = 0, k: int = 0, belief_
             bits = p.bits(variant)[ep.start]
             Z = net.models["z"].likelihood(feats["z"], torch.as_tensor(bits, dtype=torch.float32)[None])[0].cpu().numpy()
             Zt = (p.obs(variant) == p.obs(variant)[ep.start]).reshape(4, n, n).astype(float)
-            panels = [(_heat(Z[th0], PANEL, mask=walls), f"learned, heading {'ENWS'[th0]}"),
+            panels = [(_heat(Z[th0], PANEL, mask=walls), f"learned, heading {HEADINGS[th0]}"),
                       (_heat(Zt[th0], PANEL, 0, 1, mask=walls), "true")]
             rows.append(_tile(panels, f"Z(o | s) for o = bits {tuple(int(b) for b in bits)} ({variant})"))
         # belief over the closed-loop episode
