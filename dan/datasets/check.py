@@ -29,13 +29,13 @@ DECODE_ROWS = 4096  # rows per read while decoding (images: ~40 MB)
 def _check_shard(ds: DatasetReader, entry: dict) -> str | None:
     """None if the shard is sound, else why not (one phrase)."""
     split, shard = entry["split"], entry["shard"]
-    path = ds._paths[(split, shard)]
+    path = ds.shard_dir(split, shard)
     if not path.is_dir():
         return "missing"
     digest, nbytes, nfiles = tree_checksum(path)
     if digest != entry["sha256"]:
         return f"checksum mismatch ({nfiles} files, {nbytes} bytes; manifest: {entry['files']}, {entry['bytes']})"
-    ds._verified.add((split, shard))
+    ds.mark_verified(split, shard)
     n = ds.info["grid"]
     n_env = entry["env_stop"] - entry["env_start"]
     for name, spec in ds.info["features"].items():

@@ -42,7 +42,7 @@ def _load_block(ds: DatasetReader, split: str, shard: int, kind: str, with_image
     otherwise be an IndexError or, worse, silently wrong data in the HDF5 file.
     """
     ds.shard_rows(split, shard, kind)
-    entry = ds._entry(split, shard)
+    entry = ds.entry(split, shard)
     n, K = ds.info["grid"], ds.info["traj_per_env"]
     n_env, n_steps = entry["env_stop"] - entry["env_start"], entry["n_steps"][kind]
     steps = step_features(n)

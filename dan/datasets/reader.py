@@ -21,10 +21,10 @@ import zarr
 from dan.datasets.index import ENV_SCHEMA, EPISODE_SCHEMA
 from dan.datasets.manifest import MAX_META_JSON_BYTES, confined, validate_episodes, validate_manifest, \
     vet_shard_metadata
-from dan.datasets.schema import (CONFIG_PATH, ENVS_INDEX_PATH, EPISODES_INDEX_PATH, INFO_PATH, TASK_TO_KIND,
-                                 ZARR_FORMAT)
+from dan.datasets.schema import CONFIG_PATH, ENVS_INDEX_PATH, EPISODES_INDEX_PATH, INFO_PATH, ZARR_FORMAT
 from dan.datasets.writer import tree_checksum
 from dan.errors import DanError
+from dan.sim.tasks import task_spec
 
 
 class DatasetReader:
@@ -86,10 +86,9 @@ class DatasetReader:
         """Row numbers in ``episodes`` of (split, task), in storage order."""
         if split not in self.info["splits"]:
             raise DanError(f"unknown split {split!r}; this dataset has {', '.join(self.info['splits'])}")
-        if task not in TASK_TO_KIND:
-            raise DanError(f"unknown task {task!r}; choose A, B, C or D")
+        kind = task_spec(task).traj_kind
         ep = self.episodes
-        return np.flatnonzero((ep["split"] == split) & (ep["task"] == TASK_TO_KIND[task]))
+        return np.flatnonzero((ep["split"] == split) & (ep["task"] == kind))
 
     def shard_rows(self, split: str, index: int, kind: str) -> np.ndarray:
         """Rows of ``episodes`` stored in one shard's ``kind`` group, checked against the shard itself.
@@ -115,15 +114,26 @@ class DatasetReader:
         return sorted(i for s, i in self._shards if s == split)
 
     # --- shards -----------------------------------------------------------------------
-    def _entry(self, split: str, index: int) -> dict:
+    def entry(self, split: str, index: int) -> dict:
+        """The manifest's entry of a shard (path, env range, checksum, counts)."""
         entry = self._shards.get((split, index))
         if entry is None:
             raise DanError(f"{self.root}: no shard {split}/{index} in the manifest")
         return entry
 
+    def shard_dir(self, split: str, index: int) -> Path:
+        """The shard's directory, resolved and confined to the dataset root."""
+        self.entry(split, index)
+        return self._paths[(split, index)]
+
+    def mark_verified(self, split: str, index: int) -> None:
+        """Record that the caller checked this shard's checksum (``danctl check``): no second pass."""
+        self.entry(split, index)
+        self._verified.add((split, index))
+
     def verify_shard(self, split: str, index: int) -> None:
         """Raise DanError unless the shard's bytes match the manifest checksum."""
-        entry = self._entry(split, index)
+        entry = self.entry(split, index)
         path = self._paths[(split, index)]
         if not path.is_dir():
             raise DanError(f"{self.root}: shard {entry['path']} is missing; run `danctl check {self.root}`")
@@ -135,7 +145,7 @@ class DatasetReader:
     def shard(self, split: str, index: int) -> zarr.Group:
         """The shard's zarr group (read-only): verified and its metadata vetted on first access here."""
         key = (split, index)
-        entry = self._entry(split, index)
+        entry = self.entry(split, index)
         path = self._paths[key]
         if self.verify and key not in self._verified:
             self.verify_shard(split, index)
