@@ -192,7 +192,7 @@ def main() -> None:
             seen = []
             for w, s_ in zip(ws, st):
                 r.set_world(w)
-                seen.append(r._visible_geoms(s_).sum(1).mean())
+                seen.append(r.visible_geoms(s_).sum(1).mean())
             placed = float(np.mean([len(w.furniture) for w in ws]))
             scaling.append({"furniture_requested": k, "furniture_placed": placed,
                             "geoms": geoms, "geoms_drawn_per_image": float(np.mean(seen)),
