@@ -58,7 +58,7 @@ def test_small_gen_end_to_end(image_dataset):
     assert g["BC/data/image"].shape == (g["BC/meta/episode_ends"][-1], 40, 80, 3)
     assert "image" not in g["A/data"]
     ep = ds.episodes
-    assert set(ep["task"]) == set(TRAJ_KINDS) and ep["success"].mean() > 0.5
+    assert set(ep["task"]) == set(TRAJ_KINDS)
     # A, BC and D of one trajectory share the true start and the initial belief.
     starts = g["envs/start"][...]
     for kind in TRAJ_KINDS:
@@ -68,6 +68,29 @@ def test_small_gen_end_to_end(image_dataset):
         assert np.array_equal(first, starts[env, traj])
 
 
+def test_expert_reaches_the_goal_in_every_stored_episode(image_dataset):
+    """README: the expert reaches the goal 100 % without a collision (every kind, every split);
+    read from the stored steps and the stored goal, not only the index's success column."""
+    ds = DatasetReader(image_dataset)
+    assert ds.episodes["success"].all() and (ds.episodes["n_collisions"] == 0).all()
+    n = 0
+    for split in ("train", "val", "test500"):
+        for shard in ds.shards_of(split):
+            g = ds.shard(split, shard)
+            goal = g["envs/goal"][...]
+            for kind in TRAJ_KINDS:
+                ends, env = g[f"{kind}/meta/episode_ends"][...], g[f"{kind}/meta/episode_env"][...]
+                last = g[f"{kind}/data/next_state"][...][ends - 1].astype(np.int64)
+                assert np.array_equal(np.stack([last % 19, last // 19 % 19], 1), goal[env]), (split, shard, kind)
+                assert not g[f"{kind}/data/collided"][...].any()
+                n += len(ends)
+    assert n == len(ds.episodes["success"]) == (3 + 1 + 1) * 2 * 3
+    # gen's B/C search stops at a 1 % bound gap (README: "1 % in `danctl gen`")
+    bc = ds.episodes["task"] == "BC"
+    lo, hi = ds.episodes["lower_bound"][bc], ds.episodes["upper_bound"][bc]
+    assert (lo <= hi).all() and (hi - lo <= 0.01 * np.abs(lo)).all()
+
+
 def test_stored_images_are_renders_of_the_stored_states(image_dataset):
     from dan.render import CameraRenderer
 
@@ -75,13 +98,13 @@ def test_stored_images_are_renders_of_the_stored_states(image_dataset):
     g = ds.shard("val", 0)
     world = world_for("val", 0, 0)
     assert np.array_equal(g["envs/occupied"][0], world.occupied)
-    states = g["D/data/state"][:5].astype(np.int64)
     with CameraRenderer() as r:
         r.set_world(world)
-        diff = np.abs(r.render(states).astype(int) - g["D/data/image"][:5])
-    # Rasterisation depends by +-1 on a view's tile in the renderer's batch; gen renders each
-    # env's distinct states as one batch, so its own bytes are exact (next test).
-    assert diff.max() <= 2 and (diff > 0).mean() < 1e-3
+        # Images are rendered one at a time at the buffer's origin, so a fresh renderer, another
+        # batch and another process give the stored bytes exactly.
+        for kind in ("BC", "D"):
+            states = g[f"{kind}/data/state"][...].astype(np.int64)
+            assert np.array_equal(r.render(states), g[f"{kind}/data/image"][...]), kind
 
 
 def test_env_images_do_not_depend_on_what_the_worker_rendered_before():
@@ -210,36 +233,46 @@ def _done_markers(root: Path) -> set[Path]:
     return set((root / "shards").glob("*/*.done.json")) if (root / "shards").is_dir() else set()
 
 
+def _temp_shards(root: Path) -> list[Path]:
+    return list((root / "shards").glob("*/.tmp-*")) if (root / "shards").is_dir() else []
+
+
 def test_kill_9_then_resume_equals_uninterrupted(noimg_w1, tmp_path):
+    """README: "tested: kill three times, resume, bytes equal an uninterrupted run"."""
     from dan.datasets.writer import tree_checksum
 
     root = tmp_path / "killed"
     args = [sys.executable, "-m", "dan.cli.main", "gen", "--out", str(root), "--workers", "1", "--no-images",
             *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items())]
-    # Three kills at different moments (in a shard's build, near its publish, in the next one),
-    # each run resuming the last; then one run to the end.
-    interrupted = 0
-    for delay in (0.0, 0.25, 0.6):
-        before = _done_markers(root)
+    n_shards = 2 + 1 + 1
+    # Three kills, each of a run resuming the last, at three moments: while the first shard is
+    # being written (its temp dir exists), right after a shard was published, and 0.1 s into the
+    # next shard. A run publishes at most one new shard before its kill, so with 4 shards every
+    # kill lands in an unfinished run (asserted). Then one run to the end.
+    moments = [lambda m, before: _temp_shards(root) or m > before, lambda m, before: m > before,
+               lambda m, before: m > before]
+    for i, landed in enumerate(moments):
+        before = len(_done_markers(root))
         proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        deadline = time.time() + 120
-        while _done_markers(root) == before and time.time() < deadline and proc.poll() is None:
-            time.sleep(0.02)
-        time.sleep(delay)
+        deadline = time.time() + 300
+        while not landed(len(_done_markers(root)), before) and time.time() < deadline:
+            assert proc.poll() is None, f"run {i + 1} ended before its kill (rc {proc.returncode})"
+            time.sleep(0.005)
+        if i == 2:
+            time.sleep(0.1)
+        assert proc.poll() is None, f"run {i + 1} ended before its kill"
         os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-        if (root / INFO_PATH).exists():
-            break  # finished before the kill; nothing left to interrupt
+        assert proc.wait() == -signal.SIGKILL
+        assert not (root / INFO_PATH).exists() and len(_done_markers(root)) < n_shards
         # Whatever looks finished is finished: every marker's shard matches its checksum.
         for m in _done_markers(root):
             marker = json.loads(m.read_text())
             assert tree_checksum(root / marker["path"])[0] == marker["sha256"]
         with pytest.raises(DanError, match="unfinished"):
             DatasetReader(root)
-        interrupted += 1
-    assert interrupted >= 2, "the kills should land before the run finishes"
     r = _run_cli(*args[3:])
     assert r.returncode == 0, r.stderr
+    assert not _temp_shards(root)
     assert _arrays_digest(root) == _arrays_digest(noimg_w1)
     check_dataset(root, progress=False)
 
@@ -296,7 +329,7 @@ def test_disk_full_is_one_line_and_leaves_nothing_half_written(tmp_path):
     mnt.mkdir()
     if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mnt)],
                                            capture_output=True).returncode != 0:
-        pytest.skip("needs root to mount a small tmpfs")
+        pytest.skip("disk-full test needs root and a mountable tmpfs (mount -t tmpfs); CI runs as root and runs it")
     try:
         r = _run_cli("gen", "--out", str(mnt / "ds"), "--workers", "1", "--no-images",
                      *(f"--{k.replace('_', '-')}={v}" for k, v in TOY.items()))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -26,12 +27,55 @@ def test_default_is_egl_and_children_inherit_it():
     assert r.stdout.split() == ["egl", "egl"] and r.stderr == ""
 
 
+@functools.lru_cache(maxsize=None)
+def backend_error(name: str) -> str | None:
+    """None if backend ``name`` renders in a fresh process here, else its error's last line."""
+    r = _run(_PROBE, MUJOCO_GL=name)
+    if r.returncode == 0 and r.stdout.strip() == name:
+        return None
+    return (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
+
+
 def test_broken_egl_falls_back_to_osmesa_or_names_packages():
+    """One outcome per machine: where osmesa works, the fallback must reach it; where it does
+    not, the error must name both backends' Debian packages."""
     r = _run(_PROBE, MUJOCO_EGL_DEVICE_ID="99")  # no such EGL device: egl fails here
-    if r.returncode == 0:
+    if backend_error("osmesa") is None:
+        assert r.returncode == 0, r.stderr
         assert r.stdout.strip() == "osmesa" and r.stderr == ""  # and nothing raised at exit
     else:
+        assert r.returncode != 0
         assert "libegl1 libgl1-mesa-dri" in r.stderr and "libosmesa6" in r.stderr
+
+
+_PIXELS = """import hashlib, sys
+import numpy as np
+from dan.render import CameraRenderer
+from dan.worldgen import world_for
+w = world_for("test500", 0)
+y, x = np.nonzero(w.free)
+xyt = np.stack([np.repeat(x, 4), np.repeat(y, 4), np.tile(np.arange(4), len(x))], axis=1)
+with CameraRenderer() as r:
+    r.set_world(w)
+    img = r.render(xyt)
+    print(r.backend, len(xyt), hashlib.sha256(img.tobytes()).hexdigest())
+"""
+
+
+def test_egl_and_osmesa_give_identical_pixels():
+    """README: pixels are deterministic across backends: every state of a world, egl vs osmesa."""
+    for name in ("egl", "osmesa"):
+        if backend_error(name) is not None:
+            pytest.skip(f"the {name} backend does not work here ({backend_error(name)}); "
+                        f"install {gl.PACKAGES[name]} to compare backends")
+    out = {}
+    for name in ("egl", "osmesa"):
+        r = _run(_PIXELS, MUJOCO_GL=name)
+        assert r.returncode == 0, r.stderr
+        backend, n, digest = r.stdout.split()
+        assert backend == name and int(n) > 500
+        out[name] = digest
+    assert out["egl"] == out["osmesa"]
 
 
 @pytest.mark.parametrize("value,needle", [("bogus", "not a MuJoCo GL backend"), ("glfw", "cannot render off-screen")])

@@ -54,10 +54,12 @@ def test_deterministic_in_process_and_across_processes(renderer, world):
 
 
 def test_batched_equals_single(renderer, world):
+    """Bit-identical at any batch size: one batch of 100, batches of 7, and one at a time."""
     xyt = free_states(world, 100, seed=1)
-    batch = renderer.render(xyt, world).astype(np.int16)
-    single = np.concatenate([renderer.render(s[None], world) for s in xyt]).astype(np.int16)
-    assert np.abs(batch - single).max() <= 1  # (in fact identical)
+    batch = renderer.render(xyt, world)
+    for size in (1, 7):
+        parts = np.concatenate([renderer.render(xyt[i:i + size], world) for i in range(0, len(xyt), size)])
+        assert np.array_equal(parts, batch), size
 
 
 def test_switching_worlds_equals_a_fresh_renderer(renderer):

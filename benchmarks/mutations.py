@@ -1,0 +1,295 @@
+"""Mutation check: every deliberate break of a README claim must make at least one test fail.
+
+Each entry below is one small edit (file, exact old text, new text) that breaks one claim, and
+the tests that should notice. Every edit is applied, one at a time, to a temporary copy of the
+repository (dan/, tests/, docs/, ...; the real tree is never touched); only its own tests run.
+A test counts as catching a break only if it also passes on the unmodified copy (checked in one
+run at the end). An old text that is not found exactly once is a "stale mutation": the code
+moved, and the entry must be rewritten. The table printed goes into issue notes.
+
+    python benchmarks/mutations.py                 # all; exit 1 if a break survives or is stale
+    python benchmarks/mutations.py --only sim-collision-flag,writer-no-readback
+    python benchmarks/mutations.py --issue 5 --all-failures --list
+
+To extend (every later issue does): append ``Mutation(...)`` entries under that issue's heading,
+each with the narrowest test selection that should catch it (node ids or files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+COPIED = ("dan", "tests", "docs", "benchmarks", "scripts", "pyproject.toml", "README.md")
+
+
+@dataclass(frozen=True)
+class Mutation:
+    issue: int                  # the issue whose claim it breaks
+    name: str                   # short id, for --only
+    file: str                   # path relative to the repository root
+    old: str                    # exact text, found exactly once in ``file``
+    new: str
+    claim: str                  # what breaks, in the README's words
+    tests: tuple[str, ...]      # pytest selection that should catch it
+    marks: str = "not gpu"      # pytest -m (slow tests selected by id run too)
+
+
+@dataclass
+class Outcome:
+    mutation: Mutation
+    status: str                 # caught | NOT CAUGHT | STALE (found k times) | TIMEOUT | ERROR ...
+    failed: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+M = Mutation
+MUTATIONS: list[Mutation] = [
+    # --- issue 2: worlds and the POMDP (dan.worldgen, dan.sim) -----------------------------------
+    M(2, "sim-collision-flag", "dan/sim/pomdp.py", "collision[:, FORWARD] = blocked",
+      "collision[:, FORWARD] = False",
+      "a forward move into an occupied cell is no longer a collision",
+      ("tests/sim/test_collision_geometry.py",)),
+    M(2, "sim-furniture-passable", "dan/sim/pomdp.py", "blocked[inside] = occupied[fy[inside], fx[inside]]",
+      "blocked[inside] = walls[fy[inside], fx[inside]]",
+      "forward moves collide with walls only (furniture passable)",
+      ("tests/sim/test_collision_geometry.py",)),
+    M(2, "sim-collision-reward", "dan/sim/pomdp.py", "R_GOAL, R_COLLISION, R_STEP = 20.0, -10.0, -0.1",
+      "R_GOAL, R_COLLISION, R_STEP = 20.0, -1.0, -0.1",
+      "rewards: -10 on a collision",
+      ("tests/sim/test_collision_geometry.py",)),
+    M(2, "sim-goal-not-terminal", "dan/sim/pomdp.py", "frozen = is_goal | ~valid", "frozen = ~valid",
+      "+20 on entering the goal (terminal)",
+      ("tests/sim/test_pomdp.py::test_reward_table",)),
+    M(2, "sim-bits-left-right", "dan/sim/pomdp.py", "return np.stack([p + left, p, p - left], axis=-2)",
+      "return np.stack([p - left, p, p + left], axis=-2)",
+      "observation bits are front-left, front, front-right",
+      ("tests/sim/test_pomdp.py::test_bits_equal_geometric_check",)),
+    M(2, "worldgen-robot-box", "dan/worldgen/generate.py", "_MARGIN = (1.0 - ROBOT_BOX) / 2",
+      "_MARGIN = (1.0 - 0.7) / 2",
+      "a cell is occupied exactly when its centred 0.8 x 0.8 box overlaps a wall or a footprint",
+      ("tests/worldgen/test_generate.py::test_occupancy_matches_robot_box",)),
+    M(2, "worldgen-test500-follows-seed", "dan/worldgen/splits.py",
+      'root = TEST_ROOT_SEED if split == "test500" else root_seed', "root = root_seed",
+      "test500 is exactly indices 0-499 of root seed 0 whatever --seed says",
+      ("tests/worldgen/test_generate.py::test_splits_disjoint",)),
+
+    # --- issue 3: the robot's camera (dan.render) ------------------------------------------------
+    M(3, "render-cull-no-dilation", "dan/render/visibility.py",
+      "    for oy in range(3):\n        for ox in range(3):", "    for oy in range(1, 2):\n        for ox in range(1, 2):",
+      "culling: drawing only the visible geoms gives bit-identical pixels (a geom at a ray's edge dropped)",
+      ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
+    M(3, "render-cull-narrow-wedge", "dan/render/visibility.py", "_WEDGE_MARGIN_DEG = 7.0", "_WEDGE_MARGIN_DEG = -3.0",
+      "culling: bit-identical pixels (geoms at the view's sides dropped)",
+      ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
+    M(3, "render-cull-small-bbox", "dan/render/visibility.py",
+      "ext = np.abs(data.geom_xmat[g].reshape(3, 3)) @ half", "ext = 0.5 * (np.abs(data.geom_xmat[g].reshape(3, 3)) @ half)",
+      "culling: bit-identical pixels (geoms assigned to too few cells)",
+      ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
+    M(3, "render-tiled-viewports", "dan/render/renderer.py",
+      "            mujoco.mjr_render(rect, self._scene, self._con)\n"
+      "            mujoco.mjr_readPixels(out[k], None, rect, self._con)",
+      "            rect = mujoco.MjrRect(cw * (k % 5), 0, cw, ch)\n"
+      "            mujoco.mjr_render(rect, self._scene, self._con)\n"
+      "            mujoco.mjr_readPixels(out[k], None, rect, self._con)",
+      "pixels are bit-identical at any batch size (images tiled by their place in the batch)",
+      ("tests/render/test_renderer.py::test_batched_equals_single",)),
+    M(3, "render-no-osmesa-fallback", "dan/render/gl.py", 'return ("egl", "osmesa")', 'return ("egl",)',
+      "GL backend: egl, then osmesa",
+      ("tests/render/test_gl.py::test_broken_egl_falls_back_to_osmesa_or_names_packages",)),
+    M(3, "render-camera-pitch", "dan/render/camera.py", "pitch_deg: float = 10.0", "pitch_deg: float = 16.0",
+      "the camera is pitched down 10 degrees",
+      ("tests/render/test_camera.py",)),
+
+    # --- issue 4: the expert (dan.expert, danctl expert) -----------------------------------------
+    M(4, "expert-cli-gap-1pct", "dan/cli/expert.py", "epsilon: float = typer.Option(0.001,",
+      "epsilon: float = typer.Option(0.01,",
+      "danctl expert's default stopping gap 0.1 % -> 1 %",
+      ("tests/cli/test_expert_claims.py",)),
+    M(4, "expert-search-10x-gap", "dan/expert/search.py", "if hi - lo <= epsilon * abs(lo) or out_of_time",
+      "if hi - lo <= 10 * epsilon * abs(lo) or out_of_time",
+      "the search stops at (U - L) <= eps |L| (here at 10x its gap)",
+      ("tests/expert/test_search_gap.py",)),
+    M(4, "export-observes-walls", "dan/expert/solve.py", 'Z[:, np.arange(nv), pomdp.obs("all")[valid]] = 1.0',
+      'Z[:, np.arange(nv), pomdp.obs("walls")[valid]] = 1.0',
+      "export-pomdp writes the same POMDP that solve uses",
+      ("tests/expert/test_cli_expert.py::test_export_pomdp_is_the_solved_model",)),
+
+    # --- issue 5: datasets (danctl gen, check, info, export) -------------------------------------
+    M(5, "writer-no-readback", "dan/datasets/writer.py",
+      '        check = zarr.open_group(str(tmp), mode="r")\n        for path in sorted(arrays):',
+      '        check = zarr.open_group(str(tmp), mode="r")\n        for path in []:',
+      "the writer reads every shard back and compares it before publishing",
+      ("tests/datasets/test_claims_writer.py::test_a_shard_that_does_not_read_back_equal_is_not_published",)),
+    M(5, "writer-no-stream-readback", "dan/datasets/writer.py",
+      "if hashlib.sha256(check[path][a:b].tobytes()).hexdigest() != digest:", "if False:",
+      "the writer compares streamed arrays (images) slab by slab before publishing",
+      ("tests/datasets/test_claims_writer.py::test_a_shard_that_does_not_read_back_equal_is_not_published",)),
+    M(5, "writer-temp-left-on-failure", "dan/datasets/writer.py",
+      "        _settle_zarr_io()\n        shutil.rmtree(tmp, ignore_errors=True)\n", "        _settle_zarr_io()\n",
+      "nothing half-written on disk after a failed shard (disk full)",
+      ("tests/datasets/test_claims_writer.py::test_a_shard_that_does_not_read_back_equal_is_not_published",
+       "tests/datasets/test_generate.py::test_disk_full_is_one_line_and_leaves_nothing_half_written")),
+    M(5, "checksum-ignores-content", "dan/datasets/writer.py", "        h.update(data)\n", "        h.update(data[:1])\n",
+      "check: per-shard checksums name any corrupted shard",
+      ("tests/datasets/test_storage.py::test_check_passes_then_names_a_flipped_byte",)),
+    M(5, "gen-lock-shared", "dan/datasets/generator.py", "fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)",
+      "fcntl.flock(lock, fcntl.LOCK_SH | fcntl.LOCK_NB)",
+      "a lock refuses a second gen on the same directory",
+      ("tests/datasets/test_claims_writer.py::test_a_second_gen_on_the_same_directory_is_refused",)),
+    M(5, "gen-gap-10pct", "dan/datasets/config.py", "SolverConfig(epsilon=1e-2)", "SolverConfig(epsilon=1e-1)",
+      "gen's B/C search stops at a 1 % bound gap",
+      ("tests/datasets/test_generate.py::test_expert_reaches_the_goal_in_every_stored_episode",)),
+    M(5, "gen-expert-truncated", "dan/datasets/generator.py", "max_steps=cfg.max_steps,", "max_steps=15,",
+      "the expert reaches the goal 100 % in the dataset",
+      ("tests/datasets/test_generate.py::test_expert_reaches_the_goal_in_every_stored_episode",)),
+    M(5, "gen-image-of-next-state", "dan/datasets/generator.py",
+      "views[np.searchsorted(seen, np.asarray(t.states[:-1]))]",
+      "views[np.searchsorted(seen, np.asarray(t.states[1:]))]",
+      "images: the camera at s_t",
+      ("tests/datasets/test_generate.py::test_stored_images_are_renders_of_the_stored_states",)),
+    M(5, "records-bits-of-next-state", "dan/datasets/records.py", 'cols["bits_all"].append(pomdp.bits_all[s])',
+      'cols["bits_all"].append(pomdp.bits_all[pomdp.next_state[s, 0]])',
+      "stored bits_all are (fl, f, fr) at s_t",
+      ("tests/datasets/test_storage.py::test_resimulating_stored_actions_reproduces_next_states_bits_rewards",)),
+]
+
+
+# --- running -------------------------------------------------------------------------------------
+
+def _copy_repo(dst: Path) -> None:
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".pytest_cache")
+    for name in COPIED:
+        src = REPO / name
+        if src.is_dir():
+            shutil.copytree(src, dst / name, ignore=ignore)
+        elif src.exists():
+            shutil.copy2(src, dst / name)
+
+
+def stale(m: Mutation, root: Path = REPO) -> str | None:
+    """None if ``m.old`` occurs exactly once in its file, else why it is stale."""
+    p = root / m.file
+    if not p.is_file():
+        return f"STALE ({m.file} missing)"
+    k = p.read_text().count(m.old)
+    return None if k == 1 else f"STALE (old text found {k} times)"
+
+
+def _pytest(copy: Path, tests: list[str], marks: str, first_only: bool, timeout: float,
+            xml: Path) -> tuple[int | None, list[str]]:
+    """(pytest's exit code or None on timeout, failing test ids)."""
+    env = {**os.environ, "PYTHONPATH": str(copy), "PYTHONDONTWRITEBYTECODE": "1"}
+    env.setdefault("MUJOCO_GL", "egl")
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", marks, f"--junit-xml={xml}",
+           *(["-x"] if first_only else []), *tests]
+    try:
+        rc = subprocess.run(cmd, cwd=copy, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            timeout=timeout).returncode
+    except subprocess.TimeoutExpired:
+        return None, []
+    failed = []
+    if xml.exists():
+        for case in ET.parse(xml).iter("testcase"):
+            if case.find("failure") is not None or case.find("error") is not None:
+                cls = case.get("classname", "")
+                path = cls.replace(".", "/") + ".py" if cls else ""
+                failed.append(f"{path}::{case.get('name')}" if path else case.get("name", "?"))
+        xml.unlink()
+    return rc, failed
+
+
+def run(mutations: list[Mutation], first_only: bool, timeout: float, verbose: bool = True) -> list[Outcome]:
+    outcomes = []
+    with tempfile.TemporaryDirectory(prefix="dan-mutations-") as tmp:
+        copy = Path(tmp) / "repo"
+        _copy_repo(copy)
+        xml = Path(tmp) / "junit.xml"
+        for m in mutations:
+            why = stale(m, copy)
+            if why:
+                outcomes.append(Outcome(m, why))
+                continue
+            path = copy / m.file
+            original = path.read_text()
+            path.write_text(original.replace(m.old, m.new))
+            t0 = time.perf_counter()
+            try:
+                rc, failed = _pytest(copy, list(m.tests), m.marks, first_only, timeout, xml)
+            finally:
+                path.write_text(original)
+            o = Outcome(m, "", failed, time.perf_counter() - t0)
+            if rc is None:
+                o.status = f"TIMEOUT ({timeout:.0f} s)"
+            elif rc == 1 and failed:
+                o.status = "caught"
+            elif rc == 0:
+                o.status = "NOT CAUGHT"
+            else:
+                o.status = f"ERROR (pytest exit {rc})"
+            outcomes.append(o)
+            if verbose:
+                print(f"  {m.name}: {o.status} in {o.seconds:.0f} s", file=sys.stderr, flush=True)
+        # A test only catches a break if it passes without it.
+        catchers = sorted({t for o in outcomes if o.status == "caught" for t in o.failed})
+        if catchers:
+            rc, failing_clean = _pytest(copy, catchers, "", False, timeout * 2, xml)
+            for o in outcomes:
+                bad = [t for t in o.failed if t in failing_clean]
+                if o.status == "caught" and (rc is None or bad):
+                    o.status = "FAILS UNMUTATED: " + ", ".join(bad or ["(timeout)"])
+    return outcomes
+
+
+def table(outcomes: list[Outcome]) -> str:
+    rows = ["| issue | deliberate break | claim | caught by |", "|---|---|---|---|"]
+    for o in outcomes:
+        m = o.mutation
+        caught = ", ".join(f"`{t.removeprefix('tests/')}`" for t in o.failed) if o.status == "caught" else f"**{o.status}**"
+        rows.append(f"| {m.issue} | `{m.name}` ({m.file}) | {m.claim} | {caught} |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", help="comma-separated mutation names")
+    ap.add_argument("--issue", type=int, action="append", help="only this issue's mutations (repeatable)")
+    ap.add_argument("--all-failures", action="store_true", help="run each selection to the end (default: stop at "
+                                                                 "the first failing test)")
+    ap.add_argument("--timeout", type=float, default=600, help="seconds per mutation")
+    ap.add_argument("--list", action="store_true", help="print the mutations and whether each is stale; run nothing")
+    a = ap.parse_args(argv)
+    sel = MUTATIONS
+    if a.only:
+        names = a.only.split(",")
+        unknown = sorted(set(names) - {m.name for m in MUTATIONS})
+        if unknown:
+            ap.error(f"unknown mutation(s): {', '.join(unknown)}")
+        sel = [m for m in sel if m.name in names]
+    if a.issue:
+        sel = [m for m in sel if m.issue in a.issue]
+    assert len({m.name for m in MUTATIONS}) == len(MUTATIONS), "mutation names must be unique"
+    if a.list:
+        for m in sel:
+            print(f"{m.issue:>3} {m.name:<32} {stale(m) or 'ok':<28} {m.claim}")
+        return 1 if any(stale(m) for m in sel) else 0
+    t0 = time.perf_counter()
+    outcomes = run(sel, first_only=not a.all_failures, timeout=a.timeout)
+    print(table(outcomes))
+    bad = [o for o in outcomes if o.status != "caught"]
+    print(f"\n{len(outcomes) - len(bad)} of {len(outcomes)} breaks caught in {time.perf_counter() - t0:.0f} s"
+          + (f"; NOT OK: {', '.join(o.mutation.name for o in bad)}" if bad else ""))
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
