@@ -1,0 +1,30 @@
+"""The README's "tested" statements name their tests; every named test must exist (tests move)."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# `tests/x/test_y.py::test_name` or `tests/x/test_y.py` inside backticks
+REF = re.compile(r"`(tests/[\w/]+\.py)(?:::(\w+))?`")
+
+
+def _test_names(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    return {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+
+
+def test_every_test_the_readme_names_exists():
+    text = (ROOT / "README.md").read_text()
+    refs = REF.findall(text)
+    assert len(refs) >= 15, "the README's claims name their tests"
+    missing = []
+    for path, name in refs:
+        p = ROOT / path
+        if not p.is_file():
+            missing.append(path)
+        elif name and name not in _test_names(p):
+            missing.append(f"{path}::{name}")
+    assert not missing, f"README names tests that do not exist: {missing}"
