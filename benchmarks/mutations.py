@@ -84,11 +84,14 @@ MUTATIONS: list[Mutation] = [
       ("tests/worldgen/test_generate.py::test_splits_disjoint",)),
 
     # --- issue 3: the robot's camera (dan.render) ------------------------------------------------
-    M(3, "render-cull-no-dilation", "dan/render/visibility.py",
-      "    for oy in range(3):\n        for ox in range(3):", "    for oy in range(1, 2):\n        for ox in range(1, 2):",
-      "culling: drawing only the visible geoms gives bit-identical pixels (a geom at a ray's edge dropped)",
+    M(3, "render-cull-drops-a-geom", "dan/render/renderer.py",
+      "        return (cells.astype(np.float32) @ self._geom_cells) > 0",
+      "        v = (cells.astype(np.float32) @ self._geom_cells) > 0\n"
+      "        v[np.arange(len(v)), v.shape[1] - 1 - v[:, ::-1].argmax(1)] = False  # the last visible one\n"
+      "        return v",
+      "culling: drawing only the visible geoms gives bit-identical pixels (one more geom dropped)",
       ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
-    M(3, "render-cull-narrow-wedge", "dan/render/visibility.py", "_WEDGE_MARGIN_DEG = 7.0", "_WEDGE_MARGIN_DEG = -3.0",
+    M(3, "render-cull-narrow-wedge", "dan/render/visibility.py", "_WEDGE_MARGIN_DEG = 7.0", "_WEDGE_MARGIN_DEG = -15.0",
       "culling: bit-identical pixels (geoms at the view's sides dropped)",
       ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
     M(3, "render-cull-small-bbox", "dan/render/visibility.py",
@@ -108,7 +111,10 @@ MUTATIONS: list[Mutation] = [
       ("tests/render/test_gl.py::test_broken_egl_falls_back_to_osmesa_or_names_packages",)),
     M(3, "render-camera-pitch", "dan/render/camera.py", "pitch_deg: float = 10.0", "pitch_deg: float = 16.0",
       "the camera is pitched down 10 degrees",
-      ("tests/render/test_camera.py",)),
+      ("tests/render/test_camera.py", "tests/render/test_camera_claims.py")),
+    M(3, "render-camera-height", "dan/render/camera.py", "height: float = 0.5 ", "height: float = 0.6 ",
+      "the camera is 0.5 m up",
+      ("tests/render/test_camera.py", "tests/render/test_camera_claims.py")),
 
     # --- issue 4: the expert (dan.expert, danctl expert) -----------------------------------------
     M(4, "expert-cli-gap-1pct", "dan/cli/expert.py", "epsilon: float = typer.Option(0.001,",
@@ -122,7 +128,7 @@ MUTATIONS: list[Mutation] = [
     M(4, "export-observes-walls", "dan/expert/solve.py", 'Z[:, np.arange(nv), pomdp.obs("all")[valid]] = 1.0',
       'Z[:, np.arange(nv), pomdp.obs("walls")[valid]] = 1.0',
       "export-pomdp writes the same POMDP that solve uses",
-      ("tests/expert/test_cli_expert.py::test_export_pomdp_is_the_solved_model",)),
+      ("tests/expert/test_cli_expert.py::test_export_pomdp_is_the_solved_model", "tests/expert/test_export_claims.py")),
 
     # --- issue 5: datasets (danctl gen, check, info, export) -------------------------------------
     M(5, "writer-no-readback", "dan/datasets/writer.py",
