@@ -123,7 +123,7 @@ MUTATIONS: list[Mutation] = [
       ("tests/cli/test_expert_claims.py",)),
     M(4, "expert-search-10x-gap", "dan/expert/search.py", "if hi - lo <= epsilon * abs(lo) or out_of_time",
       "if hi - lo <= 10 * epsilon * abs(lo) or out_of_time",
-      "the search stops at (U - L) <= eps |L| (here at 10x its gap)",
+      "the search stops at (U - L) <= eps abs(L) (here at 10x its gap)",
       ("tests/expert/test_search_gap.py",)),
     M(4, "export-observes-walls", "dan/expert/solve.py", 'Z[:, np.arange(nv), pomdp.obs("all")[valid]] = 1.0',
       'Z[:, np.arange(nv), pomdp.obs("walls")[valid]] = 1.0',
