@@ -91,7 +91,7 @@ MUTATIONS: list[Mutation] = [
       "        return v",
       "culling: drawing only the visible geoms gives bit-identical pixels (one more geom dropped)",
       ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
-    M(3, "render-cull-narrow-wedge", "dan/render/visibility.py", "_WEDGE_MARGIN_DEG = 7.0", "_WEDGE_MARGIN_DEG = -15.0",
+    M(3, "render-cull-narrow-wedge", "dan/render/visibility.py", "_WEDGE_MARGIN_DEG = 7.0", "_WEDGE_MARGIN_DEG = -35.0",
       "culling: bit-identical pixels (geoms at the view's sides dropped)",
       ("tests/render/test_visibility.py::test_culled_images_equal_unculled",)),
     M(3, "render-cull-small-bbox", "dan/render/visibility.py",

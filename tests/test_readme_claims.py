@@ -1,4 +1,5 @@
-"""The README's "tested" statements name their tests; every named test must exist (tests move)."""
+"""The README's (and docs') "tested" statements name their tests; every named test must exist
+(tests move: a renamed or moved test fails here until the text follows)."""
 
 from __future__ import annotations
 
@@ -17,14 +18,14 @@ def _test_names(path: Path) -> set[str]:
 
 
 def test_every_test_the_readme_names_exists():
-    text = (ROOT / "README.md").read_text()
-    refs = REF.findall(text)
-    assert len(refs) >= 15, "the README's claims name their tests"
+    assert len(REF.findall((ROOT / "README.md").read_text())) >= 15, "the README's claims name their tests"
+    refs = [(doc.name, *ref) for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+            for ref in REF.findall(doc.read_text())]
     missing = []
-    for path, name in refs:
+    for doc, path, name in refs:
         p = ROOT / path
         if not p.is_file():
-            missing.append(path)
+            missing.append(f"{doc}: {path}")
         elif name and name not in _test_names(p):
-            missing.append(f"{path}::{name}")
-    assert not missing, f"README names tests that do not exist: {missing}"
+            missing.append(f"{doc}: {path}::{name}")
+    assert not missing, f"these name tests that do not exist: {missing}"
