@@ -82,6 +82,12 @@ MUTATIONS: list[Mutation] = [
       'root = TEST_ROOT_SEED if split == "test500" else root_seed', "root = root_seed",
       "test500 is exactly indices 0-499 of root seed 0 whatever --seed says",
       ("tests/worldgen/test_generate.py::test_splits_disjoint",)),
+    M(2, "belief-p-all", "dan/sim/belief.py", "p_all: float = 0.5 ", "p_all: float = 0.8 ",
+      "initial belief: all valid non-goal states with probability p_all = 0.5",
+      ("tests/sim/test_belief_claims.py",)),
+    M(2, "belief-subset-size", "dan/sim/belief.py", "subset_max_frac: float = 0.25", "subset_max_frac: float = 0.5",
+      "otherwise a subset of size uniform in [2, 25 % of the candidates]",
+      ("tests/sim/test_belief_claims.py",)),
 
     # --- issue 3: the robot's camera (dan.render) ------------------------------------------------
     M(3, "render-cull-drops-a-geom", "dan/render/renderer.py",
