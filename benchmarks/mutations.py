@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -189,12 +190,21 @@ def _copy_repo(dst: Path) -> None:
 
 
 def stale(m: Mutation, root: Path = REPO) -> str | None:
-    """None if ``m.old`` occurs exactly once in its file, else why it is stale."""
+    """None if ``m.old`` occurs exactly once in its file and every selected test exists, else why
+    the entry is stale (the code or the tests moved)."""
     p = root / m.file
     if not p.is_file():
         return f"STALE ({m.file} missing)"
     k = p.read_text().count(m.old)
-    return None if k == 1 else f"STALE (old text found {k} times)"
+    if k != 1:
+        return f"STALE (old text found {k} times)"
+    for t in m.tests:
+        path, _, name = t.partition("::")
+        if not (root / path).exists():
+            return f"STALE (test {path} missing)"
+        if name and not re.search(rf"^\s*def {re.escape(name.split('[')[0])}\(", (root / path).read_text(), re.M):
+            return f"STALE (test {t} missing)"
+    return None
 
 
 def _pytest(copy: Path, tests: list[str], marks: str, first_only: bool, timeout: float,

@@ -34,6 +34,9 @@ def test_a_stale_mutation_is_reported_and_fails(tmp_path):
     twice = mod.Mutation(0, "twice", "dan/sim/pomdp.py", "import", "x", "none", ("tests",))
     assert mod.stale(gone) == "STALE (old text found 0 times)"
     assert mod.stale(twice).startswith("STALE (old text found")
+    moved = mod.Mutation(0, "moved", "dan/sim/pomdp.py", "frozen = is_goal | ~valid", "x", "none",
+                         ("tests/sim/test_pomdp.py::test_no_such_test",))
+    assert mod.stale(moved) == "STALE (test tests/sim/test_pomdp.py::test_no_such_test missing)"
     out = mod.run([gone], first_only=True, timeout=60, verbose=False)
     assert out[0].status.startswith("STALE") and "**STALE" in mod.table(out)
 
