@@ -119,16 +119,15 @@ MUTATIONS: list[Mutation] = [
     M(3, "render-no-osmesa-fallback", "dan/render/gl.py", 'return ("egl", "osmesa")', 'return ("egl",)',
       "GL backend: egl, then osmesa",
       ("tests/render/test_gl.py::test_broken_egl_falls_back_to_osmesa_or_names_packages",)),
-    M(3, "render-camera-pitch", "dan/render/camera.py", "pitch_deg: float = 10.0", "pitch_deg: float = 16.0",
+    M(3, "render-camera-pitch", "dan/render/settings.py", "pitch_deg: float = 10.0", "pitch_deg: float = 16.0",
       "the camera is pitched down 10 degrees",
       ("tests/render/test_camera.py", "tests/render/test_camera_claims.py")),
-    M(3, "render-camera-height", "dan/render/camera.py", "height: float = 0.5 ", "height: float = 0.6 ",
+    M(3, "render-camera-height", "dan/render/settings.py", "height: float = 0.5 ", "height: float = 0.6 ",
       "the camera is 0.5 m up",
       ("tests/render/test_camera.py", "tests/render/test_camera_claims.py")),
 
     # --- issue 4: the expert (dan.expert, danctl expert) -----------------------------------------
-    M(4, "expert-cli-gap-1pct", "dan/cli/expert.py", "epsilon: float = typer.Option(0.001,",
-      "epsilon: float = typer.Option(0.01,",
+    M(4, "expert-cli-gap-1pct", "dan/cli/expert.py", "_D = SolverConfig()", "_D = SolverConfig(epsilon=1e-2)",
       "danctl expert's default stopping gap 0.1 % -> 1 %",
       ("tests/cli/test_expert_claims.py",)),
     M(4, "expert-search-10x-gap", "dan/expert/search.py", "if hi - lo <= epsilon * abs(lo) or out_of_time",
@@ -138,7 +137,7 @@ MUTATIONS: list[Mutation] = [
     M(4, "export-observes-walls", "dan/expert/solve.py", 'Z[:, np.arange(nv), pomdp.obs("all")[valid]] = 1.0',
       'Z[:, np.arange(nv), pomdp.obs("walls")[valid]] = 1.0',
       "export-pomdp writes the same POMDP that solve uses",
-      ("tests/expert/test_cli_expert.py::test_export_pomdp_is_the_solved_model", "tests/expert/test_export_claims.py")),
+      ("tests/cli/test_expert.py::test_export_pomdp_is_the_solved_model", "tests/expert/test_export_claims.py")),
 
     # --- issue 5: datasets (danctl gen, check, info, export) -------------------------------------
     M(5, "writer-no-readback", "dan/datasets/writer.py",

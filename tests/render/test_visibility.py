@@ -9,8 +9,6 @@ from dan.render import CAMERA, CameraRenderer
 from dan.render.visibility import in_wedge, visible_cells, wedge_half_angle
 from dan.worldgen import WorldConfig, world_for
 
-from .conftest import free_states
-
 
 def test_visible_cells_stop_at_walls():
     walls = np.zeros((7, 7), bool)
