@@ -1,0 +1,79 @@
+"""Observation models Z (SPEC §4): features of the 19x19 map combined with the observation into
+the 1444 likelihoods ``Z_o (B, 4, n, n)``, all > 0.
+
+Map features are computed once per trajectory (:meth:`ObservationModel.map_features`); each step
+then costs one contraction with the observation (:meth:`ObservationModel.likelihood`).
+
+- ``obs="bits"`` (HF): a categorical over the 8 observations at every state,
+  ``M = log P(o | s)`` ``(B, 4, n, n, 8)``; its NLL on (state, bits, map) is the independent
+  regime's loss (:meth:`log_prob`). A bit vector ``p`` (B, 3) in [0, 1] — ground truth or the
+  vision CNN's sigmoid output — is read as the product distribution q(o) = Π p^b (1-p)^(1-b)
+  over the 8 observations (ours) and the likelihood is Σ_o P(o | s) q(o): exact for hard bits,
+  differentiable in p for e2e vision.
+- ``obs="features"`` (f-HF): a ``feature_dim``-vector per state, ``M (B, 4, n, n, d)``; the
+  likelihood of a CNN-f feature vector f is the positive, unnormalised score
+  softplus(<M(s), f>) + 1e-6 (ours; the filter normalises).
+
+(ours) the map network: 3x3 conv (64 ReLU) on the obstacle-padded map, 1x1 conv (64 ReLU), 1x1
+conv to 4·K outputs per cell. The three observed cells lie in the 3x3 neighbourhood.
+Bit order and packing as ``dan.sim``: (front-left, front, front-right), o = 4·fl + 2·f + fr.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dan.training.models._grid import map_input
+
+N_OBS = 8
+# (8, 3) the bits of each packed observation o = 4·fl + 2·f + fr
+OBS_BITS = torch.tensor([[(o >> 2) & 1, (o >> 1) & 1, o & 1] for o in range(N_OBS)], dtype=torch.float32)
+
+
+def bits_distribution(p: Tensor) -> Tensor:
+    """(..., 3) bit probabilities -> (..., 8) product distribution over packed observations."""
+    bits = OBS_BITS.to(p.device, p.dtype)
+    p = p.unsqueeze(-2)                                          # (..., 1, 3)
+    return torch.where(bits.bool(), p, 1 - p).prod(-1)
+
+
+class ObservationModel(nn.Module):
+    def __init__(self, obs: Literal["bits", "features"] = "bits", feature_dim: int = 16, hidden: int = 64):
+        super().__init__()
+        if obs not in ("bits", "features"):
+            raise ValueError(f"obs must be 'bits' or 'features', got {obs!r}")
+        self.obs, self.k = obs, (N_OBS if obs == "bits" else feature_dim)
+        self.net = nn.Sequential(nn.Conv2d(1, hidden, 3), nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
+                                 nn.Conv2d(hidden, 4 * self.k, 1))
+
+    def map_features(self, map_: Tensor) -> Tensor:
+        """(B, n, n) map -> M (B, 4, n, n, K): log P(o | s) for bits, embeddings for features."""
+        out = self.net(map_input(map_))
+        B, _, n, _ = out.shape
+        M = out.view(B, 4, self.k, n, n).permute(0, 1, 3, 4, 2)
+        return M.log_softmax(-1) if self.obs == "bits" else M
+
+    def likelihood(self, M: Tensor, obs: Tensor) -> Tensor:
+        """``obs`` (B, 3) bits / (B, d) features, or (B, L, ·) for L steps at once ->
+        (B, 4, n, n) / (B, L, 4, n, n) likelihoods, > 0."""
+        seq = obs.dim() == 3
+        o = obs if seq else obs.unsqueeze(1)
+        if self.obs == "bits":
+            q = bits_distribution(o.to(M.dtype))                 # (B, L, 8)
+            Z = torch.einsum("bthwo,blo->blthw", M.exp(), q)
+        else:
+            Z = F.softplus(torch.einsum("bthwk,blk->blthw", M, o.to(M.dtype))) + 1e-6
+        return Z if seq else Z.squeeze(1)
+
+    def log_prob(self, M: Tensor, state: Tensor, obs_index: Tensor) -> Tensor:
+        """(B,) log P(o | s) of packed observations at flat states (bits only): the
+        independent regime's NLL is its negative mean."""
+        if self.obs != "bits":
+            raise ValueError("log_prob is defined for the bits model only")
+        B = M.shape[0]
+        flat = M.reshape(B, -1, N_OBS)
+        return flat[torch.arange(B, device=M.device), state.long(), obs_index.long()]

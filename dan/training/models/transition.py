@@ -1,0 +1,80 @@
+"""Transition models T: local 3x3x4 kernels (TRAINING-DESIGN.md, "Local transition kernels").
+
+A kernel gives, for a source state (θ, y, x) and action a, a distribution over the 36 successors
+(θ', y+dy, x+dx), stored as ``[θ', dy+1, dx+1]`` in the world frame (x east, y north).
+
+- :class:`HomogeneousTransition` (used inside a DAN, SPEC §4): independent of map and state.
+  Since θ is part of the state, the kernel is *egocentric* (ours, SPEC §4): one learned 4x3x3
+  logit table per action in the robot's frame (heading change Δ, forward/lateral offset),
+  rotated by θ·90° into the world frame for each source heading, softmax over its 36 entries.
+- :class:`HeterogeneousTransition` (the independent regime): a kernel per cell, action and θ,
+  predicted from the map by a small conv net (ours: 3x3 conv, 64 ReLU units, 1x1 conv to the
+  4·4·36 logits per cell; a 3x3 receptive field is all the domain's moves depend on).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dan.training.models._grid import map_input
+
+N_ACTIONS = 4
+
+
+def _rotation_index() -> Tensor:
+    """(4, 4, 3, 3) long: for source heading θ, entry [θ, θ', dy+1, dx+1] is the flat index
+    ``Δ·9 + (ey+1)·3 + (ex+1)`` of the egocentric table, with Δ = θ' - θ (mod 4) and
+    (ex, ey) the world offset (dx, dy) rotated back by -θ·90° (so ex is "forward", ey "left")."""
+    idx = torch.empty(4, 4, 3, 3, dtype=torch.long)
+    for t in range(4):
+        for t2 in range(4):
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    ex, ey = dx, dy
+                    for _ in range(t):          # rotate by -90°: (x, y) -> (y, -x)
+                        ex, ey = ey, -ex
+                    idx[t, t2, dy + 1, dx + 1] = ((t2 - t) % 4) * 9 + (ey + 1) * 3 + (ex + 1)
+    return idx
+
+
+class HomogeneousTransition(nn.Module):
+    """One egocentric kernel per action; :meth:`kernels` gives the world-frame ``(A, 4, 4, 3, 3)``
+    ``[a, θ, θ', dy+1, dx+1]``, each (a, θ) summing to 1 over its last three axes."""
+
+    def __init__(self, init_scale: float = 0.0):
+        super().__init__()
+        # (ours) zero logits: every kernel starts uniform over its 36 successors.
+        self.logits = nn.Parameter(init_scale * torch.randn(N_ACTIONS, 4, 3, 3))
+        self.register_buffer("rot", _rotation_index(), persistent=False)
+
+    def egocentric(self) -> Tensor:
+        """(A, 4, 3, 3) probabilities ``[a, Δθ, ey+1, ex+1]`` in the robot's frame (heading east)."""
+        return self.logits.flatten(1).softmax(-1).view(N_ACTIONS, 4, 3, 3)
+
+    def kernels(self) -> Tensor:
+        p = self.logits.flatten(1).softmax(-1)                  # (A, 36)
+        return p[:, self.rot]                                   # (A, 4, 4, 3, 3): a permutation per θ
+
+    def forward(self) -> Tensor:
+        return self.kernels()
+
+
+class HeterogeneousTransition(nn.Module):
+    """``forward(map (B, n, n)) -> (B, A, 4, n, n, 4, 3, 3)`` ``[b, a, θ, y, x, θ', dy+1, dx+1]``."""
+
+    def __init__(self, map_channels: int = 1, hidden: int = 64):
+        super().__init__()
+        self.map_channels = map_channels
+        self.net = nn.Sequential(nn.Conv2d(map_channels, hidden, 3), nn.ReLU(),
+                                 nn.Conv2d(hidden, N_ACTIONS * 4 * 36, 1))
+
+    def logits(self, map_: Tensor) -> Tensor:
+        x = map_input(map_) if map_.dim() == 3 else map_
+        out = self.net(x)                                       # (B, A·4·36, n, n)
+        B, _, n, _ = out.shape
+        return out.view(B, N_ACTIONS, 4, 36, n, n).permute(0, 1, 2, 4, 5, 3)
+
+    def forward(self, map_: Tensor) -> Tensor:
+        lg = self.logits(map_)
+        return lg.softmax(-1).unflatten(-1, (4, 3, 3))
