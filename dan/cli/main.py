@@ -41,6 +41,8 @@ def _register() -> None:
     app.command("check")(data_cli.check)
     app.command("info")(data_cli.info)
     app.command("export")(data_cli.export)
+    from dan.cli import train as train_cli
+    app.command("train")(train_cli.train)
     from dan.cli import eval as eval_cli
     app.command("eval")(eval_cli.eval_cmd)
     from dan.cli import table as table_cli
