@@ -1,0 +1,96 @@
+"""SARSOP rows (B1, C1): the landed point-based solver on one environment's learned model.
+
+A thin converter from the DAN's model tensors (local kernels, per-state observation
+probabilities, reward map) to the dense T (A, S, S), Z (S, O) and R (S, A) that
+``dan.expert.pointbased.solve_pomdp`` takes, and the call itself with a per-environment time
+limit. numpy only: this planner is **not differentiable** (no gradient reaches the models
+through it; B1/C1 use independently trained models).
+
+Kernel mass that would leave the grid is dropped and each row renormalised (the outer ring
+is a wall, so a trained model puts almost none there). Learned kernels and observation
+models give every entry some small probability; entries below ``prune`` are zeroed before
+renormalising, which keeps T ∘ Z sparse enough for the solver's per-entry backups (its cost
+grows with the non-zeros) while changing each row by at most 36 · prune (T) or 8 · prune (Z).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dan.errors import DanError
+from dan.expert.pointbased import PomdpSolution, solve_pomdp
+from dan.sim import GAMMA, N_ACTIONS
+
+
+def _renormalise(P: np.ndarray, prune: float, what: str) -> np.ndarray:
+    P = np.where(P < prune, 0.0, P)
+    total = P.sum(-1, keepdims=True)
+    if np.any(total <= 0):
+        raise DanError(f"{what}: a row has no probability left after pruning below {prune}")
+    return P / total
+
+
+def kernels_to_dense(K: np.ndarray, prune: float = 1e-4) -> np.ndarray:
+    """T (A, S, S) float64, ``T[a, s, s'] = P(s' | s, a)``, from kernels (A, 4, n, n, 4, 3, 3)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.ndim != 7 or K.shape[1] != 4 or K.shape[4:] != (4, 3, 3) or K.shape[2] != K.shape[3]:
+        raise DanError(f"kernels must be (A, 4, n, n, 4, 3, 3), got {K.shape}")
+    A, _, n = K.shape[:3]
+    S = 4 * n * n
+    th, y, x, th2, i, j = np.meshgrid(*(np.arange(k) for k in (4, n, n, 4, 3, 3)), indexing="ij")
+    y2, x2 = y + i - 1, x + j - 1
+    inside = (y2 >= 0) & (y2 < n) & (x2 >= 0) & (x2 < n)
+    src = ((th * n + y) * n + x)[inside]
+    dst = ((th2 * n + y2) * n + x2)[inside]
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        np.add.at(T[a], (src, dst), K[a][inside])
+    return _renormalise(T, prune, "transition model")
+
+
+def observation_to_dense(Z: np.ndarray, prune: float = 1e-4) -> np.ndarray:
+    """Z (S, O) or (A, S, O) float64, ``Z[.., s', o] = P(o | s')``, from per-state observation
+    probabilities laid out (O, 4, n, n) or (A, O, 4, n, n) (the bits observation model's
+    categorical over the O observations at every state), or already flat (S, O) / (A, S, O)."""
+    Z = np.asarray(Z, dtype=np.float64)
+    if Z.ndim >= 4 and Z.shape[-3] == 4:
+        Z = np.moveaxis(Z.reshape(Z.shape[:-3] + (-1,)), -2, -1)    # (..., O, S) -> (..., S, O)
+    if Z.ndim not in (2, 3):
+        raise DanError(f"observation model must be (O, 4, n, n), (A, O, 4, n, n), (S, O) or (A, S, O), got {Z.shape}")
+    return _renormalise(Z, prune, "observation model")
+
+
+def reward_to_dense(R: np.ndarray) -> np.ndarray:
+    """R (S, A) float64 from a reward map (A, 4, n, n)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 4 or R.shape[1] != 4:
+        raise DanError(f"reward map must be (A, 4, n, n), got {R.shape}")
+    return R.reshape(R.shape[0], -1).T.copy()
+
+
+def solve_learned(T: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
+                  gamma: float = GAMMA, **solver_options) -> tuple[PomdpSolution, dict]:
+    """Run ``solve_pomdp`` on dense learned T (A, S, S), Z (S, O) or (A, S, O), R (S, A) from
+    b0 (S,) for at most ``time_limit`` seconds. Returns the solution (α-vectors and actions;
+    ``.action(belief)`` acts) and the stats a B1/C1 row records. Not differentiable."""
+    if time_limit <= 0:
+        raise DanError(f"SARSOP time limit must be positive, got {time_limit}")
+    T = np.asarray(T, np.float64)
+    if T.ndim != 3 or T.shape[0] != N_ACTIONS:
+        raise DanError(f"T must be ({N_ACTIONS}, S, S), got {T.shape}")
+    sol = solve_pomdp(T, Z, R, gamma, np.asarray(b0, np.float64), time_limit=time_limit, **solver_options)
+    stats = {"time_limit": float(time_limit), "solve_time": sol.solve_time, "lower_bound": sol.lower_bound,
+             "upper_bound": sol.upper_bound, "trials": sol.trials, "backups": sol.backups,
+             "alphas": int(len(sol.alphas))}
+    return sol, stats
+
+
+def solve_kernels(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
+                  gamma: float = GAMMA, prune: float = 1e-4, **solver_options) -> tuple[PomdpSolution, dict]:
+    """:func:`solve_learned` on one environment's model tensors: kernels (A, 4, n, n, 4, 3, 3),
+    observation probabilities (see :func:`observation_to_dense`), reward map (A, 4, n, n)."""
+    return solve_learned(kernels_to_dense(K, prune), observation_to_dense(Z, prune), reward_to_dense(R),
+                         b0, time_limit, gamma, **solver_options)
+
+
+__all__ = ["kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels"]
