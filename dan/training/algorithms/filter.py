@@ -37,8 +37,8 @@ def predict(belief: Tensor, K_a: Tensor) -> Tensor:
         return out.view(B, 4, n, n)
     if K_a.ndim == 7:
         # Mass leaving each cell towards each of its 36 successors, then summed into place by fold.
-        m = torch.einsum("btyx,btyxpij->bpijyx", belief, K_a)
-        return F.fold(m.reshape(B, 36, n * n), (n, n), 3, padding=1).view(B, 4, n, n)
+        m = (K_a.reshape(B, 4, n * n, 36) * belief.reshape(B, 4, n * n, 1)).sum(1)     # (B, n·n, 36)
+        return F.fold(m.transpose(1, 2), (n, n), 3, padding=1).view(B, 4, n, n)
     raise ValueError(f"kernel must be (B,4,4,3,3) or (B,4,n,n,4,3,3), got {tuple(K_a.shape)}")
 
 

@@ -33,6 +33,8 @@ from torch import Tensor
 from dan.sim import GAMMA
 
 SOFTMAX_TEMPERATURE = 0.1
+VI_TOL = 1e-4          # H=None ("to convergence"): stop when max |V_h - V_{h-1}| < VI_TOL ...
+VI_MAX_SWEEPS = 1000   # ... or after this many sweeps
 Backup = Literal["max", "softmax"]
 
 
@@ -55,9 +57,8 @@ def expected_next(V: Tensor, K: Tensor) -> Tensor:
         return out.view(B, A, 4, n, n)
     if K.ndim == 8:
         A = K.shape[1]
-        U = F.unfold(V, 3, padding=1).transpose(1, 2)               # (B, n·n, 36): V at each successor
-        E = torch.einsum("bcsk,bsk->bcs", K.reshape(B, A * 4, n * n, 36), U)
-        return E.view(B, A, 4, n, n)
+        U = _shifts(V).transpose(1, 2).unsqueeze(1)                 # (B, 1, n·n, 36): V at each successor
+        return (K.reshape(B, A * 4, n * n, 36) * U).sum(-1).view(B, A, 4, n, n)
     raise ValueError(f"kernels must be (A,4,4,3,3), (B,A,4,4,3,3) or (B,A,4,n,n,4,3,3), got {tuple(K.shape)}")
 
 
@@ -70,23 +71,136 @@ def backup_values(Q: Tensor, backup: Backup = "max", temperature: float = SOFTMA
     raise ValueError(f"unknown backup {backup!r}; choose max or softmax")
 
 
-def value_iteration(R: Tensor, K: Tensor, terminal: Tensor, H: int, gamma: float = GAMMA,
+def value_iteration(R: Tensor, K: Tensor, terminal: Tensor, H: int | None, gamma: float = GAMMA,
                     backup: Backup = "max", temperature: float = SOFTMAX_TEMPERATURE) -> Tensor:
-    """Q_H (B, A, 4, n, n) after ``H`` sweeps from V_0 = 0. R (B, A, 4, n, n); K as in
-    :func:`expected_next`; terminal (B, 4, n, n) bool (V = 0 and Q = R there)."""
-    if H < 1:
+    """Q_H (B, A, 4, n, n) after ``H`` sweeps from V_0 = 0 (Q_1 = R). R (B, A, 4, n, n); K as in
+    :func:`expected_next`; terminal (B, 4, n, n) bool (V = 0 and Q = R there). ``H=None``
+    iterates to convergence: until the values of two sweeps differ by less than ``VI_TOL``
+    everywhere, at most ``VI_MAX_SWEEPS`` sweeps.
+
+    A fixed H with shared homogeneous or heterogeneous kernels runs the sweeps outside
+    autograd and back-propagates by hand (:class:`_ValueIteration`): the same gradients as
+    :func:`value_iteration_reference` (tested), with one weight-gradient op for all sweeps
+    instead of one per sweep."""
+    _check(H, backup, temperature)
+    if H is None or K.ndim == 6:
+        return value_iteration_reference(R, K, terminal, H, gamma, backup, temperature)
+    return _ValueIteration.apply(R, K, (~terminal).to(R.dtype), H, gamma, backup, temperature)
+
+
+def _check(H, backup, temperature) -> None:
+    if H is not None and H < 1:
         raise ValueError(f"H must be >= 1, got {H}")
     if backup not in ("max", "softmax"):
         raise ValueError(f"unknown backup {backup!r}; choose max or softmax")
     if backup == "softmax" and not temperature > 0:
         raise ValueError(f"softmax temperature must be > 0, got {temperature}")
+
+
+def value_iteration_reference(R: Tensor, K: Tensor, terminal: Tensor, H: int | None, gamma: float = GAMMA,
+                              backup: Backup = "max", temperature: float = SOFTMAX_TEMPERATURE) -> Tensor:
+    """:func:`value_iteration` written plainly (autograd through every sweep): the reference
+    the fast form is tested against, and the naive form the benchmark times."""
+    _check(H, backup, temperature)
     live = (~terminal).to(R.dtype)                                   # (B, 4, n, n)
     glive = gamma * live.unsqueeze(1)                                # γ folded into the mask
-    Q = R
-    for _ in range(H - 1):
+    Q, V_old = R, None
+    for _ in range((H if H is not None else VI_MAX_SWEEPS) - 1):
         V = backup_values(Q, backup, temperature) * live
+        if H is None:
+            if V_old is not None and (V - V_old).abs().max() < VI_TOL:
+                break
+            V_old = V.detach()
         Q = R + glive * expected_next(V, K)
     return Q
+
+
+def _shifts(V: Tensor) -> Tensor:
+    """(B, 36, n·n): U[b, θ'·9 + i·3 + j, (y, x)] = V[b, θ', y+i-1, x+j-1] (0 outside the grid)."""
+    B, _, n, _ = V.shape
+    Vp = F.pad(V, (1, 1, 1, 1))
+    s0, s1, s2, s3 = Vp.stride()
+    return Vp.as_strided((B, 4, 3, 3, n, n), (s0, s1, s2, s3, s2, s3)).reshape(B, 36, n * n)
+
+
+class _ValueIteration(torch.autograd.Function):
+    """H sweeps without autograd; backward walks them in reverse by hand.
+
+    Forward keeps, per sweep, V_h (B, 4, n, n) and D_h = dV_h/dQ_h (B, A, 4, n, n) (the one-hot
+    of the argmax for max, p·(1 + (Q - V)/τ) for the Boltzmann backup). Backward:
+    gE_h = γ·live·gQ_{h+1}, gV_h = live·Tᵀ gE_h, gQ_h = D_h·gV_h, gR = Σ_h gQ_h, and the kernels'
+    gradient Σ_h V_h ⊗ gE_h in one op (homogeneous: one conv weight-gradient over all sweeps;
+    heterogeneous: one accumulation per sweep into the per-cell kernels' layout)."""
+
+    @staticmethod
+    def forward(ctx, R, K, live, H, gamma, backup, temperature):
+        hom = K.ndim == 5
+        B, A, _, n, _ = R.shape
+        Kx = _hom_weight(K) if hom else K.reshape(B, A * 4, n * n, 36).permute(0, 3, 1, 2).contiguous()
+        glive = gamma * live.unsqueeze(1)
+        keep = any(ctx.needs_input_grad[:2])          # nothing to save when no gradient is wanted
+        Q, Vs, Ds = R, [], []
+        for _ in range(H - 1):
+            V, D = _backup_and_derivative(Q, backup, temperature, keep)
+            V = V * live
+            if keep:
+                Vs.append(V)
+                Ds.append(D)
+            E = F.conv2d(V, Kx, padding=1) if hom else _het_apply(Kx, _shifts(V))
+            Q = R + glive * E.view(B, A, 4, n, n)
+        ctx.hom, ctx.shape, ctx.Vs, ctx.Ds = hom, (B, A, n), Vs, Ds
+        ctx.save_for_backward(Kx, glive, live)
+        return Q
+
+    @staticmethod
+    def backward(ctx, gQ):
+        Kx, glive, live = ctx.saved_tensors
+        B, A, n = ctx.shape
+        need_K = ctx.needs_input_grad[1]
+        g = gQ
+        gR = gQ.clone()
+        gEs = [None] * len(ctx.Vs)
+        gKx = torch.zeros_like(Kx) if need_K and not ctx.hom else None
+        for h in reversed(range(len(ctx.Vs))):
+            gE = glive * g                                                    # (B, A, 4, n, n)
+            if ctx.hom:
+                gEs[h] = gE
+                gV = F.conv_transpose2d(gE.view(B, A * 4, n, n), Kx, padding=1)
+            else:
+                gE = gE.view(B, 1, A * 4, n * n)
+                if need_K:
+                    gKx.addcmul_(_shifts(ctx.Vs[h]).unsqueeze(2), gE)
+                gU = torch.stack([(Kx[:, k] * gE[:, 0]).sum(1) for k in range(36)], 1)   # (B, 36, n·n)
+                gV = F.fold(gU, (n, n), 3, padding=1)
+            g = ctx.Ds[h] * (gV * live).unsqueeze(1)
+            gR += g
+        gK = None
+        if need_K:
+            if ctx.hom:
+                gW = torch.nn.grad.conv2d_weight(torch.cat(ctx.Vs), Kx.shape, torch.cat(gEs).view(-1, A * 4, n, n),
+                                                 padding=1) if ctx.Vs else torch.zeros_like(Kx)
+                gK = gW.view(A, 4, 4, 3, 3)
+            else:
+                gK = gKx.permute(0, 2, 3, 1).reshape(B, A, 4, n, n, 4, 3, 3)
+        return gR if ctx.needs_input_grad[0] else None, gK, None, None, None, None, None
+
+
+def _het_apply(Kx: Tensor, U: Tensor) -> Tensor:
+    """Σ_k Kx[b, k, c, s] U[b, k, s] -> (B, A·4, n·n), one fused multiply-add per neighbour
+    (no (B, 36, A·4, n·n) temporary)."""
+    E = Kx[:, 0] * U[:, 0, None]
+    for k in range(1, 36):
+        E.addcmul_(Kx[:, k], U[:, k, None])
+    return E
+
+
+def _backup_and_derivative(Q: Tensor, backup: Backup, temperature: float, derivative: bool):
+    if backup == "max":
+        V, idx = Q.max(1)
+        return V, torch.zeros_like(Q).scatter_(1, idx.unsqueeze(1), 1.0) if derivative else None
+    p = torch.softmax(Q / temperature, 1)
+    V = (p * Q).sum(1)
+    return V, p * (1 + (Q - V.unsqueeze(1)) / temperature) if derivative else None
 
 
 def qmdp(belief: Tensor, Q: Tensor) -> Tensor:
@@ -99,4 +213,5 @@ def qmdp(belief: Tensor, Q: Tensor) -> Tensor:
     raise ValueError(f"belief must be (B,4,n,n) or (B,L,4,n,n), got {tuple(belief.shape)}")
 
 
-__all__ = ["SOFTMAX_TEMPERATURE", "expected_next", "backup_values", "value_iteration", "qmdp"]
+__all__ = ["SOFTMAX_TEMPERATURE", "VI_TOL", "VI_MAX_SWEEPS", "expected_next", "backup_values", "value_iteration",
+           "value_iteration_reference", "qmdp"]

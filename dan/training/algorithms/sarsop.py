@@ -93,4 +93,18 @@ def solve_kernels(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, t
                          b0, time_limit, gamma, **solver_options)
 
 
-__all__ = ["kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels"]
+
+
+
+def action_values(solution: PomdpSolution, belief: np.ndarray) -> np.ndarray:
+    """(A,) or (B, A): for each action, the best α·b among that action's α-vectors (acting is
+    the argmax, the same action as ``solution.action``; an action with no α-vector gets -inf)."""
+    b = np.asarray(belief, np.float64)
+    vals = b @ solution.alphas.T                                   # (..., K)
+    out = np.full(vals.shape[:-1] + (N_ACTIONS,), -np.inf)
+    for a in range(N_ACTIONS):
+        mine = solution.alpha_actions == a
+        if mine.any():
+            out[..., a] = vals[..., mine].max(-1)
+    return out
+__all__ = ["kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels", "action_values"]

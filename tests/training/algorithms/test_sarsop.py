@@ -1,0 +1,78 @@
+"""The B1/C1 adapter: dense tables from model tensors, the point-based solver on them, and
+acting by its α-vectors with its own belief (on a small real world, so the solve is short)."""
+
+import numpy as np
+import pytest
+
+from dan.errors import DanError
+from dan.expert import belief_update
+from dan.sim import GAMMA, NavPOMDP
+from dan.sim.kernels import true_kernels, true_reward_map
+from dan.training.algorithms.sarsop import (action_values, kernels_to_dense, observation_to_dense, reward_to_dense,
+                                            solve_kernels, solve_learned)
+from dan.worldgen import WorldConfig, world_for
+
+
+@pytest.fixture(scope="module")
+def small():
+    world = world_for("train", 1, config=WorldConfig(size=9, furniture_min=1, furniture_max=2))
+    p = NavPOMDP.from_world(world)
+    Zm = np.stack([p.obs("all").reshape(4, 9, 9) == o for o in range(8)]).astype(float)   # (O, 4, n, n)
+    return p, Zm
+
+
+def test_dense_tables_equal_the_pomdp(small):
+    p, Zm = small
+    np.testing.assert_array_equal(kernels_to_dense(true_kernels(p)), p.transition_dense(np.float64))
+    np.testing.assert_array_equal(observation_to_dense(Zm), p.observation_dense("all", np.float64))
+    np.testing.assert_array_equal(reward_to_dense(true_reward_map(p)), p.reward)
+
+
+def test_learned_kernels_become_row_stochastic_and_pruned(small):
+    p, _ = small
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(4, 4, 9, 9, 36)) + 8 * true_kernels(p).reshape(4, 4, 9, 9, 36)
+    K = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    T = kernels_to_dense(K.reshape(4, 4, 9, 9, 4, 3, 3), prune=1e-3)
+    np.testing.assert_allclose(T.sum(-1), 1.0, atol=1e-12)
+    assert (T[T > 0] >= 1e-3).all() and (T > 0).sum(-1).max() <= 36
+    # The true successor keeps most of the mass.
+    assert (T[np.arange(4)[:, None], np.arange(p.n_states)[None], p.next_state.T] > 0.5).all()
+
+
+def test_solve_and_act_by_alpha_vectors_with_its_own_belief(small):
+    p, Zm = small
+    T, Z = kernels_to_dense(true_kernels(p)), observation_to_dense(Zm)
+    b0 = p.start_states / p.start_states.sum()
+    sol, stats = solve_kernels(true_kernels(p), Zm, true_reward_map(p), b0, time_limit=3.0)
+    assert stats["time_limit"] == 3.0 and stats["lower_bound"] <= stats["upper_bound"] + 1e-9
+    assert stats["lower_bound"] > 0
+    # The α-vector policy, run with exact belief updates from every start of b0, earns at least
+    # its lower bound on average (the domain is deterministic, so the average is exact).
+    obs = p.obs("all")
+    returns = []
+    for s in np.flatnonzero(p.start_states):
+        b = b0 * Z[:, obs[s]]
+        b = b / b.sum()
+        ret, disc = 0.0, 1.0
+        for _ in range(1000):
+            q = action_values(sol, b)
+            a = sol.action(b)
+            assert q[a] == q.max()                  # the same decision (up to ties)
+            ret += disc * p.reward[s, a]
+            disc *= GAMMA
+            s = int(p.next_state[s, a])
+            if p.is_goal[s]:
+                break
+            b = belief_update(T, Z, b, a, int(obs[s]))
+        returns.append(ret)
+    assert np.mean(returns) >= stats["lower_bound"] - 1e-6
+    assert action_values(sol, np.stack([b0, b0])).shape == (2, 4)
+
+
+def test_bad_input_is_one_line(small):
+    p, Zm = small
+    with pytest.raises(DanError, match="time limit"):
+        solve_learned(p.transition_dense(np.float64), Zm, p.reward, p.start_states / p.start_states.sum(), 0)
+    with pytest.raises(DanError, match="kernels must be"):
+        kernels_to_dense(np.zeros((4, 4, 9, 9, 36)))
