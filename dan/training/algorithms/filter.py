@@ -81,35 +81,105 @@ def hf_rollout(b0: Tensor, kernels: KernelSource, Z_seq: Tensor, prev_actions: T
     ``kernels``: the homogeneous kernels of all actions (A, 4, 4, 3, 3), shared by the batch;
     heterogeneous (B, A, 4, n, n, 4, 3, 3); or a callable ``a (B,) -> kernel of the action taken``
     (any form :func:`predict` takes).
+
+    Equal to the loop of :func:`hf_step` (tested, values and gradients). Homogeneous kernels
+    take the fast path (:class:`_HomRollout`: the loop outside autograd, a hand-written
+    backward, the kernels' gradient in one op per action for the whole segment).
     """
     B, L = Z_seq.shape[:2]
-    n = b0.shape[-1]
-    first_rows = None if isinstance(first, bool) else first.to(torch.bool).view(B, 1, 1, 1)
+    if isinstance(first, bool):
+        skip0 = torch.full((B,), first, dtype=torch.bool, device=b0.device)
+    else:
+        skip0 = first.to(torch.bool).reshape(B)
     a_seq = prev_actions.clamp_min(0)                  # -1 marks "no action yet"; it is never used
+    if not callable(kernels) and kernels.ndim == 5:
+        return _HomRollout.apply(b0, kernels, Z_seq, a_seq, skip0)
     rows = torch.arange(B, device=b0.device)
     if callable(kernels):
-        push = lambda b, a: predict(b, kernels(a))
-    elif kernels.ndim == 5:
-        A = kernels.shape[0]
-        # All actions in one transposed conv: W[θ, a·4 + θ', i, j] = K[a, θ, θ', i, j].
-        W = kernels.permute(1, 0, 2, 3, 4).reshape(4, A * 4, 3, 3)
-        push = lambda b, a: F.conv_transpose2d(b, W, padding=1).view(B, A, 4, n, n)[rows, a]
+        kernel_at = lambda t: kernels(a_seq[:, t])
     elif kernels.ndim == 8:
-        push = lambda b, a: predict(b, kernels[rows, a])
+        kernel_at = lambda t: kernels[rows, a_seq[:, t]]
     else:
         raise ValueError(f"kernels must be (A,4,4,3,3), (B,A,4,n,n,4,3,3) or a callable, got {tuple(kernels.shape)}")
-    b = b0
-    out = []
-    for t in range(L):
-        if t == 0 and first is True:
+    b, out = b0, []
+    for t, Z_t in enumerate(Z_seq.unbind(1)):           # unbind: one gradient op for Z, not one per step
+        if t == 0 and bool(skip0.all()):
             prior = b0
         else:
-            prior = push(b, a_seq[:, t])
-            if t == 0 and first_rows is not None:
-                prior = torch.where(first_rows, b0, prior)
-        b = _normalise(prior * Z_seq[:, t])
+            prior = predict(b, kernel_at(t))
+            if t == 0 and bool(skip0.any()):
+                prior = torch.where(skip0.view(B, 1, 1, 1), b0, prior)
+        b = _normalise(prior * Z_t)
         out.append(b)
     return torch.stack(out, 1)
+
+
+class _HomRollout(torch.autograd.Function):
+    """The filter over a segment with homogeneous kernels shared by the batch.
+
+    Forward: per step one grouped transposed convolution with each row's kernel of the action
+    taken (gathered for all steps at once), the correction and the normalisation. Backward, per
+    step in reverse: through the normalisation (gu = (gb - <gb, b>) / total), the correction and
+    the prediction (the adjoint of the transposed convolution is the convolution with the same
+    weights); the likelihoods' gradient in one multiply for the segment; the kernels' gradient
+    as one weight-gradient op per action over all the (step, row) pairs that took it."""
+
+    @staticmethod
+    def forward(ctx, b0, K, Z_seq, a_seq, skip0):
+        B, L = Z_seq.shape[:2]
+        n = b0.shape[-1]
+        Kt = K[a_seq.T].reshape(L, B * 4, 4, 3, 3)       # (L, B·4, 4, 3, 3): each row's kernel per step
+        beliefs, priors, totals = [], [], []
+        b = b0
+        for t in range(L):
+            prior = F.conv_transpose2d(b.reshape(1, B * 4, n, n), Kt[t], padding=1, groups=B).view(B, 4, n, n)
+            if t == 0:
+                prior = torch.where(skip0.view(B, 1, 1, 1), b0, prior)
+            u = prior * Z_seq[:, t]
+            total = u.sum((1, 2, 3), keepdim=True).clamp_min(torch.finfo(u.dtype).tiny)
+            b = u / total
+            beliefs.append(b)
+            priors.append(prior)
+            totals.append(total)
+        out = torch.stack(beliefs, 1)
+        ctx.save_for_backward(b0, K, Z_seq, a_seq, skip0, Kt, out, torch.stack(priors, 1), torch.stack(totals, 1))
+        return out
+
+    @staticmethod
+    def backward(ctx, gout):
+        b0, K, Z_seq, a_seq, skip0, Kt, out, priors, totals = ctx.saved_tensors
+        B, L = Z_seq.shape[:2]
+        n = b0.shape[-1]
+        keep = skip0.view(B, 1, 1, 1)
+        gb = torch.zeros_like(b0)
+        gus, gps = [None] * L, [None] * L
+        for t in reversed(range(L)):
+            gb = gb + gout[:, t]
+            b = out[:, t]
+            gu = (gb - (gb * b).sum((1, 2, 3), keepdim=True)) / totals[:, t]
+            gp = gu * Z_seq[:, t]
+            gus[t], gps[t] = gu, gp
+            gb = F.conv2d(gp.reshape(1, B * 4, n, n), Kt[t], padding=1, groups=B).view(B, 4, n, n)
+            if t == 0:
+                gb = torch.where(keep, gp, gb)
+        g_b0 = gb if ctx.needs_input_grad[0] else None
+        g_Z = torch.stack(gus, 1) * priors if ctx.needs_input_grad[2] else None
+        g_K = None
+        if ctx.needs_input_grad[1]:
+            # Pairs (step t, row b) that predicted with action a: input b_{t-1}, output gradient gp_t.
+            prev = torch.cat([b0.unsqueeze(1), out[:, :-1]], 1).reshape(B * L, 4, n, n)
+            gp = torch.stack(gps, 1).reshape(B * L, 4, n, n)
+            acts = a_seq.reshape(B * L)
+            used = torch.ones(B, L, dtype=torch.bool, device=b0.device)
+            used[:, 0] = ~skip0
+            used = used.reshape(B * L)
+            g_K = torch.zeros_like(K)
+            for a in range(K.shape[0]):
+                idx = torch.nonzero(used & (acts == a)).squeeze(1)
+                if len(idx):
+                    # d/dW of conv_transpose2d(x, W)[θ'] = Σ x[θ] W[θ, θ']: correlate gp with x.
+                    g_K[a] = torch.nn.grad.conv2d_weight(gp[idx], (4, 4, 3, 3), prev[idx], padding=1)
+        return g_b0, g_K, g_Z, None, None
 
 
 __all__ = ["predict", "correct", "hf_step", "readout_bel", "readout_ml", "hf_rollout"]

@@ -172,3 +172,14 @@ def test_readouts():
     ml = readout_ml(b)
     assert ml.sum() == 2 and ml[0, 2, 3, 4] == 1 and ml[1, 0, 5, 5] == 1
     assert readout_bel(b) is b
+
+
+def test_gradcheck_fast_rollout():
+    g = torch.Generator().manual_seed(3)
+    B, L, n = 2, 3, 4
+    b0 = _rand((B, 4, n, n), g).requires_grad_()
+    K = _rand((4, 4, 4, 3, 3), g).requires_grad_()
+    Z = (_rand((B, L, 4, n, n), g) + 0.1).requires_grad_()
+    prev = torch.tensor([[-1, 2, 0], [1, 0, 3]])
+    first = torch.tensor([True, False])
+    assert torch.autograd.gradcheck(lambda b0, K, Z: hf_rollout(b0, K, Z, prev, first), (b0, K, Z), fast_mode=True)
