@@ -57,8 +57,8 @@ def expected_next(V: Tensor, K: Tensor) -> Tensor:
         return out.view(B, A, 4, n, n)
     if K.ndim == 8:
         A = K.shape[1]
-        U = _shifts(V).transpose(1, 2).unsqueeze(1)                 # (B, 1, n·n, 36): V at each successor
-        return (K.reshape(B, A * 4, n * n, 36) * U).sum(-1).view(B, A, 4, n, n)
+        Kk = K.permute(0, 1, 2, 5, 6, 7, 3, 4).reshape(B, A * 4, 36, n * n)   # free for k-major storage
+        return (Kk * _shifts(V).unsqueeze(1)).sum(2).view(B, A, 4, n, n)
     raise ValueError(f"kernels must be (A,4,4,3,3), (B,A,4,4,3,3) or (B,A,4,n,n,4,3,3), got {tuple(K.shape)}")
 
 
@@ -78,12 +78,12 @@ def value_iteration(R: Tensor, K: Tensor, terminal: Tensor, H: int | None, gamma
     iterates to convergence: until the values of two sweeps differ by less than ``VI_TOL``
     everywhere, at most ``VI_MAX_SWEEPS`` sweeps.
 
-    A fixed H with shared homogeneous or heterogeneous kernels runs the sweeps outside
-    autograd and back-propagates by hand (:class:`_ValueIteration`): the same gradients as
+    Shared homogeneous or heterogeneous kernels run the sweeps outside autograd and
+    back-propagate by hand (:class:`_ValueIteration`): the same values and gradients as
     :func:`value_iteration_reference` (tested), with one weight-gradient op for all sweeps
     instead of one per sweep."""
     _check(H, backup, temperature)
-    if H is None or K.ndim == 6:
+    if K.ndim == 6:
         return value_iteration_reference(R, K, terminal, H, gamma, backup, temperature)
     return _ValueIteration.apply(R, K, (~terminal).to(R.dtype), H, gamma, backup, temperature)
 
@@ -136,13 +136,18 @@ class _ValueIteration(torch.autograd.Function):
     def forward(ctx, R, K, live, H, gamma, backup, temperature):
         hom = K.ndim == 5
         B, A, _, n, _ = R.shape
-        Kx = _hom_weight(K) if hom else K.reshape(B, A * 4, n * n, 36).permute(0, 3, 1, 2).contiguous()
+        # Heterogeneous: neighbour-major (B, 36, A·4, n·n), one copy per VI (a view's storage may already be close).
+        Kx = _hom_weight(K) if hom else K.permute(0, 5, 6, 7, 1, 2, 3, 4).reshape(B, 36, A * 4, n * n).contiguous()
         glive = gamma * live.unsqueeze(1)
         keep = any(ctx.needs_input_grad[:2])          # nothing to save when no gradient is wanted
-        Q, Vs, Ds = R, [], []
-        for _ in range(H - 1):
+        Q, Vs, Ds, V_old = R, [], [], None
+        for _ in range((H if H is not None else VI_MAX_SWEEPS) - 1):
             V, D = _backup_and_derivative(Q, backup, temperature, keep)
             V = V * live
+            if H is None:
+                if V_old is not None and (V - V_old).abs().max() < VI_TOL:
+                    break
+                V_old = V
             if keep:
                 Vs.append(V)
                 Ds.append(D)
@@ -181,7 +186,7 @@ class _ValueIteration(torch.autograd.Function):
                                                  padding=1) if ctx.Vs else torch.zeros_like(Kx)
                 gK = gW.view(A, 4, 4, 3, 3)
             else:
-                gK = gKx.permute(0, 2, 3, 1).reshape(B, A, 4, n, n, 4, 3, 3)
+                gK = gKx.view(B, 4, 3, 3, A, 4, n, n).permute(0, 4, 5, 6, 7, 1, 2, 3)
         return gR if ctx.needs_input_grad[0] else None, gK, None, None, None, None, None
 
 

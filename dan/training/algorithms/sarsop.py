@@ -7,10 +7,14 @@ limit. numpy only: this planner is **not differentiable** (no gradient reaches t
 through it; B1/C1 use independently trained models).
 
 Kernel mass that would leave the grid is dropped and each row renormalised (the outer ring
-is a wall, so a trained model puts almost none there). Learned kernels and observation
-models give every entry some small probability; entries below ``prune`` are zeroed before
-renormalising, which keeps T ∘ Z sparse enough for the solver's per-entry backups (its cost
-grows with the non-zeros) while changing each row by at most 36 · prune (T) or 8 · prune (Z).
+is a wall, so a trained model puts almost none there); a row left with nothing (all of it
+outside) becomes a self-loop. Learned models give every entry some probability, and the
+solver's cost grows with the non-zeros of T ∘ Z, so (ours) each row keeps at most ``top_k``
+entries (T: 6 successors of 36, Z: 4 observations of 8) and drops those below ``prune`` (but
+always its largest), then is renormalised. A well-trained model loses almost nothing; an
+untrained one is approximated. Note: the solver's setup (its QMDP and FIB upper bounds, in
+``dan.expert.pointbased``) runs before its clock starts counting against ``time_limit``, so
+a soft model can take longer than the limit there.
 """
 
 from __future__ import annotations
@@ -22,33 +26,48 @@ from dan.expert.pointbased import PomdpSolution, solve_pomdp
 from dan.sim import GAMMA, N_ACTIONS
 
 
-def _renormalise(P: np.ndarray, prune: float, what: str) -> np.ndarray:
-    P = np.where(P < prune, 0.0, P)
+def _sparsify(P: np.ndarray, prune: float, top_k: int | None) -> np.ndarray:
+    """Rows (last axis) normalised, cut to their ``top_k`` largest entries and those >= ``prune``
+    (the largest always stays), renormalised. All-zero rows stay zero (the caller decides)."""
     total = P.sum(-1, keepdims=True)
-    if np.any(total <= 0):
-        raise DanError(f"{what}: a row has no probability left after pruning below {prune}")
-    return P / total
+    P = np.divide(P, total, out=np.zeros_like(P), where=total > 0)
+    order = np.argsort(-P, axis=-1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(P.shape[-1]), axis=-1)
+    keep = (rank == 0) | (P >= prune)
+    if top_k is not None:
+        keep &= rank < top_k
+    P = np.where(keep & (P > 0), P, 0.0)
+    total = P.sum(-1, keepdims=True)
+    return np.divide(P, total, out=np.zeros_like(P), where=total > 0)
 
 
-def kernels_to_dense(K: np.ndarray, prune: float = 1e-4) -> np.ndarray:
+def kernels_to_dense(K: np.ndarray, prune: float = 1e-4, top_k: int | None = 6) -> np.ndarray:
     """T (A, S, S) float64, ``T[a, s, s'] = P(s' | s, a)``, from kernels (A, 4, n, n, 4, 3, 3)."""
     K = np.asarray(K, dtype=np.float64)
     if K.ndim != 7 or K.shape[1] != 4 or K.shape[4:] != (4, 3, 3) or K.shape[2] != K.shape[3]:
         raise DanError(f"kernels must be (A, 4, n, n, 4, 3, 3), got {K.shape}")
     A, _, n = K.shape[:3]
     S = 4 * n * n
-    th, y, x, th2, i, j = np.meshgrid(*(np.arange(k) for k in (4, n, n, 4, 3, 3)), indexing="ij")
+    _, y, x, th2, i, j = np.meshgrid(*(np.arange(k) for k in (4, n, n, 4, 3, 3)), indexing="ij")
     y2, x2 = y + i - 1, x + j - 1
     inside = (y2 >= 0) & (y2 < n) & (x2 >= 0) & (x2 < n)
-    src = ((th * n + y) * n + x)[inside]
     dst = ((th2 * n + y2) * n + x2)[inside]
+    Kin = np.where(inside, K, 0.0).reshape(A, S, 36)                 # mass leaving the grid dropped
+    Kin = _sparsify(Kin, prune, top_k)
     T = np.zeros((A, S, S))
+    flat = inside.reshape(S, 36)
+    dst_all = np.zeros((S, 36), np.int64)
+    dst_all[flat] = dst
+    rows = np.broadcast_to(np.arange(S)[:, None], (S, 36))
     for a in range(A):
-        np.add.at(T[a], (src, dst), K[a][inside])
-    return _renormalise(T, prune, "transition model")
+        np.add.at(T[a], (rows[flat], dst_all[flat]), Kin[a][flat])
+    empty = T.sum(-1) == 0
+    T[:, np.arange(S), np.arange(S)] += empty                            # nothing left: stay put
+    return T
 
 
-def observation_to_dense(Z: np.ndarray, prune: float = 1e-4) -> np.ndarray:
+def observation_to_dense(Z: np.ndarray, prune: float = 1e-4, top_k: int | None = 4) -> np.ndarray:
     """Z (S, O) or (A, S, O) float64, ``Z[.., s', o] = P(o | s')``, from per-state observation
     probabilities laid out (O, 4, n, n) or (A, O, 4, n, n) (the bits observation model's
     categorical over the O observations at every state), or already flat (S, O) / (A, S, O)."""
@@ -57,7 +76,9 @@ def observation_to_dense(Z: np.ndarray, prune: float = 1e-4) -> np.ndarray:
         Z = np.moveaxis(Z.reshape(Z.shape[:-3] + (-1,)), -2, -1)    # (..., O, S) -> (..., S, O)
     if Z.ndim not in (2, 3):
         raise DanError(f"observation model must be (O, 4, n, n), (A, O, 4, n, n), (S, O) or (A, S, O), got {Z.shape}")
-    return _renormalise(Z, prune, "observation model")
+    if np.any(Z.sum(-1) <= 0):
+        raise DanError("observation model: a state gives every observation probability 0")
+    return _sparsify(Z, prune, top_k)
 
 
 def reward_to_dense(R: np.ndarray) -> np.ndarray:
@@ -86,10 +107,11 @@ def solve_learned(T: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, t
 
 
 def solve_kernels(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
-                  gamma: float = GAMMA, prune: float = 1e-4, **solver_options) -> tuple[PomdpSolution, dict]:
+                  gamma: float = GAMMA, prune: float = 1e-4, top_k: tuple[int | None, int | None] = (6, 4),
+                  **solver_options) -> tuple[PomdpSolution, dict]:
     """:func:`solve_learned` on one environment's model tensors: kernels (A, 4, n, n, 4, 3, 3),
     observation probabilities (see :func:`observation_to_dense`), reward map (A, 4, n, n)."""
-    return solve_learned(kernels_to_dense(K, prune), observation_to_dense(Z, prune), reward_to_dense(R),
+    return solve_learned(kernels_to_dense(K, prune, top_k[0]), observation_to_dense(Z, prune, top_k[1]), reward_to_dense(R),
                          b0, time_limit, gamma, **solver_options)
 
 

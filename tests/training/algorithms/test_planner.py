@@ -167,3 +167,40 @@ def test_fast_vi_equals_the_reference_values_and_gradients(kind, backup):
     torch.testing.assert_close(Qf, Qr, rtol=1e-12, atol=1e-12)
     for a, b in zip(gf, gr):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_terminal_states_keep_v_zero_and_q_equal_r_against_a_dense_reference():
+    """Random homogeneous kernels (mass moves out of terminal states too) and random R on a
+    5 x 5 grid, against a dense numpy VI that applies the rule literally."""
+    g = torch.Generator().manual_seed(5)
+    n, H, gamma, tau = 5, 7, 0.9, 0.5
+    K = torch.rand(4, 4, 36, generator=g, dtype=torch.float64).softmax(-1).view(4, 4, 4, 3, 3)
+    R = torch.randn(1, 4, 4, n, n, generator=g, dtype=torch.float64)
+    term = torch.rand(1, 4, n, n, generator=g) < 0.2
+    S = 4 * n * n
+    T = np.zeros((4, S, S))                                        # dense, mass leaving the grid dropped
+    for a in range(4):
+        for th in range(4):
+            for y in range(n):
+                for x in range(n):
+                    for th2 in range(4):
+                        for dy in (-1, 0, 1):
+                            for dx in (-1, 0, 1):
+                                if 0 <= y + dy < n and 0 <= x + dx < n:
+                                    T[a, (th * n + y) * n + x, (th2 * n + y + dy) * n + x + dx] += \
+                                        K[a, th, th2, dy + 1, dx + 1].item()
+    r = R[0].reshape(4, S).T.numpy()
+    live = ~term[0].flatten().numpy()
+    for backup in ("max", "softmax"):
+        Q = r.copy()
+        for _ in range(H - 1):
+            if backup == "max":
+                V = Q.max(1)
+            else:
+                p = np.exp((Q - Q.max(1, keepdims=True)) / tau)
+                V = (p / p.sum(1, keepdims=True) * Q).sum(1)
+            V = np.where(live, V, 0.0)
+            Q = r + gamma * np.where(live[:, None], np.einsum("ast,t->sa", T, V), 0.0)
+        got = value_iteration(R, K, term, H, gamma, backup=backup, temperature=tau)[0].reshape(4, S).T.numpy()
+        np.testing.assert_allclose(got, Q, atol=1e-12)
+        np.testing.assert_array_equal(got[~live], r[~live])

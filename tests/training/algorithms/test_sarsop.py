@@ -33,11 +33,27 @@ def test_learned_kernels_become_row_stochastic_and_pruned(small):
     rng = np.random.default_rng(0)
     logits = rng.normal(size=(4, 4, 9, 9, 36)) + 8 * true_kernels(p).reshape(4, 4, 9, 9, 36)
     K = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
-    T = kernels_to_dense(K.reshape(4, 4, 9, 9, 4, 3, 3), prune=1e-3)
+    T = kernels_to_dense(K.reshape(4, 4, 9, 9, 4, 3, 3), prune=1e-3, top_k=None)
     np.testing.assert_allclose(T.sum(-1), 1.0, atol=1e-12)
     assert (T[T > 0] >= 1e-3).all() and (T > 0).sum(-1).max() <= 36
     # The true successor keeps most of the mass.
     assert (T[np.arange(4)[:, None], np.arange(p.n_states)[None], p.next_state.T] > 0.5).all()
+
+
+def test_soft_models_become_sparse_and_rows_never_empty(small):
+    p, Zm = small
+    uniform = np.full((4, 4, 9, 9, 4, 3, 3), 1 / 36)
+    T = kernels_to_dense(uniform)
+    np.testing.assert_allclose(T.sum(-1), 1.0, atol=1e-12)
+    assert (T > 0).sum(-1).max() == 6
+    # All mass outside the grid (a corner cell pushing south-west): the row becomes a self-loop.
+    K = true_kernels(p).copy()
+    K[:, 0, 0, 0] = 0
+    K[:, 0, 0, 0, 0, 0, 0] = 1.0                  # θ'=0, dy=-1, dx=-1 from cell (0, 0)
+    T = kernels_to_dense(K)
+    assert (T[:, 0, 0] == 1).all()
+    Z = observation_to_dense(np.full((8, 4, 9, 9), 1 / 8))
+    assert (Z > 0).sum(-1).max() == 4 and np.allclose(Z.sum(-1), 1)
 
 
 def test_solve_and_act_by_alpha_vectors_with_its_own_belief(small):
