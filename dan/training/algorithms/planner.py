@@ -162,8 +162,8 @@ class _ValueIteration(torch.autograd.Function):
         Kx, glive, live = ctx.saved_tensors
         B, A, n = ctx.shape
         need_K = ctx.needs_input_grad[1]
-        g = gQ
-        gR = gQ.clone()
+        g = gQ.contiguous()                      # the output's gradient may arrive as any strided view
+        gR = g.clone()
         gEs = [None] * len(ctx.Vs)
         gKx = torch.zeros_like(Kx) if need_K and not ctx.hom else None
         for h in reversed(range(len(ctx.Vs))):

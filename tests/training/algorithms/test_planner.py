@@ -162,7 +162,9 @@ def test_fast_vi_equals_the_reference_values_and_gradients(kind, backup):
     for f in (value_iteration, value_iteration_reference):
         K = logits.softmax(-1).view(shape[:-1] + (4, 3, 3))
         Q = f(R, K, term, H, backup=backup, temperature=0.3)
-        out.append((Q, torch.autograd.grad((Q * W).sum(), (R, logits))))
+        # Through a permuted view, so the output's gradient arrives non-contiguous.
+        loss = (Q.transpose(1, 2) * W).sum()
+        out.append((Q, torch.autograd.grad(loss, (R, logits))))
     (Qf, gf), (Qr, gr) = out
     torch.testing.assert_close(Qf, Qr, rtol=1e-12, atol=1e-12)
     for a, b in zip(gf, gr):
