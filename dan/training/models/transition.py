@@ -69,12 +69,11 @@ class HeterogeneousTransition(nn.Module):
         self.net = nn.Sequential(nn.Conv2d(map_channels, hidden, 3), nn.ReLU(),
                                  nn.Conv2d(hidden, N_ACTIONS * 4 * 36, 1))
 
-    def logits(self, map_: Tensor) -> Tensor:
+    def forward(self, map_: Tensor) -> Tensor:
         x = map_input(map_) if map_.dim() == 3 else map_
         out = self.net(x)                                       # (B, A·4·36, n, n)
         B, _, n, _ = out.shape
-        return out.view(B, N_ACTIONS, 4, 36, n, n).permute(0, 1, 2, 4, 5, 3)
-
-    def forward(self, map_: Tensor) -> Tensor:
-        lg = self.logits(map_)
-        return lg.softmax(-1).unflatten(-1, (4, 3, 3))
+        p = out.view(B, N_ACTIONS, 4, 36, n, n).softmax(3)
+        # The contract's layout as a view: storage stays successor-major (B, A, 4, 36, n, n), so
+        # algorithms can read K.permute(0, 1, 2, 5, 6, 7, 3, 4) as a contiguous (.., 36, n·n) for free.
+        return p.view(B, N_ACTIONS, 4, 4, 3, 3, n, n).permute(0, 1, 2, 6, 7, 3, 4, 5)

@@ -1,0 +1,430 @@
+"""The one thin module that composes learned models (``dan.training.models``) with the fixed
+algorithms (``dan.training.algorithms``) into a DAN, and :func:`build`, the only reader of an
+:class:`~dan.training.archs.ArchSpec`.
+
+A built DAN is a :class:`~dan.training.policy.Policy`. Per episode batch (:meth:`DAN.reset`):
+the map-only tensors — Z's map features, heterogeneous T kernels, R and Q — are computed once
+per *distinct* map (rows sharing ``env_ids`` share them: the 5 trajectories of an env) and kept
+in the state; nothing is recomputed per segment. Per step (:meth:`DAN.step`): perception
+(vision or given bits) -> filter (predict with the kernel of the action taken, correct with Z)
+-> read-out (HF-ml one-hot, or the belief) -> planner values (QMDP over the cached Q; Task A
+reads Q at the observed state, no filter) -> control (SM, LSTM, or none). :meth:`DAN.rollout`
+does the same over a segment with the time axis batched (vision on all images at once, the
+filter's fused rollout, one LSTM call) and equals repeated steps (tested). VI-repl and SARSOP
+change their planner state as they act, so their rollout steps.
+
+Which modules exist, what they read and what is trained follows from the spec's fields only.
+Parts outside ``DAN(...)`` of an e2e row are frozen here (``requires_grad=False``): the
+independent regime trains a module by switching it back on for itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dan.errors import DanError
+from dan.sim import N_ACTIONS, task_spec
+from dan.training import algorithms as alg
+from dan.training.archs import ArchSpec, get_arch
+from dan.training.models import (HeterogeneousTransition, HomogeneousTransition, LSTMController, ObservationModel,
+                                 RewardModel, UnstructuredNet, VisionCNN)
+from dan.training.models._grid import goal_channel
+from dan.training.policy import EpisodeContext, _Stepwise, bit_heads
+
+FEATURES = 16   # CNN-f / f-HF / f-LSTM feature size (SPEC §4)
+
+
+@dataclass(frozen=True)
+class DANState:
+    """Everything a DAN carries between steps (nothing is hidden in the module)."""
+
+    belief: Tensor | None              # (B, 4, n, n); None in Task A and in the unstructured baselines
+    lstm: tuple[Tensor, Tensor] | None  # (h, c), each (B, hidden)
+    q: Tensor | None                   # (U, A, 4, n, n) cached Q, one per distinct map
+    q_index: Tensor                    # (B,) long: each row's Q in ``q``
+    env_index: Tensor                  # (B,) long: each row's distinct given map (index into ``features``)
+    features: dict[str, Tensor]        # map tensors: "z"/"z_f" Z map features, "kernels"/"kernels_f" T, "map_u"
+    map: Tensor                        # (B, n, n) the map the robot holds now (VI-repl writes obstacles into it)
+    goal: Tensor                       # (B, 2) long
+    init_belief: Tensor                # (B, 4, n, n)
+    last_action: Tensor                # (B,) long, -1 before the first action
+    t: int = 0
+    sarsop: tuple | None = None        # B1/C1: one solved policy per row (numpy, not differentiable)
+
+    def detach(self, recurrent_only: bool = False) -> "DANState":
+        """Cut the graph. ``recurrent_only``: only what a BPTT segment hands to the next (belief,
+        LSTM state), keeping Q and the map features attached for one update per batch; otherwise
+        every tensor (then :meth:`DAN.refresh` recomputes the caches after an optimizer step)."""
+        det = lambda x: None if x is None else x.detach()  # noqa: E731
+        out = replace(self, belief=det(self.belief),
+                      lstm=None if self.lstm is None else (self.lstm[0].detach(), self.lstm[1].detach()))
+        if recurrent_only:
+            return out
+        return replace(out, q=det(self.q), features={k: v.detach() for k, v in self.features.items()})
+
+
+@dataclass(frozen=True)
+class _Percept:
+    kind: str                    # "state" | "bits" | "image"
+    state: Tensor | None = None  # Task A
+    filt: Tensor | None = None   # what Z reads: bit probabilities (.., 3) or CNN-f features (.., 16)
+    ctrl: Tensor | None = None   # what control reads: all-obstacle bits (.., 3) or the "all" head's features
+    flat: Tensor | None = None   # the unstructured baseline's observation input
+
+
+class DAN(_Stepwise, nn.Module):
+    """A composed network; build it with :func:`build`."""
+
+    def __init__(self, spec: ArchSpec, models: dict[str, nn.Module], parts: dict[str, frozenset[str]]):
+        nn.Module.__init__(self)
+        self.spec = spec
+        self.models = nn.ModuleDict(models)
+        self.parts_of = dict(parts)
+        self.heads = bit_heads(spec.task)
+        self.filter_head = 0                                  # the task's filter variant comes first (bit_heads)
+        self.ctrl_head = self.heads.index("all")
+        self.horizon = None if spec.horizon == "converge" else spec.horizon
+
+    # --- what is trained ------------------------------------------------------------------------
+    def used_modules(self, observation: str) -> tuple[str, ...]:
+        """Names of the models a step on ``observation`` ("state", "bits", "image") runs."""
+        m, out = self.models, []
+        for name in m:
+            if name == "vision":
+                use = observation == "image"
+            elif name == "z":
+                use = observation == "bits" or (observation == "image" and "z_f" not in m)
+            elif name == "z_f":
+                use = observation == "image"
+            elif name == "controller":
+                use = observation == "bits" or "controller_f" not in m
+            elif name == "controller_f":
+                use = observation == "image"
+            else:
+                use = True
+            if use:
+                out.append(name)
+        return tuple(out)
+
+    def trainable_modules(self, observation: str) -> dict[str, nn.Module]:
+        """The models inside ``DAN(...)`` that a step on ``observation`` trains."""
+        return {k: self.models[k] for k in self.used_modules(observation) if self.parts_of[k] & self.spec.joint}
+
+    def frozen_modules(self) -> dict[str, nn.Module]:
+        return {k: m for k, m in self.models.items() if self.parts_of[k] & self.spec.frozen
+                and not self.parts_of[k] & self.spec.joint}
+
+    def part_parameters(self) -> dict[str, list[nn.Parameter]]:
+        """Parameters per part letter (V F P C U); the shared transition model is in F and P."""
+        out: dict[str, list[nn.Parameter]] = {}
+        for name, mod in self.models.items():
+            for p in self.parts_of[name]:
+                out.setdefault(p, []).extend(mod.parameters())
+        return out
+
+    def load_pretrained_vision(self, cnn: VisionCNN) -> None:
+        """Copy an independently trained CNN (SPEC §4) into this network: all of it for a CNN row;
+        the conv layers only for CNN-f (its last FC layers stay randomly initialised)."""
+        mine = self.models["vision"]
+        if cnn.heads != mine.heads:
+            raise DanError(f"pretrained vision has heads {cnn.heads}, {self.spec.id} needs {mine.heads}")
+        if mine.out == cnn.out:
+            mine.load_state_dict(cnn.state_dict())
+        else:
+            mine.conv.load_state_dict(cnn.conv.state_dict())
+
+    @property
+    def device(self) -> torch.device:
+        p = next(self.parameters(), None)
+        return p.device if p is not None else torch.device("cpu")
+
+    # --- episode start ---------------------------------------------------------------------------
+    def reset(self, ctx: EpisodeContext) -> DANState:
+        s, m, dev = self.spec, self.models, self.device
+        if ctx.task is not None and ctx.task != s.task:
+            raise DanError(f"architecture {s.id} is for task {s.task}, not {ctx.task}")
+        B, n = ctx.batch, ctx.map.shape[-1]
+        map_, goal = ctx.map.to(dev).bool(), ctx.goal.to(dev).long()
+        b0 = ctx.init_belief.to(dev).float().reshape(B, 4, n, n)
+        ids = ctx.env_ids.to(dev).long() if ctx.env_ids is not None else torch.arange(B, device=dev)
+        _, env_index = torch.unique(ids, return_inverse=True)
+        U = int(env_index.max()) + 1
+        first = torch.full((U,), B, device=dev, dtype=torch.long).scatter_reduce(
+            0, env_index, torch.arange(B, device=dev), "amin")
+        map_u, goal_u = map_[first], goal[first]
+        if not (torch.equal(map_u[env_index], map_) and torch.equal(goal_u[env_index], goal)):
+            raise DanError("rows with the same env id have different maps or goals")
+        lstm = None
+        for k in ("controller", "controller_f", "unstructured"):
+            if k in m:
+                lstm = m[k].initial_state(B, dev)
+        state = DANState(None if s.task == "A" or "unstructured" in m else b0, lstm, None, env_index.clone(),
+                         env_index, {"map_u": map_u, "goal_u": goal_u}, map_, goal, b0,
+                         torch.full((B,), -1, device=dev, dtype=torch.long))
+        state = self.refresh(state)
+        if s.planner == "sarsop":
+            state = replace(state, sarsop=self._solve_sarsop(state.features, map_u, goal_u, env_index, b0))
+        return state
+
+    def refresh(self, state: DANState) -> DANState:
+        """Recompute everything that depends on the parameters and the given maps only (Z's map
+        features, T kernels, Q; the baseline's map encoding), keeping the recurrent part (belief,
+        LSTM state, t): after an optimizer step between BPTT segments. VI-repl's map edits are
+        dropped (it is never trained end to end)."""
+        m = self.models
+        map_u, goal_u = state.features["map_u"], state.features["goal_u"]
+        feats = {"map_u": map_u, "goal_u": goal_u}
+        if "unstructured" in m:
+            if self.spec.task != "A":
+                feats["unstructured"] = m["unstructured"].encode_map(state.map, state.goal, state.init_belief)
+            return replace(state, features=feats)
+        for k in ("z", "z_f"):
+            if k in m:
+                feats[k] = m[k].map_features(map_u)
+        for k, tk in (("kernels", "transition"), ("kernels_f", "transition_f")):
+            if tk in m:
+                feats[k] = m[tk].kernels() if isinstance(m[tk], HomogeneousTransition) else m[tk](map_u)
+        q = None if self.spec.planner == "sarsop" else self._plan(feats["kernels"], map_u, goal_u)
+        return replace(state, features=feats, q=q, q_index=state.env_index.clone(), map=map_u[state.env_index])
+
+    def _plan(self, K: Tensor, map_u: Tensor, goal_u: Tensor) -> Tensor:
+        R = self.models["reward"](map_u, goal_u)
+        terminal = goal_channel(goal_u, map_u.shape[-1]).bool().unsqueeze(1).expand(-1, 4, -1, -1)
+        return alg.value_iteration(R, K, terminal, self.horizon, backup=self.spec.backup,
+                                   temperature=self.spec.temperature)
+
+    def _solve_sarsop(self, feats, map_u, goal_u, env_index, b0) -> tuple:
+        """B1/C1: the point-based solver on each row's learned T, Z, R, from its initial belief
+        (rows of one env with the same b0 share a solve). Not differentiable."""
+        from dan.training.algorithms import sarsop
+        with torch.no_grad():
+            R = self.models["reward"](map_u, goal_u).cpu().numpy()          # (U, A, 4, n, n)
+            Z = feats["z"].exp().permute(0, 4, 1, 2, 3).cpu().numpy()      # (U, 8, 4, n, n)
+            K = feats["kernels"].cpu().numpy()                             # (U, A, 4, n, n, 4, 3, 3)
+            solved: dict[tuple, object] = {}
+            out = []
+            for i in range(b0.shape[0]):
+                u = int(env_index[i])
+                b = b0[i].flatten().cpu().numpy().astype(np.float64)
+                key = (u, b.tobytes())
+                if key not in solved:
+                    solved[key], _ = sarsop.solve_kernels(K[u], Z[u], R[u], b, time_limit=self.spec.sarsop_seconds)
+                out.append(solved[key])
+        return tuple(out)
+
+    # --- perception ------------------------------------------------------------------------------
+    def _perceive(self, obs: Tensor, seq: bool) -> _Percept:
+        s, m, lead = self.spec, self.models, 2 if seq else 1
+        if obs.dtype == torch.uint8 and obs.dim() == lead + 3:
+            kind = "image"
+        elif obs.dtype in (torch.int64, torch.int32, torch.int16) and obs.dim() == lead:
+            kind = "state"
+        else:
+            kind = "bits"
+        want = task_spec(s.task).observation
+        if kind != want and not (kind == "bits" and want == "image" and "unstructured" not in m):
+            raise DanError(f"architecture {s.id} (task {s.task}) observes {want}"
+                           f"{' or ground-truth bits' if want == 'image' else ''}, got {kind} of shape {tuple(obs.shape)}")
+        obs = obs.to(self.device)
+        if kind == "state":
+            return _Percept(kind, state=obs.long())
+        H = len(self.heads)
+        if kind == "image":
+            out = m["vision"](obs)                                         # (..., H, out)
+            if s.vision == "cnn":
+                out = out.sigmoid()
+                if s.binarize is not None:
+                    out = (out > s.binarize).to(out.dtype)
+        else:
+            out = obs.float()
+            if out.dim() == lead + 1:
+                out = out.unsqueeze(-2)
+            if out.shape[-2:] != (H, 3):
+                raise DanError(f"task {s.task} bits are (..., {H}, 3) {'[' + ', '.join(self.heads) + ']'}, "
+                               f"got {tuple(obs.shape)}")
+        flat = out[..., self.ctrl_head, :] if kind == "bits" else out.flatten(-2)
+        return _Percept(kind, filt=out[..., self.filter_head, :], ctrl=out[..., self.ctrl_head, :], flat=flat)
+
+    # --- one step --------------------------------------------------------------------------------
+    def step(self, state: DANState, obs: Tensor, prev_action: Tensor) -> tuple[Tensor, DANState]:
+        prev_action = prev_action.to(self.device).long()
+        pc = self._perceive(obs, seq=False)
+        m = self.models
+        if "unstructured" in m:
+            v, st = self._unstructured(state, pc, prev_action.unsqueeze(1), seq=False)
+            return v.squeeze(1), st
+        belief = state.belief
+        if pc.kind == "state":
+            q = state.q[state.q_index].flatten(2)                          # (B, A, S)
+            values = q.gather(2, pc.state.view(-1, 1, 1).expand(-1, q.shape[1], 1)).squeeze(2)
+        else:
+            zk = "z_f" if pc.kind == "image" and "z_f" in m else "z"
+            Z = m[zk].likelihood(state.features[zk][state.env_index], pc.filt)
+            first = prev_action < 0
+            if bool(first.all()):
+                belief = alg.hf_step(belief, None, Z)
+            else:
+                K_a = self._kernel_of_action(state, prev_action.clamp_min(0))
+                if not bool(first.any()):
+                    belief = alg.hf_step(belief, K_a, Z)
+                else:
+                    prior = torch.where(first.view(-1, 1, 1, 1), belief, alg.predict(belief, K_a))
+                    belief = alg.correct(prior, Z)
+            read = alg.readout_ml(belief) if self.spec.filter == "hf_ml" else alg.readout_bel(belief)
+            if self.spec.planner == "vi_repl":
+                state = self._replan(state, belief, pc.ctrl)
+            if state.sarsop is not None:
+                b = read.detach().flatten(1).cpu().numpy().astype(np.float64)
+                from dan.training.algorithms.sarsop import action_values
+                v = np.stack([action_values(p, bi) for p, bi in zip(state.sarsop, b)])
+                # An action without α-vectors (-inf) gets the row's lowest value minus 1: never argmax, finite.
+                low = np.where(np.isfinite(v), v, np.inf).min(1, keepdims=True) - 1.0
+                values = torch.tensor(np.where(np.isfinite(v), v, low), dtype=torch.float32, device=self.device)
+            else:
+                values = alg.qmdp(read, state.q[state.q_index])
+        values, lstm = self._control(values, pc, prev_action, state.lstm, seq=False)
+        return values, replace(state, belief=belief, lstm=lstm, last_action=prev_action, t=state.t + 1)
+
+    def _kernel_of_action(self, state: DANState, a: Tensor) -> Tensor:
+        K = state.features["kernels_f" if "kernels_f" in state.features else "kernels"]
+        if K.dim() == 5:                                                   # homogeneous (A, 4, 4, 3, 3)
+            return K[a]
+        return K[state.env_index, a]                                       # heterogeneous, per distinct map
+
+    def _control(self, values: Tensor, pc: _Percept, prev: Tensor, lstm, seq: bool):
+        c = self.spec.control
+        if c is None:
+            return values, lstm
+        if c == "sm":
+            _, v = alg.sm_controller(values.reshape(-1, N_ACTIONS), (pc.ctrl[..., 1] > 0.5).reshape(-1),
+                                     prev.reshape(-1))
+            return v.view_as(values), lstm
+        key = "controller_f" if pc.kind == "image" and "controller_f" in self.models else "controller"
+        ctrl = self.models[key]
+        return ctrl.rollout(pc.ctrl, values, prev, lstm) if seq else ctrl(pc.ctrl, values, prev, lstm)
+
+    def _replan(self, state: DANState, belief: Tensor, seen_bits: Tensor) -> DANState:
+        """VI-repl: an obstacle the all-obstacles head sees in front of the most likely state that
+        the map lacks is written into it, and that row's Q recomputed by the independent
+        heterogeneous VI (SPEC §4). Not differentiable."""
+        with torch.no_grad():
+            n = state.map.shape[-1]
+            cell = alg.obstacle_cell(belief)
+            x, y = cell[:, 0], cell[:, 1]
+            inside = (x >= 0) & (x < n) & (y >= 0) & (y < n)
+            known = torch.ones_like(inside)
+            known[inside] = state.map[inside.nonzero().squeeze(1), y[inside], x[inside]]
+            new = (seen_bits[:, 1] > 0.5) & inside & ~known
+            if not bool(new.any()):
+                return state
+            map_ = alg.mark_obstacle(state.map, cell, new)
+            rows = new.nonzero().squeeze(1)
+            q_new = self._plan(self.models["transition"](map_[rows]), map_[rows], state.goal[rows])
+            q_index = state.q_index.clone()
+            q_index[rows] = state.q.shape[0] + torch.arange(len(rows), device=rows.device)
+            return replace(state, map=map_, q=torch.cat([state.q, q_new]), q_index=q_index)
+
+    # --- a whole segment -------------------------------------------------------------------------
+    def rollout(self, state: DANState, obs_seq: Tensor, prev_actions: Tensor) -> tuple[Tensor, DANState]:
+        """Action values (B, L, 4) over a segment; equals L calls of :meth:`step`."""
+        if self.spec.planner in ("vi_repl", "sarsop"):               # their planner state changes as they act
+            return _Stepwise.rollout(self, state, obs_seq, prev_actions)
+        prev_actions = prev_actions.to(self.device).long()
+        if bool((prev_actions[:, 1:] < 0).any()):
+            raise DanError("prev_actions may be -1 (no action yet) only at the first step of a segment")
+        pc = self._perceive(obs_seq, seq=True)
+        m = self.models
+        if "unstructured" in m:
+            return self._unstructured(state, pc, prev_actions, seq=True)
+        belief = state.belief
+        if pc.kind == "state":
+            q = state.q[state.q_index].flatten(2)                          # (B, A, S)
+            values = q.gather(2, pc.state.unsqueeze(1).expand(-1, q.shape[1], -1)).transpose(1, 2)
+        else:
+            zk = "z_f" if pc.kind == "image" and "z_f" in m else "z"
+            Z = m[zk].likelihood(state.features[zk][state.env_index], pc.filt)      # (B, L, 4, n, n)
+            K = state.features["kernels_f" if "kernels_f" in state.features else "kernels"]
+            kernels = K if K.dim() == 5 else (lambda a: K[state.env_index, a])
+            beliefs = alg.hf_rollout(belief, kernels, Z, prev_actions, first=prev_actions[:, 0] < 0)
+            read = (alg.readout_ml(beliefs.flatten(0, 1)).view_as(beliefs) if self.spec.filter == "hf_ml"
+                    else alg.readout_bel(beliefs))
+            values = alg.qmdp(read, state.q[state.q_index])
+            belief = beliefs[:, -1]
+        values, lstm = self._control(values, pc, prev_actions, state.lstm, seq=True)
+        return values, replace(state, belief=belief, lstm=lstm, last_action=prev_actions[:, -1],
+                               t=state.t + prev_actions.shape[1])
+
+    def _unstructured(self, state: DANState, pc: _Percept, prev: Tensor, seq: bool):
+        net = self.models["unstructured"]
+        if pc.kind == "state":
+            st = pc.state if seq else pc.state.unsqueeze(1)               # (B, L)
+            B, L = st.shape
+            rep = lambda x: x.unsqueeze(1).expand(B, L, *x.shape[1:]).flatten(0, 1)  # noqa: E731
+            feat = net.encode_map(rep(state.map), rep(state.goal), rep(state.init_belief), st.flatten()).view(B, L, -1)
+            obs = None
+        else:
+            L = prev.shape[1]
+            feat = state.features["unstructured"].unsqueeze(1).expand(-1, L, -1)
+            obs = pc.flat if seq else pc.flat.unsqueeze(1)
+        logits, lstm = net.rollout(feat, obs, prev, state.lstm)
+        return logits, replace(state, lstm=lstm, last_action=prev[:, -1], t=state.t + prev.shape[1])
+
+    def forward(self, state: DANState, obs_seq: Tensor, prev_actions: Tensor) -> tuple[Tensor, DANState]:
+        return self.rollout(state, obs_seq, prev_actions)
+
+
+# --- the builder ---------------------------------------------------------------------------------
+def build(spec: ArchSpec | str, seed: int | None = None) -> DAN:
+    """The network of ``spec`` (a row id or a spec). ``seed`` fixes the initial weights."""
+    spec = get_arch(spec) if isinstance(spec, str) else spec
+    if not isinstance(spec, ArchSpec):
+        raise DanError(f"expected an ArchSpec or a row id, got {type(spec).__name__}")
+    if seed is not None:
+        torch.manual_seed(seed)
+    heads = bit_heads(spec.task)
+    models: dict[str, nn.Module] = {}
+    parts: dict[str, frozenset[str]] = {}
+
+    def add(name: str, module: nn.Module, part: str) -> None:
+        models[name], parts[name] = module, frozenset(part)
+
+    if spec.vision is not None:
+        add("vision", VisionCNN(heads, out=3 if spec.vision == "cnn" else FEATURES), "V")
+    if spec.unstructured is not None:
+        u = spec.unstructured
+        kind = {"state": "state", "bits": "bits", "image": "features"}[task_spec(spec.task).observation]
+        add("unstructured", UnstructuredNet(kind, 3 if kind == "bits" else FEATURES * len(heads), u.n_conv, u.lstm,
+                                            u.hidden), "U")
+    else:
+        _add_structured(spec, add, {st.observation for st in spec.curriculum})
+    dan = DAN(spec, models, parts)
+    if spec.joint:
+        for name, mod in dan.models.items():
+            if not parts[name] & spec.joint:
+                mod.requires_grad_(False)
+    return dan
+
+
+def _add_structured(spec: ArchSpec, add, stage_obs: set[str]) -> None:
+    sarsop = spec.planner == "sarsop"
+    if spec.filter in ("hf", "hf_bel", "hf_ml") or sarsop or (spec.filter == "f_hf" and "bits" in stage_obs):
+        add("z", ObservationModel("bits"), "P" if sarsop else "F")
+    if spec.filter == "f_hf":
+        add("z_f", ObservationModel("features", FEATURES), "F")
+    make_T = HomogeneousTransition if spec.transition == "hom" else HeterogeneousTransition
+    shared = spec.filter is not None and spec.share_transition
+    add("transition", make_T(), "FP" if shared else "P")
+    if spec.filter is not None and not spec.share_transition:
+        add("transition_f", make_T(), "F")
+    add("reward", RewardModel(), "P")
+    if spec.control == "lstm" or (spec.control == "f_lstm" and "bits" in stage_obs):
+        add("controller", LSTMController(3), "C")
+    if spec.control == "f_lstm":
+        add("controller_f", LSTMController(FEATURES), "C")
+
+
+__all__ = ["DAN", "DANState", "build", "FEATURES"]
