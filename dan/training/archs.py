@@ -75,15 +75,18 @@ class Stage:
 
 
 _B = (Stage("certain", "true_state", "bits"), Stage("subsets", "given", "bits"))
-CURRICULA: dict[str, tuple[Stage, ...]] = {  # SPEC §5 (A: ours, one stage; D as C on the walls-only map)
-    "A": (Stage("full", "given", "state"),),
-    "B": _B,
-    "C": _B + (Stage("vision", "given", "image"),),
-    "D": _B + (Stage("vision", "given", "image"),),
+# By what the task observes (SPEC §5): B's two stages; C and D add vision (D on its walls-only map,
+# which is the task's); the fully observed task (A) has one (ours).
+CURRICULA: dict[str, tuple[Stage, ...]] = {
+    "state": (Stage("full", "given", "state"),),
+    "bits": _B,
+    "image": _B + (Stage("vision", "given", "image"),),
 }
-UNSTRUCTURED_CURRICULA: dict[str, tuple[Stage, ...]] = {  # (ours) the baselines train on the full task
-    t: (Stage("full", "given", task_spec(t).observation),) for t in "ABCD"
-}
+
+
+def unstructured_curriculum(observation: str) -> tuple[Stage, ...]:
+    """(ours) the baselines train on the full task: one stage."""
+    return (Stage("full", "given", observation),)
 
 
 @dataclass(frozen=True)
@@ -244,9 +247,9 @@ def _validate_and_resolve(s: ArchSpec) -> None:  # noqa: C901 - one linear list 
                        f"{'required' if image else 'not allowed'}")
     if s.unstructured is None:
         sarsop = s.planner == "sarsop"
-        if s.task == "A" and (s.filter or s.control):
-            raise DanError(f"arch {s.id}: task A observes the state: no filter or control")
-        if s.task != "A" and not sarsop and s.filter is None:
+        if ts.observation == "state" and (s.filter or s.control):
+            raise DanError(f"arch {s.id}: task {s.task} observes the state: no filter or control")
+        if ts.observation != "state" and not sarsop and s.filter is None:
             raise DanError(f"arch {s.id}: task {s.task} needs a filter (SARSOP alone filters internally)")
         if sarsop and s.filter is not None:
             raise DanError(f"arch {s.id}: SARSOP filters internally; leave filter out")
@@ -316,7 +319,8 @@ def _validate_and_resolve(s: ArchSpec) -> None:  # noqa: C901 - one linear list 
 
     curriculum = s.curriculum
     if curriculum is None:
-        curriculum = (UNSTRUCTURED_CURRICULA if s.unstructured is not None else CURRICULA)[s.task]
+        curriculum = (unstructured_curriculum(ts.observation) if s.unstructured is not None
+                      else CURRICULA[ts.observation])
     if not isinstance(curriculum, tuple) or not curriculum or not all(isinstance(x, Stage) for x in curriculum):
         raise DanError(f"arch {s.id}: curriculum must be a non-empty list of stages")
     for st in curriculum:

@@ -162,7 +162,7 @@ class DAN(_Stepwise, nn.Module):
         for k in ("controller", "controller_f", "unstructured"):
             if k in m:
                 lstm = m[k].initial_state(B, dev)
-        state = DANState(None if s.task == "A" or "unstructured" in m else b0, lstm, None, env_index.clone(),
+        state = DANState(None if task_spec(s.task).observation == "state" or "unstructured" in m else b0, lstm, None, env_index.clone(),
                          env_index, {"map_u": map_u, "goal_u": goal_u}, map_, goal, b0,
                          torch.full((B,), -1, device=dev, dtype=torch.long))
         state = self.refresh(state)
@@ -179,7 +179,7 @@ class DAN(_Stepwise, nn.Module):
         map_u, goal_u = state.features["map_u"], state.features["goal_u"]
         feats = {"map_u": map_u, "goal_u": goal_u}
         if "unstructured" in m:
-            if self.spec.task != "A":
+            if task_spec(self.spec.task).observation != "state":
                 feats["unstructured"] = m["unstructured"].encode_map(state.map, state.goal, state.init_belief)
             return replace(state, features=feats)
         for k in ("z", "z_f"):
