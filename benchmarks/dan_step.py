@@ -209,6 +209,32 @@ class A4:
         (Q * torch.randn_like(Q)).sum().backward()
 
 
+class Built:
+    """The same batch through ``dan.training.build(row)``: DAN.reset (Q once per distinct map),
+    9 x DAN.rollout, one update per batch — the composition training uses."""
+
+    def __init__(self, row: str):
+        from dan.training.dan import build
+        self.net = build(row, seed=0)
+        self.obs = "state" if row.startswith("A") else "bits"
+        self.opt = torch.optim.RMSprop([p for p in self.net.parameters() if p.requires_grad], lr=1e-3, alpha=0.9)
+
+    def ours(self, d):
+        from dan.training.policy import EpisodeContext
+        ctx = EpisodeContext(map=d["map"][d["env"]].bool(), goal=d["goal"][d["env"]].long(), init_belief=d["b0"],
+                             env_ids=d["env"])
+        state = self.net.reset(ctx)
+        total = 0.0
+        for k in range(SEGMENTS):
+            obs = _seg(d["state"], k) if self.obs == "state" else _seg(d["bits"], k)
+            values, state = self.net.rollout(state, obs, _seg(d["prev"], k))
+            total = total + F.cross_entropy(values.reshape(-1, 4), _seg(d["action"], k).reshape(-1))
+            state = state.detach(recurrent_only=True)
+        self.opt.zero_grad()
+        total.backward()
+        self.opt.step()
+
+
 def run_interleaved(jobs: dict, reps: int) -> dict:
     """Median seconds of each job, the jobs interleaved within every repetition (so a change in
     machine load hits all of them alike). Each job is called once untimed first."""
@@ -258,6 +284,17 @@ def main() -> None:
     report("A4 naive", t["a4_naive"], SEGMENTS * t["a4_vi100"], 0.0)
     report("A4 ours, per-segment update", t["a4_seg"], SEGMENTS * t["a4_vi20"], 0.0)
     report("A4 ours", t["a4"], t["a4_vi20"], 0.0)
+    try:
+        built = {row: Built(row) for row in ("B4", "A4")}
+    except ImportError as e:                                  # before dan.training's DAN landed
+        print(f"(no dan.training.build: {e})")
+    else:
+        tb = run_interleaved({row: (lambda b=b: b.ours(d)) for row, b in built.items()}, args.reps)
+        for row, sec in tb.items():
+            res[f"{row} via build()"] = {"ms_per_batch": 1e3 * sec, "trajectories_per_s": B / sec}
+            res[f"{row}_speedup_via_build"] = res[f"{row} naive"]["ms_per_batch"] / (1e3 * sec)
+            print(f"{row + ' via build()':28s} {1e3 * sec:9.0f} ms/batch {B / sec:8.1f} traj/s   "
+                  f"({res[f'{row}_speedup_via_build']:.1f}x the naive form)")
     for k in ("B4", "A4"):
         res[f"{k}_speedup"] = res[f"{k} naive"]["ms_per_batch"] / res[f"{k} ours"]["ms_per_batch"]
         res[f"{k}_speedup_per_segment_update"] = (res[f"{k} naive"]["ms_per_batch"]
