@@ -11,14 +11,14 @@ Backups:
   (a gap of g costs about g·e^(-g/τ)). We do not use τ·logsumexp(Q/τ): it overshoots the max by up
   to τ·log 4 at every state and sweep, so far-from-goal states gain up to τ·log 4 / (1 - γ) —
   with the domain's −0.1 step cost that bonus can beat reaching the goal. Default
-  τ = ``SOFTMAX_TEMPERATURE`` = 0.1: the true model's value gaps between the best and the next
-  action are 0.15-0.6 (one extra step of −0.1 plus the discount of the +20), so at τ = 0.1 the
-  backup is close to the max for the true reward, while a learned R (whose scale is free) can
-  sharpen or soften it.
+  τ = ``SOFTMAX_TEMPERATURE`` = 0.1 (ours): with the true model of world train/0 (H = 200) the
+  soft Q is within 1.2 of the max VI's (mean 0.43 over valid states) and its greedy action is
+  optimal in every state; at τ = 0.03 within 0.011. A learned R (whose scale is free) can
+  sharpen or soften the backup.
 
 Kernels: homogeneous (A, 4, 4, 3, 3) ``[a, θ, θ', dy+1, dx+1]`` shared by the batch (one
 16 x 4 x 3 x 3 conv2d per sweep), per-row homogeneous (B, A, 4, 4, 3, 3), or heterogeneous
-(B, A, 4, n, n, 4, 3, 3) (unfold, multiply, sum). Q depends only on the map, goal and the
+(B, A, 4, n, n, 4, 3, 3) (V at the 36 neighbours, multiply, sum). Q depends only on the map, goal and the
 parameters: callers compute it once per distinct map, not once per trajectory or segment.
 """
 
