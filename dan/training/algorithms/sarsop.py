@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from dan.errors import DanError
+from dan.expert.learned import BeliefPolicy, solve_world
 from dan.expert.pointbased import PomdpSolution, solve_pomdp
 from dan.sim import GAMMA, N_ACTIONS
 
@@ -118,6 +119,23 @@ def solve_kernels(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, t
 
 
 
+def solve_kernels_world(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
+                        gamma: float = GAMMA, prune: float = 1e-4, top_k: tuple[int | None, int | None] = (6, 4),
+                        **solver_options) -> tuple[BeliefPolicy, dict]:
+    """The B1/C1 path of ``dan.expert.learned`` on one environment's model tensors: the
+    observe-first model (the robot sees o_0 before its first action, as the experts do), the
+    solve from b0, and a :class:`BeliefPolicy` that filters with its own model (``reset(o0)``,
+    ``act()``, ``update(a, o)``). Prefer this to :func:`solve_kernels`, whose plain solve from
+    b0 does not know that the first observation comes before the first action. Not differentiable."""
+    policy = solve_world(kernels_to_dense(K, prune, top_k[0]), observation_to_dense(Z, prune, top_k[1]),
+                         reward_to_dense(R), b0, time_limit, gamma, **solver_options)
+    sol = policy.solution
+    stats = {"time_limit": float(time_limit), "solve_time": sol.solve_time, "lower_bound": policy.lower_bound,
+             "upper_bound": policy.upper_bound, "trials": sol.trials, "backups": sol.backups,
+             "alphas": int(len(sol.alphas))}
+    return policy, stats
+
+
 def action_values(solution: PomdpSolution, belief: np.ndarray) -> np.ndarray:
     """(A,) or (B, A): for each action, the best α·b among that action's α-vectors (acting is
     the argmax, the same action as ``solution.action``; an action with no α-vector gets -inf)."""
@@ -129,4 +147,5 @@ def action_values(solution: PomdpSolution, belief: np.ndarray) -> np.ndarray:
         if mine.any():
             out[..., a] = vals[..., mine].max(-1)
     return out
-__all__ = ["kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels", "action_values"]
+__all__ = ["kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels",
+           "solve_kernels_world", "action_values"]

@@ -8,8 +8,9 @@ from dan.errors import DanError
 from dan.expert import belief_update
 from dan.sim import GAMMA, NavPOMDP
 from dan.sim.kernels import true_kernels, true_reward_map
+from dan.expert.learned import rollout
 from dan.training.algorithms.sarsop import (action_values, kernels_to_dense, observation_to_dense, reward_to_dense,
-                                            solve_kernels, solve_learned)
+                                            solve_kernels, solve_kernels_world, solve_learned)
 from dan.worldgen import WorldConfig, world_for
 
 
@@ -84,6 +85,18 @@ def test_solve_and_act_by_alpha_vectors_with_its_own_belief(small):
         returns.append(ret)
     assert np.mean(returns) >= stats["lower_bound"] - 1e-6
     assert action_values(sol, np.stack([b0, b0])).shape == (2, 4)
+
+
+def test_observe_first_world_policy_from_kernels(small):
+    """Through dan.expert.learned's observe-first path: the policy run in the true world from
+    every start of b0 earns at least its reported lower bound on average."""
+    p, Zm = small
+    b0 = p.start_states / p.start_states.sum()
+    policy, stats = solve_kernels_world(true_kernels(p), Zm, true_reward_map(p), b0, time_limit=3.0)
+    assert stats["lower_bound"] <= stats["upper_bound"] + 1e-9 and stats["lower_bound"] > 0
+    runs = [rollout(policy, p, int(s), max_steps=1000) for s in np.flatnonzero(p.start_states)]
+    assert np.mean([r.discounted_return for r in runs]) >= stats["lower_bound"] - 1e-6
+    assert np.mean([r.success for r in runs]) > 0.5
 
 
 def test_bad_input_is_one_line(small):
