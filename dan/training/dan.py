@@ -212,7 +212,10 @@ class DAN(_Stepwise, nn.Module):
                 b = b0[i].flatten().cpu().numpy().astype(np.float64)
                 key = (u, b.tobytes())
                 if key not in solved:
-                    solved[key], _ = sarsop.solve_kernels(K[u], Z[u], R[u], b, time_limit=self.spec.sarsop_seconds)
+                    # Observe-first (the robot sees o_0 before acting, as the experts do); the policy's
+                    # α-vectors are read at this DAN's own belief (step), so it stays a value.
+                    solved[key], _ = sarsop.solve_kernels_world(K[u], Z[u], R[u], b,
+                                                                time_limit=self.spec.sarsop_seconds)
                 out.append(solved[key])
         return tuple(out)
 
@@ -280,7 +283,7 @@ class DAN(_Stepwise, nn.Module):
             if state.sarsop is not None:
                 b = read.detach().flatten(1).cpu().numpy().astype(np.float64)
                 from dan.training.algorithms.sarsop import action_values
-                v = np.stack([action_values(p, bi) for p, bi in zip(state.sarsop, b)])
+                v = np.stack([action_values(p.solution, _embed(bi, p)) for p, bi in zip(state.sarsop, b)])
                 # An action without α-vectors (-inf) gets the row's lowest value minus 1: never argmax, finite.
                 low = np.where(np.isfinite(v), v, np.inf).min(1, keepdims=True) - 1.0
                 values = torch.tensor(np.where(np.isfinite(v), v, low), dtype=torch.float32, device=self.device)
@@ -375,6 +378,14 @@ class DAN(_Stepwise, nn.Module):
 
     def forward(self, state: DANState, obs_seq: Tensor, prev_actions: Tensor) -> tuple[Tensor, DANState]:
         return self.rollout(state, obs_seq, prev_actions)
+
+
+def _embed(belief: np.ndarray, policy) -> np.ndarray:
+    """A belief over the S real states as one over the solver's observe-first model (its extra
+    "pre" states get 0)."""
+    out = np.zeros(policy.solution.alphas.shape[1])
+    out[policy.real] = belief
+    return out
 
 
 # --- the builder ---------------------------------------------------------------------------------
