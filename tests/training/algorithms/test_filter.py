@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from dan.expert import SetModel, belief_update
-from dan.expert.trajectory import _replay
 from dan.rng import make_rng
 from dan.sim import sample_initial_belief
 from dan.training.algorithms.filter import correct, hf_rollout, hf_step, predict, readout_bel, readout_ml
@@ -59,8 +58,10 @@ def test_filter_equals_exact_bayes_and_the_experts_set_belief(cases):
             np.testing.assert_allclose(b[i].flatten().numpy(), exact[i], atol=1e-12)
             # The landed expert's set-belief (a multiset: members can merge), while the episode runs.
             if not c.pomdp.is_goal[states[t]]:
-                members = _replay(models[id(c)], np.flatnonzero(mask),
-                                  list(actions[:t]), list(obs[i][: t + 1]))
+                m = models[id(c)]
+                members = m.observe_first(np.flatnonzero(mask), int(obs[i][0]))
+                for a, o in zip(actions[:t], obs[i][1:t + 1]):
+                    members = m.update(members, int(a), int(o))
                 counts = np.bincount(members, minlength=c.pomdp.n_states).astype(float)
                 live = b[i].flatten().numpy() * ~c.pomdp.is_goal       # the episode has not ended
                 np.testing.assert_allclose(live / live.sum(), counts / counts.sum(), atol=1e-12)
