@@ -37,7 +37,7 @@ import torch
 
 import dan
 from dan.errors import DanError
-from dan.eval.reference import REFERENCE_POLICIES, EpisodeContext, reference_policy
+from dan.eval.reference import REFERENCE_POLICIES, reference_policy
 from dan.eval.env import MazeVectorEnv, check_split
 from dan.eval.metrics import summarize
 from dan.sim import GAMMA, MAX_STEPS, task_spec
@@ -117,7 +117,7 @@ def _build_policy(cfg: EvalConfig):
     return load_policy(open_run(cfg.run, cfg.task))
 
 
-def _exact_belief(pomdp, b: np.ndarray, action: int | None, bits_all: np.ndarray) -> np.ndarray:
+def exact_belief_update(pomdp, b: np.ndarray, action: int | None, bits_all: np.ndarray) -> np.ndarray:
     """Bayes update of a (S,) belief with the true model and all-obstacle bits (what the
     clairvoyant expert tracks; videos of beliefless policies). ``action`` None: correction only (t = 0)."""
     nb = b if action is None else np.bincount(pomdp.next_state[:, action], weights=b, minlength=len(b))
@@ -126,7 +126,7 @@ def _exact_belief(pomdp, b: np.ndarray, action: int | None, bits_all: np.ndarray
     return nb / s if s > 0 else nb
 
 
-def _obs_tensor(kind: str, x: np.ndarray) -> torch.Tensor:
+def obs_tensor(kind: str, x: np.ndarray) -> torch.Tensor:
     if kind == "state":
         return torch.as_tensor(x, dtype=torch.long)
     if kind == "bits":
@@ -146,19 +146,20 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
         idx = np.array([p[0] for p in pairs], np.int64)
         eps = np.array([p[1] for p in pairs], np.int64)
         obs, info = env.reset(options={"index": idx, "episode": eps})
+        from dan.training.policy import EpisodeContext
         ctx = EpisodeContext(map=torch.as_tensor(obs["map"]).bool(), goal=torch.as_tensor(obs["goal"]),
-                             init_belief=torch.as_tensor(obs["belief"]), env_ids=torch.as_tensor(idx), task=cfg.task,
-                             episodes=tuple(env.episodes))
+                             init_belief=torch.as_tensor(obs["belief"]), env_ids=torch.as_tensor(idx),
+                             episode_ids=torch.as_tensor(eps), task=cfg.task, episodes=tuple(env.episodes))
         eng = env.engine
         recording = [r for r, p in enumerate(pairs) if p in video_pairs]
         frames = {r: [] for r in recording}
-        exact = {r: _exact_belief(eng.batch.pomdps[r], eng.beliefs[r].reshape(-1).astype(np.float64), None,
+        exact = {r: exact_belief_update(eng.batch.pomdps[r], eng.beliefs[r].reshape(-1).astype(np.float64), None,
                                   eng.batch.bits_all[r, eng.state[r]]) for r in recording}
         state = policy.reset(ctx)
         prev = torch.full((len(pairs),), -1, dtype=torch.long)
         with torch.no_grad():
             while not info["done"].all():
-                values, state = policy.step(state, _obs_tensor(spec.observation, obs[spec.observation]), prev)
+                values, state = policy.step(state, obs_tensor(spec.observation, obs[spec.observation]), prev)
                 actions = values.argmax(1).cpu().numpy()
                 if recording:
                     _record(frames, exact, recording, eng, state, actions)
@@ -195,7 +196,7 @@ def _record(frames, exact, recording, eng, state, actions) -> None:
                                text))
         if a is not None and held is None:
             nxt = int(eng.batch.next_state[r, eng.state[r], a])
-            exact[r] = _exact_belief(eng.batch.pomdps[r], exact[r], a, eng.batch.bits_all[r, nxt])
+            exact[r] = exact_belief_update(eng.batch.pomdps[r], exact[r], a, eng.batch.bits_all[r, nxt])
 
 
 def _write_videos(video_dir, pairs, frames) -> None:

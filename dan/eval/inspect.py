@@ -61,12 +61,11 @@ def _stack(rows: list[np.ndarray]) -> np.ndarray:
 
 
 def _context(ep: Episode, task: str):
-    from dan.eval.reference import EpisodeContext
+    from dan.training.policy import EpisodeContext, normalise_belief
     w, spec = ep.world, task_spec(task)
     n = w.walls.shape[0]
     m = torch.as_tensor(spec.robot_map(w.occupied, w.walls))[None]
-    b0 = torch.as_tensor(ep.belief, dtype=torch.float32).view(1, 4, n, n)
-    b0 = b0 / b0.sum()
+    b0 = normalise_belief(torch.as_tensor(ep.belief).view(1, 4, n, n))
     return EpisodeContext(map=m, goal=torch.as_tensor([w.goal]), init_belief=b0, env_ids=torch.zeros(1, dtype=torch.long),
                           task=task, episodes=(ep,))
 
@@ -98,7 +97,7 @@ def model_sheet(net, split: str = "test500", index: int = 0, k: int = 0, belief_
     """The picture of ``net`` (a built, trained ``dan.training.dan.DAN``) on episode k of env
     (split, index): learned vs true T, R, Z and the belief over the closed-loop episode."""
     from dan.eval.env import MazeEnv
-    from dan.eval.evaluate import _exact_belief, _obs_tensor
+    from dan.eval.evaluate import exact_belief_update, obs_tensor
     from dan.training.models.transition import HomogeneousTransition
 
     task = net.spec.task
@@ -147,17 +146,17 @@ def model_sheet(net, split: str = "test500", index: int = 0, k: int = 0, belief_
             env = MazeEnv(task=task, split=split)
             obs, info = env.reset(options={"index": index, "episode": k})
             kind = task_spec(task).observation
-            exact = _exact_belief(p, ep.belief / ep.belief.sum(), None, p.bits_all[ep.start])
+            exact = exact_belief_update(p, ep.belief / ep.belief.sum(), None, p.bits_all[ep.start])
             prev = torch.full((1,), -1, dtype=torch.long)
             shots, t, done = [], 0, False
             every = 2
             while not done and len(shots) < belief_steps:
-                values, state = net.step(state, _obs_tensor(kind, obs[kind][None]), prev)
+                values, state = net.step(state, obs_tensor(kind, obs[kind][None]), prev)
                 if t % every == 0:
                     shots.append((t, state.belief[0].cpu().numpy().sum(0), exact.reshape(4, n, n).sum(0)))
                 a = int(values.argmax(1))
                 nxt = int(p.next_state[info["state"], a])
-                exact = _exact_belief(p, exact, a, p.bits_all[nxt])
+                exact = exact_belief_update(p, exact, a, p.bits_all[nxt])
                 obs, _, term, trunc, info = env.step(a)
                 prev = torch.tensor([a])
                 done, t = term or trunc, t + 1

@@ -33,9 +33,10 @@ def open_run(path: str | Path, task: str | None = None) -> RunInfo:
     """Validate a run directory (and that its row can run ``task``) without loading weights."""
     try:
         from dan.training.archs import spec_from_dict
-        from dan.training.dan import build  # noqa: F401  (the loader below needs it)
+        from dan.training.checkpoint import load_checkpoint  # noqa: F401  (load_policy needs them)
+        from dan.training.dan import build  # noqa: F401
     except ImportError:
-        raise DanError("this danctl has no training stage yet (dan.training.dan); evaluate a --policy instead") from None
+        raise DanError("this danctl has no training stage yet (dan.training); evaluate a --policy instead") from None
 
     p = Path(path)
     if not p.is_dir():

@@ -14,7 +14,6 @@ from dan.eval.evaluate import EvalConfig, evaluate
 from dan.eval.runs import open_run
 from tests.eval.test_evaluate import main_in_process
 
-pytest.importorskip("dan.training.dan", reason="the training stage (dan.training.dan, train) is not on this branch yet")
 pytest.importorskip("dan.training.train", reason="the training stage (danctl train) is not on this branch yet")
 
 
