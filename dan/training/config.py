@@ -1,0 +1,188 @@
+"""``TrainConfig``: everything that determines a training run (SPEC §5), plus where and how fast.
+
+Every field has a default and a one-line doc; ``validate()`` raises a one-line ``DanError``;
+the values that depend on the task or the architecture (lr, batch size, BPTT length, the run
+directory) come from one function, :func:`derived`.
+
+The epoch (ours, SPEC §5 leaves it open): **one epoch is ``epoch_batches`` training batches**
+(100 batches = 10,000 trajectories at batch 100, a fifth of the paper's 50k trajectories) drawn
+from an endless stream of shuffled passes over the training trajectories, then one validation
+pass over the first ``val_envs`` validation environments. The size is the same for every row and
+every scale, so the patience rule (15 epochs, then 5) means the same amount of training
+everywhere; ``epoch_batches = 0`` makes an epoch one full pass instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from dan.errors import DanError
+
+REGIMES = ("e2e", "independent")
+DEVICES = ("auto", "cpu", "cuda")
+UPDATES = ("segment", "trajectory")
+
+# SPEC §5 defaults by task; the unstructured baselines have their own (SPEC §4).
+LR = {"A": 1e-3, "B": 1e-3, "C": 1e-3, "D": 5e-4}
+LR_UNSTRUCTURED = 5e-4
+BATCH = 100
+BATCH_UNSTRUCTURED = 64
+BPTT = {"A": 4, "B": 4, "C": 4, "D": 8}  # A: ours (same as B)
+BPTT_UNSTRUCTURED = 8
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """`danctl train`. Defaults follow SPEC §5; "(ours)" marks choices the paper leaves open."""
+
+    arch: str | None = None                # architecture id of the table (`danctl train --list`)
+    arch_file: Path | None = None          # or a JSON/TOML spec file (exactly one of arch, arch_file)
+    regime: Literal["e2e", "independent"] = "e2e"  # training regime (SPEC §5)
+    data: Path = Path("data/dan")          # dataset directory (`danctl gen`)
+    out: Path | None = None                # run directory; None -> runs/<arch>__<regime>__s<seed>
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # auto = cuda when available, else cpu
+    seed: int = 0                          # seeds model init, data order and every RNG of the run
+    envs: int | None = None                # train on the first N train environments (None: all)
+    val_envs: int = 200                    # (ours) validation = the first N val environments (x5 trajectories)
+    max_epochs: int | None = None          # cap on epochs of each stage / model (None: until early stop)
+    resume: bool = False                   # continue the run in `out` from its last checkpoint
+    workers: int = 0                       # DataLoader worker processes (part of the data order: fixed per run)
+    threads: int | None = None             # torch intra-op threads (None: torch's default)
+    deterministic: bool = False            # torch deterministic kernels (CPU is deterministic already)
+    # --- e2e optimisation (SPEC §5) -------------------------------------------------------
+    batch_size: int | None = None          # trajectories per batch; None: 100 (unstructured 64)
+    lr: float | None = None                # RMSProp lr; None: 1e-3, Task D 5e-4 (unstructured 5e-4)
+    rmsprop_decay: float = 0.9             # RMSProp decay (torch's alpha)
+    rmsprop_eps: float = 1e-8              # RMSProp epsilon (torch's default)
+    clip_norm: float = 1.0                 # (ours) global gradient-norm clip of every update
+    bptt: int | None = None                # BPTT segment length; None: 4 (A, B, C), 8 (D, unstructured)
+    update: Literal["segment", "trajectory"] = "segment"  # one update per BPTT segment (paper) or per batch
+    unexpected_weight: float = 10.0        # Task D: loss weight of unexpected-obstacle steps
+    epoch_batches: int = 100               # (ours) training batches per epoch; 0 = one full pass
+    # --- early stopping (SPEC §5) -------------------------------------------------------
+    patience: int = 15                     # epochs without improvement before the first lr decay
+    later_patience: int = 5                # patience after the first decay
+    decays: int = 5                        # lr decays in all (the first + four more); the next one stops
+    decay: float = 0.8                     # lr factor of each decay
+    # --- independent regime (ours: SPEC §5 leaves these open) ---------------------------
+    ind_batch_size: int = 256              # labelled tuples per batch
+    ind_lr: float = 1e-3                   # Adam lr of the independently trained models
+    vision_l2: float = 1e-4                # L2 weight on the vision CNN's conv layers
+    vision_dir: Path | None = None         # shared vision pre-training; None -> runs/vision__<data>__s<seed>
+
+    def validate(self) -> None:
+        if (self.arch is None) == (self.arch_file is None):
+            raise DanError("give exactly one of --arch ID or --arch-file FILE")
+        if self.regime not in REGIMES:
+            raise DanError(f"unknown regime {self.regime!r}; choose one of {', '.join(REGIMES)}")
+        if self.device not in DEVICES:
+            raise DanError(f"unknown device {self.device!r}; choose one of {', '.join(DEVICES)}")
+        if self.update not in UPDATES:
+            raise DanError(f"unknown update schedule {self.update!r}; choose one of {', '.join(UPDATES)}")
+        _check_int("seed", self.seed, 0)
+        _check_int("workers", self.workers, 0)
+        _check_int("val-envs", self.val_envs, 1)
+        _check_int("epoch-batches", self.epoch_batches, 0)
+        _check_int("ind-batch-size", self.ind_batch_size, 1)
+        for name in ("patience", "later_patience"):
+            _check_int(name.replace("_", "-"), getattr(self, name), 1)
+        _check_int("decays", self.decays, 0)
+        for name in ("envs", "max_epochs", "threads", "batch_size", "bptt"):
+            v = getattr(self, name)
+            if v is not None:
+                _check_int(name.replace("_", "-"), v, 1)
+        for name in ("rmsprop_eps", "clip_norm", "ind_lr", "unexpected_weight"):
+            if not _positive(getattr(self, name)):
+                raise DanError(f"--{name.replace('_', '-')} must be a positive number, got {getattr(self, name)!r}")
+        if self.lr is not None and not _positive(self.lr):
+            raise DanError(f"--lr must be a positive number, got {self.lr!r}")
+        for name in ("rmsprop_decay", "decay"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v < 1):
+                raise DanError(f"--{name.replace('_', '-')} must be in (0, 1), got {v!r}")
+        if not (isinstance(self.vision_l2, (int, float)) and self.vision_l2 >= 0):
+            raise DanError(f"--vision-l2 must be >= 0, got {self.vision_l2!r}")
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON types (paths as strings), for config.json."""
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise DanError(f"unknown train config fields {', '.join(unknown)}")
+        kw = dict(d)
+        for k in ("arch_file", "data", "out", "vision_dir"):
+            if kw.get(k) is not None:
+                kw[k] = Path(kw[k])
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class Derived:
+    """Values that depend on the task / architecture, resolved once (saved in config.json)."""
+
+    lr: float
+    batch_size: int
+    bptt: int
+    out: Path
+    run_name: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+def run_name(arch_id: str, regime: str, seed: int) -> str:
+    """STYLE.md: runs/<arch>__<regime>__s<seed>."""
+    return f"{arch_id}__{regime}__s{seed}"
+
+
+def derived(cfg: TrainConfig, arch_id: str, task: str, unstructured: bool = False) -> Derived:
+    """The one place where per-task defaults are filled in."""
+    if task not in LR:
+        raise DanError(f"unknown task {task!r}; choose A, B, C or D")
+    lr = cfg.lr if cfg.lr is not None else (LR_UNSTRUCTURED if unstructured else LR[task])
+    bs = cfg.batch_size if cfg.batch_size is not None else (BATCH_UNSTRUCTURED if unstructured else BATCH)
+    bptt = cfg.bptt if cfg.bptt is not None else (BPTT_UNSTRUCTURED if unstructured else BPTT[task])
+    name = run_name(arch_id, cfg.regime, cfg.seed)
+    out = cfg.out if cfg.out is not None else Path("runs") / name
+    return Derived(lr=lr, batch_size=bs, bptt=bptt, out=out, run_name=name)
+
+
+def resolve_device(name: str):
+    """``auto`` -> cuda when available, else cpu; ``cuda`` without a GPU is a one-line error."""
+    import torch
+
+    if name not in DEVICES:
+        raise DanError(f"unknown device {name!r}; choose one of {', '.join(DEVICES)}")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DanError("--device cuda: no CUDA device is available (use --device cpu or auto)")
+    return torch.device(name)
+
+
+def config_identity(cfg: TrainConfig) -> dict[str, Any]:
+    """The fields that must match for ``--resume`` to continue a run exactly.
+
+    Everything but what only affects speed or the bookkeeping of this invocation.
+    """
+    d = cfg.to_json()
+    for k in ("resume", "device", "threads", "out", "max_epochs"):
+        d.pop(k)
+    return json.loads(json.dumps(d))
+
+
+def _positive(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+
+
+def _check_int(name: str, v: object, lo: int) -> None:
+    if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+        raise DanError(f"--{name} must be an integer >= {lo}, got {v!r}")
