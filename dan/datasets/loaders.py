@@ -66,9 +66,11 @@ class _ShardStream(IterableDataset):
     """Common machinery: this worker's shards, in an epoch-seeded order, a few at a time."""
 
     def __init__(self, root: str | Path, split: str, task: str, batch_size: int, shuffle: bool, seed: int,
-                 shards_in_memory: int, verify: bool):
+                 shards_in_memory: int, verify: bool, envs: int | None = None):
         if batch_size < 1:
             raise DanError(f"batch_size must be >= 1, got {batch_size}")
+        if envs is not None and envs < 1:
+            raise DanError(f"envs must be >= 1, got {envs}")
         self.reader = DatasetReader(root, verify=verify)
         self.rows = self.reader.episode_rows(split, task)  # validates split and task
         self.spec = task_spec(task)
@@ -78,6 +80,15 @@ class _ShardStream(IterableDataset):
         self.shards = self.reader.shards_of(split)
         if not self.shards:
             raise DanError(f"{self.reader.root}: split {split!r} has no shards")
+        # envs: only the first N environments of the split (whole shards, the last one filtered).
+        self.envs = envs
+        if envs is not None:
+            n_env = int(self.reader.info["splits"][split]["n_envs"])
+            if envs > n_env:
+                raise DanError(f"{self.reader.root}: split {split!r} has {n_env} environments, asked for {envs}")
+            starts = {s["shard"]: s["env_start"] for s in self.reader.info["shards"] if s["split"] == split}
+            self.shards = [s for s in self.shards if starts[s] < envs]
+            self.rows = self.rows[self.reader.episodes["env"][self.rows] < envs]
         self._cache: _ShardCache | None = None
 
     def set_epoch(self, epoch: int) -> None:
@@ -110,8 +121,8 @@ class TrajectorySegments(_ShardStream):
 
     def __init__(self, root: str | Path, split: str = "train", task: str = "B", batch_size: int = 100,
                  segment_len: int | None = None, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
-                 shards_in_memory: int = 2, verify: bool = True, bucket: bool = False):
-        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
+                 shards_in_memory: int = 2, verify: bool = True, bucket: bool = False, envs: int | None = None):
+        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify, envs)
         self.bucket = bucket  # batch trajectories of similar length (less padding; batch order still shuffled)
         self.segment_len = segment_len or self.spec.segment_len
         if self.segment_len < 1:
@@ -150,6 +161,9 @@ class TrajectorySegments(_ShardStream):
         out, a = [], 0
         for e, z in enumerate(b["episode_ends"]):
             j, k = int(b["episode_env"][e]), int(b["episode_traj"][e])
+            if self.envs is not None and b["env_env_index"][j] >= self.envs:
+                a = int(z)
+                continue
             ep = {key: b[key][a:int(z)] for key in self.keys}
             ep.update(init_belief=b["env_init_belief"][j, k], occupied=b["env_occupied"][j], walls=b["env_walls"][j],
                       goal=b["env_goal"][j], env=b["env_env_index"][j], traj=np.int64(k))
@@ -229,11 +243,11 @@ class IndependentTuples(_ShardStream):
 
     def __init__(self, root: str | Path, kind: str, split: str = "train", task: str | None = None,
                  batch_size: int = 256, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
-                 shards_in_memory: int = 2, verify: bool = True):
+                 shards_in_memory: int = 2, verify: bool = True, envs: int | None = None):
         if kind not in TUPLE_KINDS:
             raise DanError(f"unknown tuple kind {kind!r}; choose one of {', '.join(TUPLE_KINDS)}")
         task = task or ("C" if kind == "vision" else "B")
-        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify)
+        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify, envs)
         if kind == "vision" and not self.spec.needs_images:
             raise DanError(f"task {task} stores no images; vision tuples come from task C or D")
         if kind == "vision" and not self.reader.has_images(self.kind):
@@ -263,9 +277,13 @@ class IndependentTuples(_ShardStream):
             yield self._to_torch(carry)
 
     def _part(self, b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        part = {k: b[k] for k in self.keys}
+        env_of_step = np.repeat(b["episode_env"], np.diff(np.concatenate([[0], b["episode_ends"]])))
+        keep = slice(None)
+        if self.envs is not None:  # steps of envs beyond the first N (the last shard only); a copy
+            keep = np.flatnonzero(b["env_env_index"][env_of_step] < self.envs)
+            env_of_step = env_of_step[keep]
+        part = {k: b[k][keep] for k in self.keys}
         if self.tuple_kind != "vision":
-            env_of_step = np.repeat(b["episode_env"], np.diff(np.concatenate([[0], b["episode_ends"]])))
             for k in ("occupied", "walls", "goal"):  # per-step maps, gathered lazily per batch
                 part[k] = _Lazy(b[f"env_{k}"], env_of_step)
         return part

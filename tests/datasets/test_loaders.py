@@ -133,3 +133,20 @@ def test_length_bucketing_pads_less_and_keeps_every_trajectory(sim_dataset):
     (k0, p0), (k1, p1) = run(False), run(True)
     assert k0 == k1 == sorted(_episode_lookup(sim_dataset, "train", "B"))
     assert p1 <= p0
+
+
+def test_envs_limits_both_loaders_to_the_first_environments(sim_dataset):
+    # sim_dataset: 3 train envs in shards of 2, so envs=1 drops a shard and envs=3 keeps all.
+    for n in (1, 2, 3):
+        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=3, envs=n)
+        keys = [k for b in ds for k in zip(b["env"].tolist(), b["traj"].tolist())]
+        assert sorted(keys) == sorted(k for k in _episode_lookup(sim_dataset, "train", "B") if k[0] < n)
+        assert len(ds.rows) == len(keys)
+    reader = DatasetReader(sim_dataset)
+    ep = reader.episodes
+    rows = (ep["split"] == "train") & (ep["task"] == "BC")
+    for n in (1, 2):
+        got = sum(len(b["state"]) for b in IndependentTuples(sim_dataset, "T", "train", batch_size=5, envs=n))
+        assert got == ep["length"][rows & (ep["env"] < n)].sum()
+    with pytest.raises(DanError, match="has 3 environments, asked for 4"):
+        TrajectorySegments(sim_dataset, "train", "B", envs=4)
