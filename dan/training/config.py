@@ -51,8 +51,9 @@ class TrainConfig:
     max_epochs: int | None = None          # cap on epochs of each stage / model (None: until early stop)
     resume: bool = False                   # continue the run in `out` from its last checkpoint
     workers: int = 0                       # DataLoader worker processes (part of the data order: fixed per run)
-    threads: int | None = None             # torch intra-op threads (None: torch's default)
+    threads: int | None = 1                # torch intra-op threads (ours 1: more oversubscribe a shared CPU; None: torch's)
     deterministic: bool = False            # torch deterministic kernels (CPU is deterministic already)
+    progress: bool = True                  # tqdm bars per epoch (off in tests and background runs' logs)
     # --- e2e optimisation (SPEC §5) -------------------------------------------------------
     batch_size: int | None = None          # trajectories per batch; None: 100 (unstructured 64)
     lr: float | None = None                # RMSProp lr; None: 1e-3, Task D 5e-4 (unstructured 5e-4)
@@ -174,7 +175,7 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     Everything but what only affects speed or the bookkeeping of this invocation.
     """
     d = cfg.to_json()
-    for k in ("resume", "device", "threads", "out", "max_epochs"):
+    for k in ("resume", "device", "threads", "out", "max_epochs", "progress"):
         d.pop(k)
     return json.loads(json.dumps(d))
 

@@ -1,0 +1,144 @@
+"""The e2e regime (SPEC §5): the modules inside ``DAN(...)`` trained jointly by imitation.
+
+One linear loop over the curriculum stages of the row (``spec.curriculum``), each trained to
+its own early stop (a *phase*): B's (1) initial belief certain at the true state, (2) the
+episode's initial belief; C and D add (3) images through the vision module.
+
+Per batch of whole trajectories (``TrajectorySegments``): truncated BPTT over consecutive
+segments **from the first step**, the belief starting at the true initial belief (or, in
+stage 1, one-hot at the true start) and carried with the LSTM state into the next segment,
+detached. The loss is the NLL of the expert action under a softmax over the action values at
+every real step, ×``unexpected_weight`` on Task D's unexpected-obstacle steps, normalised by
+the number of real steps. RMSProp (decay 0.9), global gradient-norm clipping.
+
+Two update schedules (``update``):
+- ``segment`` (the paper's): one optimizer step per segment; after it the parameter-dependent
+  caches (Q, kernels, Z map features) are recomputed from the new parameters (``net.refresh``)
+  while belief and LSTM state carry on detached;
+- ``trajectory`` (ours, for speed): the segments' losses are summed and one step is taken per
+  batch; Q is computed once per batch and the gradient of every segment flows into it (the
+  recurrent state is still cut between segments). ``benchmarks/train.py`` compares the two by
+  validation loss per wall-clock minute.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm import tqdm
+
+from dan.datasets.loaders import TrajectorySegments, segments
+from dan.training.harness import BatchStream, Phase, Run
+from dan.training.independent import _n_envs, _stopping
+from dan.training.policy import EpisodeContext, observations, shift_actions
+
+
+def imitation(values: Tensor, seg: dict, weight_unexpected: float | None) -> tuple[Tensor, Tensor, Tensor]:
+    """(weighted NLL summed over real steps, number of real steps, number of correct argmaxes)."""
+    mask = seg["mask"].to(values.device)
+    action = seg["action"].to(values.device).long()
+    nll = F.cross_entropy(values.flatten(0, 1), action.flatten(), reduction="none").view_as(mask)
+    w = mask.float()
+    if weight_unexpected is not None:
+        w = w * (1.0 + (weight_unexpected - 1.0) * seg["unexpected"].to(values.device).float())
+    correct = ((values.argmax(-1) == action) & mask).sum()
+    return (nll * w).sum(), mask.sum(), correct
+
+
+def train_batch(net, batch: dict, stage, opt, params, cfg, task: str) -> tuple[float, int, int, int]:
+    """One batch of trajectories under the configured update schedule; returns (loss sum, real
+    steps, correct argmaxes, optimizer updates). Batches stay on the CPU: the DAN moves what it reads."""
+    ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
+    prev_all = shift_actions(batch["action"])
+    w = cfg.unexpected_weight if task == "D" else None
+    state = net.reset(ctx)
+    tot, steps, correct, updates = 0.0, 0, 0, 0
+    pending: list[Tensor] = []
+    for seg in segments(batch):
+        L = seg["mask"].shape[1]
+        if not seg["first"]:
+            state = state.detach(recurrent_only=True) if cfg.update == "trajectory" else net.refresh(state.detach())
+        obs = observations(seg, task, stage.observation)
+        values, state = net.rollout(state, obs, prev_all[:, seg["t0"]:seg["t0"] + L])
+        loss_sum, n, ok = imitation(values, seg, w)
+        tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+        if cfg.update == "segment":
+            if int(n) == 0:
+                continue
+            _update(opt, params, loss_sum / n, cfg.clip_norm)
+            updates += 1
+        else:
+            pending.append(loss_sum)
+    if cfg.update == "trajectory":
+        _update(opt, params, torch.stack(pending).sum() / max(steps, 1), cfg.clip_norm)
+        updates += 1
+    return tot, steps, correct, updates
+
+
+def _update(opt, params, loss: Tensor, clip: float) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+
+
+@torch.no_grad()
+def evaluate(net, batches, stage, cfg, task: str) -> dict[str, float]:
+    """Validation: each trajectory rolled out whole (equal to its segments: nothing is updated)."""
+    net.eval()
+    w = cfg.unexpected_weight if task == "D" else None
+    tot, steps, correct = 0.0, 0, 0
+    for batch in batches:
+        ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
+        state = net.reset(ctx)
+        values, _ = net.rollout(state, observations(batch, task, stage.observation), shift_actions(batch["action"]))
+        loss_sum, n, ok = imitation(values, batch, w)
+        tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+    return {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}
+
+
+def stage_parameters(net, stage) -> list[torch.nn.Parameter]:
+    """What this stage trains: the models inside DAN(...) that its observation uses."""
+    mods = net.trainable_modules(stage.observation)
+    return [p for m in mods.values() for p in m.parameters() if p.requires_grad]
+
+
+def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: int = 0) -> int:
+    """Every curriculum stage of ``spec`` to its own early stop; returns the next phase index."""
+    task = spec.task
+    index = first_phase
+    for stage in spec.curriculum:
+        if run.phase_finished(index):
+            index += 1
+            continue
+        params = stage_parameters(net, stage)
+        opt = torch.optim.RMSprop(params, lr=d.lr, alpha=cfg.rmsprop_decay, eps=cfg.rmsprop_eps)
+        train_ds = TrajectorySegments(cfg.data, "train", task, batch_size=d.batch_size, segment_len=d.bptt,
+                                      seed=cfg.seed * 7919 + index, envs=cfg.envs)
+        val_ds = TrajectorySegments(cfg.data, "val", task, batch_size=d.batch_size, segment_len=d.bptt,
+                                    shuffle=False, envs=min(cfg.val_envs, _n_envs(cfg.data, "val")))
+        # Without images the validation set is small: decode it once per stage.
+        val = list(val_ds) if stage.observation != "image" else val_ds
+        ph = run.begin(Phase(index, stage.name, opt, _stopping(cfg), BatchStream(train_ds, cfg.workers), d.lr))
+        while run.epochs_left(ph):
+            t0 = time.perf_counter()
+            net.train()
+            tot, steps, correct = 0.0, 0, 0
+            bar = tqdm(ph.stream.take(cfg.epoch_batches), total=cfg.epoch_batches or None, leave=False,
+                       desc=f"{spec.id} {stage.name} epoch {ph.stopping.epoch + 1}", disable=not cfg.progress)
+            for batch in bar:
+                t, n, c, u = train_batch(net, batch, stage, opt, params, cfg, task)
+                tot, steps, correct = tot + t, steps + n, correct + c
+                run.steps += u
+                bar.set_postfix(loss=f"{tot / max(steps, 1):.4f}")
+            val_m = evaluate(net, val, stage, cfg, task)
+            run.end_epoch(ph, {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}, val_m,
+                          time.perf_counter() - t0)
+        index += 1
+    return index
+
+
+__all__ = ["train_e2e", "train_batch", "evaluate", "imitation", "stage_parameters"]

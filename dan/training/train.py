@@ -1,0 +1,125 @@
+"""``train(cfg)``: the one entry of `danctl train` (both regimes, fresh or resumed).
+
+Order: validate the config, the architecture, the regime and the dataset — every refusal
+happens here, before anything is written — then seed, build, open the run directory, load the
+shared vision CNN where the row needs it, run the regime's loop, and mark the run complete.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from typing import Any
+
+import torch
+
+from dan.datasets import DatasetReader
+from dan.errors import DanError
+from dan.rng import seed_everything
+from dan.sim import task_spec
+from dan.training.config import TrainConfig, config_identity, derived, resolve_device
+from dan.training.harness import Run
+from dan.training.rundir import RunDir, dataset_fingerprint, package_version
+
+
+def load_spec(cfg: TrainConfig):
+    from dan.training.archs import get_arch, load_arch_file
+    return get_arch(cfg.arch) if cfg.arch is not None else load_arch_file(cfg.arch_file)
+
+
+def admitted_regime(spec) -> str:
+    """A row with DAN(...) trains e2e (its other parts alone first); one without, independently."""
+    return "e2e" if spec.joint else "independent"
+
+
+def _check_dataset(cfg: TrainConfig, spec, needs_vision_training: bool) -> DatasetReader:
+    reader = DatasetReader(cfg.data, verify=False)  # shards are verified by the loaders on first read
+    ts = task_spec(spec.task)
+    images_needed = any(st.observation == "image" for st in spec.curriculum) if cfg.regime == "e2e" else False
+    if images_needed or needs_vision_training:
+        if not reader.has_images(ts.traj_kind):
+            raise DanError(f"{cfg.data} has no images (generated with --no-images); {spec.id} (task {spec.task}) "
+                           f"needs them")
+    for split, want in (("train", cfg.envs), ("val", 1)):
+        if split not in reader.info["splits"]:
+            raise DanError(f"{cfg.data} has no {split} split")
+        n = int(reader.info["splits"][split]["n_envs"])
+        if want is not None and want > n:
+            raise DanError(f"--envs {want}: {cfg.data} has only {n} {split} environments")
+    return reader
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Train (or resume) one run; returns a summary (run directory, epochs, best validation loss)."""
+    cfg.validate()
+    spec = load_spec(cfg)
+    want = admitted_regime(spec)
+    if cfg.regime != want:
+        raise DanError(f"architecture {spec.id} ({spec.architecture}) trains with --regime {want}, not {cfg.regime}")
+    if spec.unstructured is not None:
+        raise DanError(f"{spec.id}: the unstructured baselines' N x L x D search is not implemented yet")
+    if spec.reused:
+        reused = ", ".join(f"{p} from {r}" for p, r in spec.reused)
+        raise DanError(f"{spec.id} reuses trained parts of other rows ({reused}); not implemented yet")
+    d = derived(cfg, spec.id, spec.task, unstructured=spec.unstructured is not None)
+    device = resolve_device(cfg.device)
+
+    from dan.training.dan import build
+    from dan.training.independent import independent_models, pretrained_vision, train_independent
+    seed_everything(cfg.seed, cfg.deterministic)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    net = build(spec, seed=cfg.seed).to(device)
+    alone = independent_models(net)  # refuses rows whose parts we cannot train alone yet
+    needs_vision = "vision" in net.models and "V" in spec.pretrained
+    reader = _check_dataset(cfg, spec, needs_vision)
+    fingerprint = dataset_fingerprint(cfg.data)
+    identity = {"spec": spec.to_dict(), "config": config_identity(cfg), "derived": d.to_json() | {"out": None},
+                "data_fingerprint": fingerprint}
+    rd = RunDir(d.out, identity, resume=cfg.resume)  # refuses a foreign --out before anything is written
+
+    splits = reader.info["splits"]
+    record = {
+        "spec": spec.to_dict(), "config": cfg.to_json(), "derived": d.to_json(),
+        "data": {"path": str(cfg.data.resolve()), "fingerprint": fingerprint,
+                 "info_sha256_of": "meta/info.json"},
+        "scale": {"train_envs": cfg.envs or int(splits["train"]["n_envs"]),
+                  "train_envs_available": int(splits["train"]["n_envs"]),
+                  "val_envs": min(cfg.val_envs, int(splits["val"]["n_envs"])),
+                  "traj_per_env": int(reader.info.get("traj_per_env", 5)),
+                  "epoch_batches": cfg.epoch_batches, "batch_size": d.batch_size},
+        "device": str(device), "torch": torch.__version__, "package_version": package_version(),
+        "host": platform.node(), "threads": torch.get_num_threads(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "phases": [name for name, _ in alone] + ([st.name for st in spec.curriculum] if spec.joint else []),
+    }
+    rd.start(record)
+    rd.info(f"{'resume' if cfg.resume else 'start'} {spec.id} --regime {cfg.regime} on {cfg.data} ({device})")
+    run = Run(rd, spec.id, net, cfg.max_epochs)
+    try:
+        if cfg.resume:
+            run.load()
+            if run.was_complete:
+                rd.info("nothing to do: the run is complete")
+                return _summary(run, d, already=True)
+        if needs_vision:
+            cnn = pretrained_vision(cfg, net, device, fingerprint, log=rd.info)
+            net.load_pretrained_vision(cnn)
+        nxt = train_independent(cfg, spec, net, run, device)
+        if spec.joint:
+            from dan.training.e2e import train_e2e
+            train_e2e(cfg, spec, net, run, device, d, first_phase=nxt)
+        run.complete()
+        return _summary(run, d)
+    finally:
+        rd.close()
+
+
+def _summary(run: Run, d, already: bool = False) -> dict[str, Any]:
+    rows = run.rows
+    last_stage = rows[-1]["stage"] if rows else None
+    best = min((r["val/loss"] for r in rows if r["stage"] == last_stage), default=float("nan"))
+    return {"out": str(d.out), "epochs": len(rows), "updates": run.steps, "wall_s": run.wall_s(),
+            "best_val_loss": best, "last_stage": last_stage, "already_complete": already}
+
+
+__all__ = ["train", "load_spec", "admitted_regime"]
