@@ -34,6 +34,7 @@ class TaskSpec:
     # SPEC §4; for A the bits are labels only). The expert and the SM controller always act on
     # the all-obstacle bits (SPEC §2, §4), whatever the task.
     bits_variant: BitsVariant
+    lr: float = 1e-3                             # e2e learning rate (SPEC §5: 1e-3, Task D 5e-4)
 
     def robot_map(self, occupied: np.ndarray, walls: np.ndarray) -> np.ndarray:
         """The map this task gives the robot, picked from an env's full and walls-only maps."""
@@ -48,7 +49,7 @@ TASK_SPECS: dict[str, TaskSpec] = {s.id: s for s in (
     TaskSpec("C", map="full", observation="image", traj_kind="BC", needs_images=True, segment_len=4,
              bits_variant="all"),
     TaskSpec("D", map="walls", observation="image", traj_kind="D", needs_images=True, segment_len=8,
-             bits_variant="walls"),
+             bits_variant="walls", lr=5e-4),
 )}
 
 # Derived, in table order: the stored trajectory kinds and those stored with images.

@@ -26,12 +26,11 @@ REGIMES = ("e2e", "independent")
 DEVICES = ("auto", "cpu", "cuda")
 UPDATES = ("segment", "trajectory")
 
-# SPEC §5 defaults by task; the unstructured baselines have their own (SPEC §4).
-LR = {"A": 1e-3, "B": 1e-3, "C": 1e-3, "D": 5e-4}
+# SPEC §5 defaults (per task: ``dan.sim.task_spec(t).lr`` and ``.segment_len``); the
+# unstructured baselines have their own (SPEC §4).
 LR_UNSTRUCTURED = 5e-4
 BATCH = 100
 BATCH_UNSTRUCTURED = 64
-BPTT = {"A": 4, "B": 4, "C": 4, "D": 8}  # A: ours (same as B)
 BPTT_UNSTRUCTURED = 8
 
 
@@ -146,11 +145,12 @@ def run_name(arch_id: str, regime: str, seed: int) -> str:
 
 def derived(cfg: TrainConfig, arch_id: str, task: str, unstructured: bool = False) -> Derived:
     """The one place where per-task defaults are filled in."""
-    if task not in LR:
-        raise DanError(f"unknown task {task!r}; choose A, B, C or D")
-    lr = cfg.lr if cfg.lr is not None else (LR_UNSTRUCTURED if unstructured else LR[task])
+    from dan.sim import task_spec
+
+    ts = task_spec(task)
+    lr = cfg.lr if cfg.lr is not None else (LR_UNSTRUCTURED if unstructured else ts.lr)
     bs = cfg.batch_size if cfg.batch_size is not None else (BATCH_UNSTRUCTURED if unstructured else BATCH)
-    bptt = cfg.bptt if cfg.bptt is not None else (BPTT_UNSTRUCTURED if unstructured else BPTT[task])
+    bptt = cfg.bptt if cfg.bptt is not None else (BPTT_UNSTRUCTURED if unstructured else ts.segment_len)
     name = run_name(arch_id, cfg.regime, cfg.seed)
     out = cfg.out if cfg.out is not None else Path("runs") / name
     return Derived(lr=lr, batch_size=bs, bptt=bptt, out=out, run_name=name)

@@ -37,7 +37,9 @@ from dan.training.policy import EpisodeContext, observations, shift_actions
 
 
 def imitation(values: Tensor, seg: dict, weight_unexpected: float | None) -> tuple[Tensor, Tensor, Tensor]:
-    """(weighted NLL summed over real steps, number of real steps, number of correct argmaxes)."""
+    """(weighted NLL summed over real steps, number of real steps, number of correct argmaxes).
+    Only Task D's trajectories have unexpected-obstacle steps (the flag is False elsewhere), so
+    the weight applies to every task without a task rule here."""
     mask = seg["mask"].to(values.device)
     action = seg["action"].to(values.device).long()
     nll = F.cross_entropy(values.flatten(0, 1), action.flatten(), reduction="none").view_as(mask)
@@ -53,7 +55,7 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str) -> tuple[f
     steps, correct argmaxes, optimizer updates). Batches stay on the CPU: the DAN moves what it reads."""
     ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
     prev_all = shift_actions(batch["action"])
-    w = cfg.unexpected_weight if task == "D" else None
+    w = cfg.unexpected_weight
     state = net.reset(ctx)
     tot, steps, correct, updates = 0.0, 0, 0, 0
     pending: list[Tensor] = []
@@ -89,7 +91,7 @@ def _update(opt, params, loss: Tensor, clip: float) -> None:
 def evaluate(net, batches, stage, cfg, task: str) -> dict[str, float]:
     """Validation: each trajectory rolled out whole (equal to its segments: nothing is updated)."""
     net.eval()
-    w = cfg.unexpected_weight if task == "D" else None
+    w = cfg.unexpected_weight
     tot, steps, correct = 0.0, 0, 0
     for batch in batches:
         ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")

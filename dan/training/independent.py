@@ -137,7 +137,6 @@ MODEL_OF = {"T": "transition", "R": "reward", "Z": "z"}
 def train_independent(cfg, spec, net, run: Run, device: torch.device, first_phase: int = 0) -> int:
     """Train each of ``net``'s independent models to its own early stop; returns the next phase index."""
     task = spec.task
-    tuple_task = task if task != "C" else "B"  # C shares B's trajectories; tuples need no images
     index = first_phase
     for name, kind in independent_models(net):
         if run.phase_finished(index):
@@ -147,9 +146,9 @@ def train_independent(cfg, spec, net, run: Run, device: torch.device, first_phas
         model.requires_grad_(True)
         params = [p for p in model.parameters() if p.requires_grad]
         opt = torch.optim.Adam(params, lr=cfg.ind_lr)
-        train_ds = IndependentTuples(cfg.data, kind, "train", task=tuple_task, batch_size=cfg.ind_batch_size,
+        train_ds = IndependentTuples(cfg.data, kind, "train", task=task, batch_size=cfg.ind_batch_size,
                                      seed=cfg.seed * 7919 + index, envs=cfg.envs)
-        val = _val_batches(cfg, kind, tuple_task)
+        val = _val_batches(cfg, kind, task)
         ph = run.begin(Phase(index, name, opt, _stopping(cfg), BatchStream(train_ds, cfg.workers), cfg.ind_lr))
         loss_fn = LOSSES[kind]
         while run.epochs_left(ph):
@@ -224,9 +223,8 @@ def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=prin
     from dan.training.checkpoint import load_checkpoint
     from dan.training.rundir import BEST, RunDir
 
-    cnn_of_row = net.models["vision"]
-    heads = cnn_of_row.heads
-    task = "D" if "walls" in heads else "C"
+    heads = net.models["vision"].heads
+    task = net.spec.task  # its images and bit variants; rows of one task share the head set
     path = vision_dir(cfg, heads, fingerprint)
     torch.manual_seed(cfg.seed)
     from dan.training.models import VisionCNN
