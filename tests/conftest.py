@@ -98,3 +98,25 @@ def one_error_line(err: str) -> str:
     errors = [ln for ln in lines if ln.startswith("danctl: error: ")]
     assert len(errors) == 1 and lines[-1] == errors[0], err[-2000:]
     return errors[0]
+
+
+def build_toy_dataset(root, envs=6, val=2, images=False, shard_envs=3):
+    """`danctl gen` at toy size: real worlds, real experts; 5 trajectories per env."""
+    from dan.datasets import GenConfig, generate
+
+    cfg = GenConfig(envs=envs, val=val, test=1, traj_per_env=5, out=root, workers=1, images=images,
+                    shard_envs=shard_envs)
+    generate(cfg)
+    return root
+
+
+@pytest.fixture(scope="session")
+def toy_noimg_dataset(tmp_path_factory):
+    """6 train + 2 val environments of expert trajectories (Tasks A, B/C, D), no images. Read only."""
+    return build_toy_dataset(tmp_path_factory.mktemp("toy") / "ds")
+
+
+@pytest.fixture(scope="session")
+def toy_image_dataset(tmp_path_factory):
+    """2 train + 1 val environments with images (Tasks C, D). Read only."""
+    return build_toy_dataset(tmp_path_factory.mktemp("toyimg") / "ds", envs=2, val=1, images=True, shard_envs=2)

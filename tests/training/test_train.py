@@ -111,4 +111,4 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(toy_dataset, tmp_path):
     assert _rows(ref) == _rows(cut) and len(_rows(ref)) == 4
     a, b = (load_checkpoint(d / "best.pt", arch="B4")["model"] for d in (ref, cut))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert "resumed" in (cut / "train.log").read_text()
+    assert "resume B4" in (cut / "train.log").read_text()
