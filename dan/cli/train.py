@@ -1,19 +1,58 @@
-"""``danctl train``: the architectures of the results table (training itself is issue 11's)."""
+"""``danctl train``: the architectures of the results table (``--list``) and training one of them.
+
+Thin (STYLE.md pattern 8): flags -> :class:`~dan.training.config.TrainConfig` ->
+``dan.training.train.train(cfg)`` -> one summary line.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from dan.errors import DanError
+
 
 def train(ctx: typer.Context,
           list_: Annotated[bool, typer.Option("--list", help="print the architectures (id, task, architecture, V, F, P, C)")]
-          = False) -> None:
-    """The architectures of the results table (--list); the training options come with the training stage."""
-    if not list_:
+          = False,
+          regime: Annotated[str, typer.Option(help="e2e | independent")] = "e2e",
+          arch: Annotated[str | None, typer.Option(help="architecture id of the table (see --list)")] = None,
+          arch_file: Annotated[Path | None, typer.Option(help="or a JSON/TOML architecture file")] = None,
+          data: Annotated[Path | None, typer.Option(help="dataset directory (danctl gen)")] = None,
+          out: Annotated[Path | None, typer.Option(help="run directory (default runs/<arch>__<regime>__s<seed>)")] = None,
+          device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
+          max_epochs: Annotated[int | None, typer.Option(help="cap on epochs per stage / model (default: early stop)")] = None,
+          envs: Annotated[int | None, typer.Option(help="train on the first N train environments")] = None,
+          seed: Annotated[int, typer.Option(help="seed of weights, data order and every RNG")] = 0,
+          resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out from its last checkpoint")] = False,
+          workers: Annotated[int, typer.Option(help="loader worker processes (fixed per run: part of the data order)")] = 0,
+          update: Annotated[str, typer.Option(help="e2e updates: segment (per BPTT segment, the paper's) | trajectory (per batch)")] = "segment",
+          epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = 100,
+          threads: Annotated[int, typer.Option(help="torch intra-op threads")] = 1,
+          progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = True,
+          ) -> None:
+    """Train an architecture (--regime e2e|independent --arch ID --data DIR), or list them (--list)."""
+    if list_:
+        from dan.training.archs import format_table
+
+        typer.echo(format_table(), nl=False)
+        return
+    if arch is None and arch_file is None:
         typer.echo(ctx.get_help())
         raise typer.Exit(0)
-    from dan.training.archs import format_table
+    if data is None:
+        raise DanError("--data DIR is required (a dataset made by `danctl gen`)")
+    from dan.training.config import TrainConfig
+    from dan.training.train import train as run
 
-    typer.echo(format_table(), nl=False)
+    cfg = TrainConfig(arch=arch, arch_file=arch_file, regime=regime, data=data, out=out, device=device,
+                      max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update,
+                      epoch_batches=epoch_batches, threads=threads, progress=progress)
+    s = run(cfg)
+    if s["already_complete"]:
+        typer.echo(f"{s['out']}: the run is already complete ({s['epochs']} epochs)")
+        return
+    typer.echo(f"trained {arch or arch_file} ({regime}) -> {s['out']}: {s['epochs']} epochs, {s['updates']} updates, "
+               f"best val loss {s['best_val_loss']:.4f} ({s['last_stage']}), {s['wall_s'] / 60:.1f} min")

@@ -12,9 +12,9 @@ def run(*args):
     return subprocess.run([sys.executable, "-m", "dan.cli.main", "train", *args], capture_output=True, text=True)
 
 
-def test_train_a_row_then_resume_says_complete(toy_dataset, tmp_path):
+def test_train_a_row_then_resume_says_complete(toy_noimg_dataset, tmp_path):
     out = tmp_path / "run"
-    args = ["--arch", "A4", "--data", str(toy_dataset), "--out", str(out), "--max-epochs", "1",
+    args = ["--arch", "A4", "--data", str(toy_noimg_dataset), "--out", str(out), "--max-epochs", "1",
             "--epoch-batches", "1", "--update", "trajectory", "--no-progress"]
     r = run(*args)
     assert r.returncode == 0, r.stderr
@@ -25,11 +25,11 @@ def test_train_a_row_then_resume_says_complete(toy_dataset, tmp_path):
     assert r.returncode == 0 and "already complete" in r.stdout
 
 
-def test_bad_input_is_one_line_exit_2(toy_dataset, tmp_path):
-    for args, needle in ((["--arch", "NOPE", "--data", str(toy_dataset)], "unknown architecture"),
-                         (["--arch", "B4", "--regime", "joint", "--data", str(toy_dataset)], "unknown regime"),
+def test_bad_input_is_one_line_exit_2(toy_noimg_dataset, tmp_path):
+    for args, needle in ((["--arch", "NOPE", "--data", str(toy_noimg_dataset)], "unknown architecture"),
+                         (["--arch", "B4", "--regime", "joint", "--data", str(toy_noimg_dataset)], "unknown regime"),
                          (["--arch", "B4"], "--data DIR is required"),
-                         (["--arch", "B4", "--data", str(toy_dataset), "--device", "tpu"], "unknown device")):
+                         (["--arch", "B4", "--data", str(toy_noimg_dataset), "--device", "tpu"], "unknown device")):
         r = run(*args, "--out", str(tmp_path / "x"))
         assert r.returncode == 2, (args, r.stderr)
         assert r.stderr.startswith("danctl: error: ") and needle in r.stderr and r.stderr.count("\n") == 1

@@ -26,9 +26,9 @@ def _by_stage(rows):
     return out
 
 
-def test_A_and_B_rows_loss_falls_and_B_moves_through_its_curriculum(toy_dataset, tmp_path):
+def test_A_and_B_rows_loss_falls_and_B_moves_through_its_curriculum(toy_noimg_dataset, tmp_path):
     for arch, stages in (("A4", ["full"]), ("B4", ["certain", "subsets"])):
-        s = train(_cfg(toy_dataset, tmp_path / arch, arch, max_epochs=4, lr=3e-3))
+        s = train(_cfg(toy_noimg_dataset, tmp_path / arch, arch, max_epochs=4, lr=3e-3))
         rows = read_metrics(tmp_path / arch)
         assert list(_by_stage(rows)) == stages and [r["stage"] for r in rows] == sorted(
             [r["stage"] for r in rows], key=stages.index), "stages in order, each once"
@@ -38,9 +38,9 @@ def test_A_and_B_rows_loss_falls_and_B_moves_through_its_curriculum(toy_dataset,
         assert s["epochs"] == 4 * len(stages) and s["last_stage"] == stages[-1]
 
 
-def test_segment_schedule_updates_once_per_segment(toy_dataset, tmp_path):
-    seg = train(_cfg(toy_dataset, tmp_path / "seg", "B4", max_epochs=1, epoch_batches=1, update="segment"))
-    traj = train(_cfg(toy_dataset, tmp_path / "traj", "B4", max_epochs=1, epoch_batches=1, update="trajectory"))
+def test_segment_schedule_updates_once_per_segment(toy_noimg_dataset, tmp_path):
+    seg = train(_cfg(toy_noimg_dataset, tmp_path / "seg", "B4", max_epochs=1, epoch_batches=1, update="segment"))
+    traj = train(_cfg(toy_noimg_dataset, tmp_path / "traj", "B4", max_epochs=1, epoch_batches=1, update="trajectory"))
     assert traj["updates"] == 2  # one per batch, one batch in each of the 2 stages
     assert seg["updates"] > 2 * traj["updates"]
 

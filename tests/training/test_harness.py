@@ -17,8 +17,8 @@ def _keys(b):
     return tuple(zip(b["state"].tolist(), b["action"].tolist()))
 
 
-def test_stream_crosses_passes_and_resumes_at_the_same_batch(toy_dataset):
-    ds = IndependentTuples(toy_dataset, "R", batch_size=200, seed=3)
+def test_stream_crosses_passes_and_resumes_at_the_same_batch(toy_noimg_dataset):
+    ds = IndependentTuples(toy_noimg_dataset, "R", batch_size=200, seed=3)
     per_pass = sum(1 for _ in ds)
     s = BatchStream(ds)
     first = [_keys(b) for b in s.take(per_pass + 2)]  # one pass and two batches of the next
@@ -26,10 +26,10 @@ def test_stream_crosses_passes_and_resumes_at_the_same_batch(toy_dataset):
     ds.set_epoch(0)
     assert first[:per_pass] == [_keys(b) for b in ds]
     more = [_keys(b) for b in s.take(3)]
-    s2 = BatchStream(IndependentTuples(toy_dataset, "R", batch_size=200, seed=3))
+    s2 = BatchStream(IndependentTuples(toy_noimg_dataset, "R", batch_size=200, seed=3))
     s2.load_state_dict({"pass": 1, "offset": 2})
     assert [_keys(b) for b in s2.take(3)] == more
-    whole = BatchStream(IndependentTuples(toy_dataset, "R", batch_size=200, seed=3))
+    whole = BatchStream(IndependentTuples(toy_noimg_dataset, "R", batch_size=200, seed=3))
     assert len(list(whole.take(0))) == per_pass and whole.state_dict() == {"pass": 1, "offset": 0}
 
 
@@ -81,11 +81,11 @@ def _rows(out):
 
 
 @pytest.mark.parametrize("cut", [2, 6, 8])  # 6: right after the first phase stopped
-def test_interrupted_and_resumed_equals_uninterrupted(toy_dataset, tmp_path, cut):
-    ref = _train(toy_dataset, tmp_path / "ref")
+def test_interrupted_and_resumed_equals_uninterrupted(toy_noimg_dataset, tmp_path, cut):
+    ref = _train(toy_noimg_dataset, tmp_path / "ref")
     with pytest.raises(KeyboardInterrupt):
-        _train(toy_dataset, tmp_path / "cut", interrupt_after=cut)
-    got = _train(toy_dataset, tmp_path / "cut", resume=True)
+        _train(toy_noimg_dataset, tmp_path / "cut", interrupt_after=cut)
+    got = _train(toy_noimg_dataset, tmp_path / "cut", resume=True)
     assert torch.equal(ref.r, got.r)
     assert _rows(tmp_path / "ref") == _rows(tmp_path / "cut")
     stages = [r["stage"] for r in _rows(tmp_path / "ref")]
@@ -94,8 +94,8 @@ def test_interrupted_and_resumed_equals_uninterrupted(toy_dataset, tmp_path, cut
     assert torch.equal(best["model"]["r"], ref.r)
 
 
-def test_each_phase_keeps_its_best_model_and_stops_by_the_rule(toy_dataset, tmp_path):
-    _train(toy_dataset, tmp_path / "r", max_epochs=200)
+def test_each_phase_keeps_its_best_model_and_stops_by_the_rule(toy_noimg_dataset, tmp_path):
+    _train(toy_noimg_dataset, tmp_path / "r", max_epochs=200)
     rows = read_metrics(tmp_path / "r")
     for stage in ("first", "second"):
         rs = [r for r in rows if r["stage"] == stage]

@@ -34,8 +34,8 @@ def test_windowed_transition_log_probs_equal_the_full_map_ones():
     assert torch.allclose(got.exp(), want, atol=1e-6)
 
 
-def test_successor_index_matches_the_true_kernels(toy_dataset):
-    reader = DatasetReader(toy_dataset)
+def test_successor_index_matches_the_true_kernels(toy_noimg_dataset):
+    reader = DatasetReader(toy_noimg_dataset)
     g = reader.shard("train", 0)
     occ = g["envs/occupied"][0]
     walls = g["envs/walls"][0]
@@ -53,8 +53,8 @@ def test_successor_index_matches_the_true_kernels(toy_dataset):
     assert torch.equal(flat.argmax(1), idx) and bool((flat.max(1).values == 1).all())
 
 
-def test_independent_T_and_R_recover_the_true_tables(toy_dataset, tmp_path):
-    cfg = TrainConfig(arch="A1", regime="independent", data=toy_dataset, out=tmp_path / "run", max_epochs=25,
+def test_independent_T_and_R_recover_the_true_tables(toy_noimg_dataset, tmp_path):
+    cfg = TrainConfig(arch="A1", regime="independent", data=toy_noimg_dataset, out=tmp_path / "run", max_epochs=25,
                       epoch_batches=8, ind_batch_size=128, ind_lr=1e-2, progress=False, patience=5,
                       later_patience=2, decays=2)
     train(cfg)
@@ -65,14 +65,14 @@ def test_independent_T_and_R_recover_the_true_tables(toy_dataset, tmp_path):
     net.eval()
     # Unseen validation worlds, at the (s, a) the expert visits, against dan.sim's exact tables.
     with torch.no_grad():
-        b = next(iter(IndependentTuples(toy_dataset, "T", "val", task="A", batch_size=10**6, shuffle=False)))
+        b = next(iter(IndependentTuples(toy_noimg_dataset, "T", "val", task="A", batch_size=10**6, shuffle=False)))
         p = transition_log_probs(net.models["transition"], b["occupied"], b["state"], b["action"]).exp()
         th, y, x = b["state"] // 361, (b["state"] // 19) % 19, b["state"] % 19
         truth = torch.stack([torch.from_numpy(_true(b, j)[0]).flatten(-3)[b["action"][j], th[j], y[j], x[j]]
                              for j in range(len(th))])
         tv = 0.5 * (p - truth).abs().sum(1)
         acc = (p.argmax(1) == truth.argmax(1)).float().mean()
-        r = next(iter(IndependentTuples(toy_dataset, "R", "val", task="A", batch_size=10**6, shuffle=False)))
+        r = next(iter(IndependentTuples(toy_noimg_dataset, "R", "val", task="A", batch_size=10**6, shuffle=False)))
         R = net.models["reward"](r["occupied"], r["goal"])
         pred = R.flatten(2)[torch.arange(len(r["state"])), r["action"], r["state"]]
         true_r = torch.tensor([float(_true(r, j)[1].reshape(4, -1)[r["action"][j], r["state"][j]])

@@ -38,35 +38,35 @@ def _refused(cfg, match, out):
     assert (sorted(p.name for p in out.iterdir()) if out.exists() else None) == before, "nothing written"
 
 
-def test_bad_inputs_are_refused_before_anything_is_written(toy_dataset, tmp_path):
+def test_bad_inputs_are_refused_before_anything_is_written(toy_noimg_dataset, tmp_path):
     out = tmp_path / "run"
-    _refused(_cfg(toy_dataset, out, arch="Z9"), "unknown architecture", out)
-    _refused(_cfg(toy_dataset, out, regime="independent"), "trains with --regime e2e", out)
-    _refused(_cfg(toy_dataset, out, arch="B3"), "trains with --regime independent", out)
+    _refused(_cfg(toy_noimg_dataset, out, arch="Z9"), "unknown architecture", out)
+    _refused(_cfg(toy_noimg_dataset, out, regime="independent"), "trains with --regime e2e", out)
+    _refused(_cfg(toy_noimg_dataset, out, arch="B3"), "trains with --regime independent", out)
     bad = tmp_path / "arch.json"
     bad.write_text(json.dumps({"base": "B4", "id": "mine", "colour": "red"}))
-    _refused(_cfg(toy_dataset, out, arch=None, arch_file=bad), "unknown field 'colour'", out)
-    _refused(_cfg(toy_dataset, out, arch="C5"), "has no images", out)
-    _refused(_cfg(toy_dataset, out, envs=99), "has only 6 train environments", out)
+    _refused(_cfg(toy_noimg_dataset, out, arch=None, arch_file=bad), "unknown field 'colour'", out)
+    _refused(_cfg(toy_noimg_dataset, out, arch="C5"), "has no images", out)
+    _refused(_cfg(toy_noimg_dataset, out, envs=99), "has only 6 train environments", out)
     _refused(_cfg(tmp_path / "nowhere", out), "does not exist", out)
-    _refused(_cfg(toy_dataset, out, resume=True), "holds no run", out)
+    _refused(_cfg(toy_noimg_dataset, out, resume=True), "holds no run", out)
     assert not out.exists()
 
 
-def test_out_holding_another_run_and_damaged_checkpoints(toy_dataset, tmp_path):
+def test_out_holding_another_run_and_damaged_checkpoints(toy_noimg_dataset, tmp_path):
     out = tmp_path / "run"
-    train(_cfg(toy_dataset, out, max_epochs=1, epoch_batches=1))
-    _refused(_cfg(toy_dataset, out, max_epochs=1, epoch_batches=1, seed=1), "holds another run", out)
-    _refused(_cfg(toy_dataset, out, max_epochs=1, epoch_batches=1), "already holds this run; pass --resume", out)
-    assert train(_cfg(toy_dataset, out, max_epochs=1, epoch_batches=1, resume=True))["already_complete"]
+    train(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1))
+    _refused(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1, seed=1), "holds another run", out)
+    _refused(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1), "already holds this run; pass --resume", out)
+    assert train(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1, resume=True))["already_complete"]
     last = out / "last.pt"
     good = last.read_bytes()
     last.write_bytes(good[: len(good) // 3])
-    _refused(_cfg(toy_dataset, out, max_epochs=1, epoch_batches=1, resume=True), "damaged", out)
+    _refused(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1, resume=True), "damaged", out)
     other = tmp_path / "a4"
-    train(_cfg(toy_dataset, other, arch="A4", max_epochs=1, epoch_batches=1))
+    train(_cfg(toy_noimg_dataset, other, arch="A4", max_epochs=1, epoch_batches=1))
     shutil.copy(other / "last.pt", last)  # a foreign checkpoint under the right name
-    _refused(_cfg(toy_dataset, out, max_epochs=1, epoch_batches=1, resume=True), "architecture 'A4', not 'B4'", out)
+    _refused(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1, resume=True), "architecture 'A4', not 'B4'", out)
 
 
 _SCRIPT = """
@@ -89,10 +89,10 @@ def _rows(out):
     return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(out)]
 
 
-def test_kill_9_then_resume_equals_an_uninterrupted_run(toy_dataset, tmp_path):
+def test_kill_9_then_resume_equals_an_uninterrupted_run(toy_noimg_dataset, tmp_path):
     ref, cut = tmp_path / "ref", tmp_path / "cut"
-    p = _run(toy_dataset, ref)
-    q = _run(toy_dataset, cut)
+    p = _run(toy_noimg_dataset, ref)
+    q = _run(toy_noimg_dataset, cut)
     # Kill the second run mid-way: after stage 1 (two epochs), inside stage 2's first epoch.
     deadline = time.time() + 600
     while time.time() < deadline and q.poll() is None:
@@ -106,7 +106,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(toy_dataset, tmp_path):
     killed_at = len(read_metrics(cut))
     assert 2 <= killed_at < 4
     assert p.wait() == 0, p.stderr.read().decode()[-2000:]
-    r = _run(toy_dataset, cut, resume=True)
+    r = _run(toy_noimg_dataset, cut, resume=True)
     assert r.wait() == 0, r.stderr.read().decode()[-2000:]
     assert _rows(ref) == _rows(cut) and len(_rows(ref)) == 4
     a, b = (load_checkpoint(d / "best.pt", arch="B4")["model"] for d in (ref, cut))

@@ -1,0 +1,195 @@
+"""`danctl train` speed (issue 11): trajectories/s of a full training step per task and regime,
+the loader alone beside it (it must not be the bottleneck), the wall time of one epoch, and the
+two e2e update schedules compared by validation loss per wall-clock minute.
+
+A full training step = draw the batch from the loader stream, forward, backward, update: the
+same ``train_batch`` / independent loss code the trainer runs. An epoch is ``epoch_batches``
+(100) batches of 100 trajectories whatever the dataset size (dan/training/config.py), so its
+wall time at 10,000 environments is 100 such steps plus one validation pass over 200 envs.
+
+    python benchmarks/train.py --data DIR [--image-data DIR] [--batches 5] [--minutes 3] [--out f.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+from dan.datasets.loaders import IndependentTuples, TrajectorySegments
+from dan.training.config import TrainConfig, derived
+from dan.training.dan import build
+from dan.training.e2e import evaluate, stage_parameters, train_batch
+from dan.training.harness import BatchStream
+from dan.training.independent import LOSSES, MODEL_OF
+
+
+def loader_rate(ds, n: int, workers: int) -> float:
+    """Batches/s of the loader alone (decode + collate), the same stream the trainer draws from."""
+    s = BatchStream(ds, workers)
+    t0 = time.perf_counter()
+    k = sum(1 for _ in s.take(n))
+    return k / (time.perf_counter() - t0)
+
+
+def e2e_rate(arch: str, data: Path, n: int, update: str, stage_index: int, batch: int, workers: int) -> dict:
+    net = build(arch, seed=0)
+    spec = net.spec
+    stage = spec.curriculum[stage_index]
+    cfg = TrainConfig(arch=arch, data=data, update=update, progress=False, batch_size=batch)
+    d = derived(cfg, arch, spec.task)
+    params = stage_parameters(net, stage)
+    opt = torch.optim.RMSprop(params, lr=d.lr, alpha=0.9)
+    ds = TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=1)
+    stream = BatchStream(ds, workers)
+    train_batch(net, next(stream.take(1)), stage, opt, params, cfg, spec.task)  # warm-up
+    t0 = time.perf_counter()
+    trajs = steps = updates = 0
+    for b in stream.take(n):
+        _, s, _, u = train_batch(net, b, stage, opt, params, cfg, spec.task)
+        trajs, steps, updates = trajs + len(b["length"]), steps + s, updates + u
+    dt = time.perf_counter() - t0
+    lr = loader_rate(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=2),
+                     n, workers)
+    return {"arch": arch, "regime": "e2e", "update": update, "stage": stage.name, "batches": n, "batch": batch,
+            "traj_per_s": trajs / dt, "steps_per_s": steps / dt, "s_per_batch": dt / n,
+            "updates_per_batch": updates / n, "loader_batches_per_s": lr, "loader_traj_per_s": lr * batch,
+            "loader_share": (1 / lr) / (dt / n)}
+
+
+def independent_rate(arch: str, data: Path, n: int, batch: int, workers: int) -> list[dict]:
+    net = build(arch, seed=0)
+    out = []
+    for kind in ("T", "R", "Z"):
+        if MODEL_OF[kind] not in net.models:
+            continue
+        model = net.models[MODEL_OF[kind]]
+        model.requires_grad_(True)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        ds = IndependentTuples(data, kind, "train", task=net.spec.task, batch_size=batch, seed=1)
+        stream = BatchStream(ds, workers)
+        t0, count = None, 0
+        for i, b in enumerate(stream.take(n + 1)):
+            if i == 1:
+                t0 = time.perf_counter()
+            loss, _ = LOSSES[kind](net, b, net.spec.task)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            count += len(b["state"]) if i else 0
+        dt = time.perf_counter() - t0
+        lr = loader_rate(IndependentTuples(data, kind, "train", task=net.spec.task, batch_size=batch, seed=2), n,
+                         workers)
+        out.append({"arch": arch, "regime": "independent", "model": kind, "batch": batch, "batches": n,
+                    "tuples_per_s": count / dt, "s_per_batch": dt / n, "loader_tuples_per_s": lr * batch,
+                    "loader_share": (1 / lr) / (dt / n)})
+    return out
+
+
+def val_seconds(arch: str, data: Path, stage_index: int, batch: int) -> tuple[float, int]:
+    net = build(arch, seed=0)
+    stage = net.spec.curriculum[stage_index]
+    cfg = TrainConfig(arch=arch, data=data, progress=False)
+    val = list(TrajectorySegments(data, "val", net.spec.task, batch_size=batch, shuffle=False))
+    t0 = time.perf_counter()
+    evaluate(net, val, stage, cfg, net.spec.task)
+    return time.perf_counter() - t0, sum(len(b["length"]) for b in val)
+
+
+def schedule_race(arch: str, data: Path, minutes: float, batch: int, every_s: float) -> dict:
+    """Train the row's full-task stage with each schedule for the same wall time; validation
+    loss (excluded from the clock) every ``every_s`` seconds of training."""
+    out = {}
+    for update in ("segment", "trajectory"):
+        torch.manual_seed(0)
+        net = build(arch, seed=0)
+        spec = net.spec
+        stage = [st for st in spec.curriculum if st.observation != "image"][-1]  # the full task without images
+        cfg = TrainConfig(arch=arch, data=data, update=update, progress=False, batch_size=batch)
+        d = derived(cfg, arch, spec.task)
+        params = stage_parameters(net, stage)
+        opt = torch.optim.RMSprop(params, lr=d.lr, alpha=0.9)
+        stream = BatchStream(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt,
+                                                seed=1))
+        val = list(TrajectorySegments(data, "val", spec.task, batch_size=batch, shuffle=False))
+        curve = [(0.0, 0, evaluate(net, val, stage, cfg, spec.task)["loss"])]
+        clock, next_eval, batches = 0.0, every_s, 0
+        while clock < minutes * 60:
+            b = next(stream.take(1))
+            net.train()
+            t0 = time.perf_counter()
+            train_batch(net, b, stage, opt, params, cfg, spec.task)
+            clock += time.perf_counter() - t0
+            batches += 1
+            if clock >= next_eval:
+                curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"]))
+                next_eval += every_s
+        curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"]))
+        out[update] = curve
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="dataset without images (A, B rows)")
+    ap.add_argument("--image-data", type=Path, help="dataset with images (C, D rows), optional")
+    ap.add_argument("--batches", type=int, default=5, help="timed batches per configuration")
+    ap.add_argument("--minutes", type=float, default=3.0, help="wall minutes per schedule in the race (0: skip)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--workers", type=int, default=0, help="loader worker processes")
+    ap.add_argument("--out", type=Path, help="write the figures as JSON")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    res: dict = {"threads": a.threads, "workers": a.workers, "cpus": os.cpu_count(), "load_avg": os.getloadavg(),
+                 "data": str(a.data), "rates": []}
+    rows = [("A4", 0, 100), ("B4", 1, 100)]
+    for arch, st, bs in rows:
+        for update in ("trajectory", "segment"):
+            r = e2e_rate(arch, a.data, a.batches, update, st, bs, a.workers)
+            res["rates"].append(r)
+            print(f"{arch} e2e {update:10s} stage {r['stage']:8s}: {r['traj_per_s']:7.1f} traj/s "
+                  f"({r['s_per_batch']:.2f} s/batch of {bs}, {r['updates_per_batch']:.1f} updates); loader alone "
+                  f"{r['loader_traj_per_s']:.0f} traj/s = {100 * r['loader_share']:.1f} % of the step", flush=True)
+    for arch in ("A1", "B3"):
+        for r in independent_rate(arch, a.data, a.batches, 256, a.workers):
+            res["rates"].append(r)
+            print(f"{arch} independent {r['model']}: {r['tuples_per_s']:7.0f} tuples/s ({r['s_per_batch']:.3f} s/batch "
+                  f"of 256); loader alone {r['loader_tuples_per_s']:.0f} tuples/s = {100 * r['loader_share']:.1f} %",
+                  flush=True)
+    if a.image_data is not None:
+        for arch, st in (("C5", 2), ("D10", 2)):
+            r = e2e_rate(arch, a.image_data, max(2, a.batches // 2), "trajectory", st, 20, a.workers)
+            res["rates"].append(r)
+            print(f"{arch} e2e trajectory stage {r['stage']}: {r['traj_per_s']:.2f} traj/s ({r['s_per_batch']:.1f} s "
+                  f"per batch of 20); loader {100 * r['loader_share']:.1f} % of the step", flush=True)
+    # One epoch = 100 training batches + validation on 200 val envs (1,000 trajectories).
+    res["epoch"] = {}
+    for arch, st, _ in rows:
+        vs, vt = val_seconds(arch, a.data, st, 100)
+        for update in ("trajectory", "segment"):
+            r = next(x for x in res["rates"] if x["arch"] == arch and x.get("update") == update)
+            epoch = 100 * r["s_per_batch"] + vs * 1000 / vt
+            res["epoch"][f"{arch}/{update}"] = epoch
+            print(f"{arch} {update}: one epoch (100 batches + val on 1,000 trajectories) ~ {epoch / 60:.1f} min; "
+                  f"early stop needs >= 41 epochs per stage", flush=True)
+    if a.minutes > 0:
+        res["race"] = {}
+        for arch in ("B4", "A4"):
+            race = schedule_race(arch, a.data, a.minutes, 100, every_s=a.minutes * 60 / 6)
+            res["race"][arch] = race
+            for upd, curve in race.items():
+                pts = ", ".join(f"{t / 60:.1f} min: {v:.4f}" for t, _, v in curve)
+                print(f"{arch} {upd:10s} val loss by training wall time: {pts} ({curve[-1][1]} batches)", flush=True)
+            seg, traj = race["segment"][-1][2], race["trajectory"][-1][2]
+            print(f"{arch}: after {a.minutes} min, val loss segment {seg:.4f} vs trajectory {traj:.4f} "
+                  f"(ratio trajectory/segment {traj / seg:.3f})", flush=True)
+    if a.out:
+        a.out.write_text(json.dumps(res, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
