@@ -29,10 +29,12 @@ from dan.training.independent import LOSSES, MODEL_OF
 
 
 def loader_rate(ds, n: int, workers: int) -> float:
-    """Batches/s of the loader alone (decode + collate), the same stream the trainer draws from."""
+    """Batches/s of the loader alone (decode + collate), the same stream the trainer draws from,
+    after one warm-up batch (as the timed training steps), over at least 20 batches."""
     s = BatchStream(ds, workers)
+    next(s.take(1))
     t0 = time.perf_counter()
-    k = sum(1 for _ in s.take(n))
+    k = sum(1 for _ in s.take(max(n, 20)))
     return k / (time.perf_counter() - t0)
 
 
@@ -139,28 +141,33 @@ def main() -> None:
     ap.add_argument("--image-data", type=Path, help="dataset with images (C, D rows), optional")
     ap.add_argument("--batches", type=int, default=5, help="timed batches per configuration")
     ap.add_argument("--minutes", type=float, default=3.0, help="wall minutes per schedule in the race (0: skip)")
+    ap.add_argument("--segment-batch", type=int, default=20,
+                    help="batch size when timing the per-segment schedule (its cost per trajectory hardly depends on it)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--workers", type=int, default=0, help="loader worker processes")
+    ap.add_argument("--race-rows", default="B4,A4", help="rows of the schedule race (comma-separated)")
+    ap.add_argument("--skip-rates", action="store_true", help="only the schedule race")
     ap.add_argument("--out", type=Path, help="write the figures as JSON")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     res: dict = {"threads": a.threads, "workers": a.workers, "cpus": os.cpu_count(), "load_avg": os.getloadavg(),
                  "data": str(a.data), "rates": []}
-    rows = [("A4", 0, 100), ("B4", 1, 100)]
+    rows = [] if a.skip_rates else [("A4", 0, 100), ("B4", 1, 100)]
     for arch, st, bs in rows:
         for update in ("trajectory", "segment"):
-            r = e2e_rate(arch, a.data, a.batches, update, st, bs, a.workers)
+            b = bs if update == "trajectory" else a.segment_batch
+            r = e2e_rate(arch, a.data, a.batches, update, st, b, a.workers)
             res["rates"].append(r)
             print(f"{arch} e2e {update:10s} stage {r['stage']:8s}: {r['traj_per_s']:7.1f} traj/s "
-                  f"({r['s_per_batch']:.2f} s/batch of {bs}, {r['updates_per_batch']:.1f} updates); loader alone "
+                  f"({r['s_per_batch']:.2f} s/batch of {b}, {r['updates_per_batch']:.1f} updates); loader alone "
                   f"{r['loader_traj_per_s']:.0f} traj/s = {100 * r['loader_share']:.1f} % of the step", flush=True)
-    for arch in ("A1", "B3"):
+    for arch in () if a.skip_rates else ("A1", "B3"):
         for r in independent_rate(arch, a.data, a.batches, 256, a.workers):
             res["rates"].append(r)
             print(f"{arch} independent {r['model']}: {r['tuples_per_s']:7.0f} tuples/s ({r['s_per_batch']:.3f} s/batch "
                   f"of 256); loader alone {r['loader_tuples_per_s']:.0f} tuples/s = {100 * r['loader_share']:.1f} %",
                   flush=True)
-    if a.image_data is not None:
+    if a.image_data is not None and not a.skip_rates:
         for arch, st in (("C5", 2), ("D10", 2)):
             r = e2e_rate(arch, a.image_data, max(2, a.batches // 2), "trajectory", st, 20, a.workers)
             res["rates"].append(r)
@@ -172,13 +179,13 @@ def main() -> None:
         vs, vt = val_seconds(arch, a.data, st, 100)
         for update in ("trajectory", "segment"):
             r = next(x for x in res["rates"] if x["arch"] == arch and x.get("update") == update)
-            epoch = 100 * r["s_per_batch"] + vs * 1000 / vt
+            epoch = 100 * 100 / r["traj_per_s"] + vs * 1000 / vt  # 100 batches of 100 trajectories
             res["epoch"][f"{arch}/{update}"] = epoch
             print(f"{arch} {update}: one epoch (100 batches + val on 1,000 trajectories) ~ {epoch / 60:.1f} min; "
                   f"early stop needs >= 41 epochs per stage", flush=True)
     if a.minutes > 0:
         res["race"] = {}
-        for arch in ("B4", "A4"):
+        for arch in a.race_rows.split(","):
             race = schedule_race(arch, a.data, a.minutes, 100, every_s=a.minutes * 60 / 6)
             res["race"][arch] = race
             for upd, curve in race.items():

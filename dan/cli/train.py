@@ -12,26 +12,32 @@ from typing import Annotated
 import typer
 
 from dan.errors import DanError
+from dan.training.config import TrainConfig
+
+_D = TrainConfig()  # flag defaults are the config's, never retyped
 
 
 def train(ctx: typer.Context,
           list_: Annotated[bool, typer.Option("--list", help="print the architectures (id, task, architecture, V, F, P, C)")]
           = False,
-          regime: Annotated[str, typer.Option(help="e2e | independent")] = "e2e",
+          regime: Annotated[str, typer.Option(help="e2e | independent")] = _D.regime,
           arch: Annotated[str | None, typer.Option(help="architecture id of the table (see --list)")] = None,
           arch_file: Annotated[Path | None, typer.Option(help="or a JSON/TOML architecture file")] = None,
           data: Annotated[Path | None, typer.Option(help="dataset directory (danctl gen)")] = None,
-          out: Annotated[Path | None, typer.Option(help="run directory (default runs/<arch>__<regime>__s<seed>)")] = None,
-          device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
+          out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
+                                                   help="run directory (default runs/<arch>__<regime>__s<seed>)")] = None,
+          device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _D.device,
           max_epochs: Annotated[int | None, typer.Option(help="cap on epochs per stage / model (default: early stop)")] = None,
           envs: Annotated[int | None, typer.Option(help="train on the first N train environments")] = None,
-          seed: Annotated[int, typer.Option(help="seed of weights, data order and every RNG")] = 0,
+          seed: Annotated[int, typer.Option(help="seed of weights, data order and every RNG")] = _D.seed,
           resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out from its last checkpoint")] = False,
-          workers: Annotated[int, typer.Option(help="loader worker processes (fixed per run: part of the data order)")] = 0,
-          update: Annotated[str, typer.Option(help="e2e updates: segment (per BPTT segment, the paper's) | trajectory (per batch)")] = "segment",
-          epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = 100,
-          threads: Annotated[int, typer.Option(help="torch intra-op threads")] = 1,
-          progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = True,
+          workers: Annotated[int, typer.Option(help="loader worker processes (fixed per run: part of the data order)")]
+          = _D.workers,
+          update: Annotated[str, typer.Option(help="e2e updates: segment (per BPTT segment, the paper's) | trajectory "
+                                                   "(per batch)")] = _D.update,
+          epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = _D.epoch_batches,
+          threads: Annotated[int, typer.Option(help="torch intra-op threads")] = _D.threads,
+          progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = _D.progress,
           ) -> None:
     """Train an architecture (--regime e2e|independent --arch ID --data DIR), or list them (--list)."""
     if list_:
