@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from dan.datasets.loaders import TrajectorySegments, segments
 from dan.training.harness import BatchStream, Phase, Run
-from dan.training.independent import _n_envs, _stopping
+from dan.training.independent import early_stopping, n_envs
 from dan.training.policy import EpisodeContext, observations, shift_actions
 
 
@@ -121,10 +121,10 @@ def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: in
         train_ds = TrajectorySegments(cfg.data, "train", task, batch_size=d.batch_size, segment_len=d.bptt,
                                       seed=cfg.seed * 7919 + index, envs=cfg.envs)
         val_ds = TrajectorySegments(cfg.data, "val", task, batch_size=d.batch_size, segment_len=d.bptt,
-                                    shuffle=False, envs=min(cfg.val_envs, _n_envs(cfg.data, "val")))
+                                    shuffle=False, envs=min(cfg.val_envs, n_envs(cfg.data, "val")))
         # Without images the validation set is small: decode it once per stage.
         val = list(val_ds) if stage.observation != "image" else val_ds
-        ph = run.begin(Phase(index, stage.name, opt, _stopping(cfg), BatchStream(train_ds, cfg.workers), d.lr))
+        ph = run.begin(Phase(index, stage.name, opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), d.lr))
         while run.epochs_left(ph):
             t0 = time.perf_counter()
             net.train()

@@ -149,7 +149,7 @@ def train_independent(cfg, spec, net, run: Run, device: torch.device, first_phas
         train_ds = IndependentTuples(cfg.data, kind, "train", task=task, batch_size=cfg.ind_batch_size,
                                      seed=cfg.seed * 7919 + index, envs=cfg.envs)
         val = _val_batches(cfg, kind, task)
-        ph = run.begin(Phase(index, name, opt, _stopping(cfg), BatchStream(train_ds, cfg.workers), cfg.ind_lr))
+        ph = run.begin(Phase(index, name, opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), cfg.ind_lr))
         loss_fn = LOSSES[kind]
         while run.epochs_left(ph):
             t0 = time.perf_counter()
@@ -158,7 +158,7 @@ def train_independent(cfg, spec, net, run: Run, device: torch.device, first_phas
             bar = tqdm(ph.stream.take(cfg.epoch_batches), total=cfg.epoch_batches or None, leave=False,
                        desc=f"{spec.id} {name} epoch {ph.stopping.epoch + 1}", disable=not cfg.progress)
             for batch in bar:
-                batch = _to(batch, device)
+                batch = to_device(batch, device)
                 loss, ok = loss_fn(net, batch, task)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -180,7 +180,7 @@ def _evaluate(net, batches, loss_fn, task, device, kind) -> dict[str, float]:
     tot, correct, count = 0.0, 0, 0
     with torch.no_grad():
         for b in batches:
-            b = _to(b, device)
+            b = to_device(b, device)
             loss, ok = loss_fn(net, b, task)
             B = len(b["state"])
             tot, count = tot + loss.item() * B, count + B
@@ -190,20 +190,20 @@ def _evaluate(net, batches, loss_fn, task, device, kind) -> dict[str, float]:
 
 def _val_batches(cfg, kind: str, task: str) -> list[dict]:
     ds = IndependentTuples(cfg.data, kind, "val", task=task, batch_size=4096, shuffle=False,
-                           envs=min(cfg.val_envs, _n_envs(cfg.data, "val")))
+                           envs=min(cfg.val_envs, n_envs(cfg.data, "val")))
     return list(ds)
 
 
-def _n_envs(data, split: str) -> int:
+def n_envs(data, split: str) -> int:
     from dan.datasets import DatasetReader
     return int(DatasetReader(data, verify=False).info["splits"][split]["n_envs"])
 
 
-def _stopping(cfg) -> EarlyStopping:
+def early_stopping(cfg) -> EarlyStopping:
     return EarlyStopping(cfg.patience, cfg.later_patience, cfg.decays, cfg.decay)
 
 
-def _to(batch: dict, device: torch.device) -> dict:
+def to_device(batch: dict, device: torch.device) -> dict:
     if device.type == "cpu":
         return batch
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
@@ -254,14 +254,14 @@ def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=prin
         train_ds = IndependentTuples(cfg.data, "vision", "train", task=task, batch_size=cfg.ind_batch_size,
                                      seed=cfg.seed * 7919 + 99, envs=cfg.envs)
         val_ds = IndependentTuples(cfg.data, "vision", "val", task=task, batch_size=cfg.ind_batch_size,
-                                   shuffle=False, envs=min(cfg.val_envs, _n_envs(cfg.data, "val")))
-        ph = run.begin(Phase(0, "vision", opt, _stopping(cfg), BatchStream(train_ds, cfg.workers), cfg.ind_lr))
+                                   shuffle=False, envs=min(cfg.val_envs, n_envs(cfg.data, "val")))
+        ph = run.begin(Phase(0, "vision", opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), cfg.ind_lr))
         while run.epochs_left(ph):
             t0 = time.perf_counter()
             cnn.train()
             tot, correct, count = 0.0, 0, 0
             for batch in ph.stream.take(cfg.epoch_batches):
-                batch = _to(batch, device)
+                batch = to_device(batch, device)
                 loss, ok = loss_vision(cnn, batch, cfg.vision_l2)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -273,7 +273,7 @@ def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=prin
             vt, vc, vn = 0.0, 0, 0
             with torch.no_grad():
                 for b in val_ds:
-                    b = _to(b, device)
+                    b = to_device(b, device)
                     loss, ok = loss_vision(cnn, b, 0.0)  # validation: the data term only
                     vt, vc, vn = vt + loss.item() * len(b["image"]), vc + int(ok), vn + len(b["image"])
             run.end_epoch(ph, {"loss": tot / max(count, 1), "acc": correct / max(count, 1)},
