@@ -47,6 +47,8 @@ def _register() -> None:
     app.command("eval")(eval_cli.eval_cmd)
     from dan.cli import table as table_cli
     app.command("table")(table_cli.table)
+    from dan.cli import demo as demo_cli
+    app.add_typer(demo_cli.app, name="demo")
 
 
 # A stage module's import can fail on the user's environment (e.g. a bad MUJOCO_GL, checked
