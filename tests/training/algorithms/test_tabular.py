@@ -4,6 +4,8 @@ the grid planner on the same model (once dan.training.algorithms.planner is pres
 import pytest
 import torch
 
+from dan.training.algorithms import tabular
+
 from dan.training.algorithms.tabular import (backup_tabular, expected_next_tabular, filter_step_tabular,
                                              predict_tabular, qmdp_tabular, readout_ml_tabular,
                                              value_iteration_tabular)
@@ -138,6 +140,7 @@ def test_bad_arguments(kwargs, needle):
 def test_agrees_with_the_grid_planner():
     """The same model as local kernels (planner.py) and as a dense matrix gives the same Q."""
     planner = pytest.importorskip("dan.training.algorithms.planner")
+    assert tabular.SOFTMAX_TEMPERATURE == planner.SOFTMAX_TEMPERATURE
     g = torch.Generator().manual_seed(5)
     n, A = 5, 4
     S = 4 * n * n
