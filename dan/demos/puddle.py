@@ -52,9 +52,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dan.rng import make_rng
+from dan.sim import GAMMA  # the navigation domain's 0.99, reused
 from dan.training.algorithms.tabular import filter_step_tabular, value_iteration_tabular
 
-GAMMA = 0.99
 ACTIONS = ("right", "left", "up", "down")
 _DXY = ((1, 0), (-1, 0), (0, -1), (0, 1))            # x east, y down the page (row-major labels)
 _ARROW = {"right": ">", "left": "<", "up": "^", "down": "v"}
@@ -70,7 +70,8 @@ MDP_SOFTMAX_TEMPERATURE = 1.0   # rewards are O(10): τ = 1 is close to the max 
 # Puddle-POMDP
 POMDP_CELLS = "ABPG"
 POMDP_P_FAIL = 0.4
-POMDP_R_GOAL, POMDP_R_PUDDLE, POMDP_R_STEP = 10.0, -10.0, -0.5
+POMDP_R_GOAL, POMDP_R_STEP = 10.0, -0.5
+POMDP_R_PUDDLE = -POMDP_R_GOAL   # the puddle costs what the goal pays
 POMDP_STEPS = 12
 ML_SOFT_TEMPERATURE = 0.1       # training's soft argmax over log-beliefs
 
