@@ -22,7 +22,7 @@ import random
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Callable
 
 import numpy as np
 import torch
@@ -37,17 +37,7 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any], arch: str, kind: 
     """Write ``payload`` (plus the format tag) atomically to ``path``."""
     path = Path(path)
     data = {"format": FORMAT, "version": VERSION, "arch": arch, "kind": kind, **payload}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(data, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
+    write_atomic(path, lambda f: torch.save(data, f))
 
 
 def load_checkpoint(path: str | Path, arch: str | None = None, model: torch.nn.Module | None = None,
@@ -132,6 +122,22 @@ def _np_global_state() -> tuple:
 
 def _tuplify(x: Any) -> Any:
     return tuple(_tuplify(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Write ``path`` whole, then publish it: a temp file beside it, fsync, rename, fsync the
+    directory. A crash leaves either the previous file or the new one, never a torn one."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
 
 
 def _fsync_dir(d: Path) -> None:

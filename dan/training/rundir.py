@@ -23,12 +23,11 @@ import importlib.util
 import io
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from dan.errors import DanError
+from dan.training.checkpoint import write_atomic
 
 CONFIG = "config.json"
 METRICS = "metrics.csv"
@@ -59,17 +58,8 @@ def package_version() -> str:
         return "unknown"
 
 
-def write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def write_text_atomic(path: Path, text: str) -> None:
+    write_atomic(path, lambda f: f.write(text.encode("utf-8")))
 
 
 class RunDir:
@@ -126,7 +116,7 @@ class RunDir:
         self.path.mkdir(parents=True, exist_ok=True)
         if not self.resume:
             doc = {"format": RUN_FORMAT, "identity": self.identity, **record}
-            write_atomic(self.path / CONFIG, json.dumps(doc, indent=2, sort_keys=True) + "\n")
+            write_text_atomic(self.path / CONFIG, json.dumps(doc, indent=2, sort_keys=True) + "\n")
         self.log = logging.getLogger(f"danctl.train.{id(self)}")
         self.log.propagate = False
         self.log.setLevel(logging.INFO)
@@ -148,7 +138,7 @@ class RunDir:
         w.writeheader()
         for r in rows:
             w.writerow({k: _fmt(r.get(k)) for k in METRIC_COLUMNS})
-        write_atomic(self.path / METRICS, buf.getvalue())
+        write_text_atomic(self.path / METRICS, buf.getvalue())
 
     def scalars(self, row: dict[str, Any], step: int) -> None:
         if self.tb is None:
