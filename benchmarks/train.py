@@ -38,27 +38,28 @@ def loader_rate(ds, n: int, workers: int) -> float:
     return k / (time.perf_counter() - t0)
 
 
-def e2e_rate(arch: str, data: Path, n: int, update: str, stage_index: int, batch: int, workers: int) -> dict:
+def e2e_rate(arch: str, data: Path, n: int, update: str, stage_index: int, batch: int, workers: int,
+             group: bool = True) -> dict:
     net = build(arch, seed=0)
     spec = net.spec
     stage = spec.curriculum[stage_index]
-    cfg = TrainConfig(arch=arch, data=data, update=update, progress=False, batch_size=batch)
+    cfg = TrainConfig(arch=arch, data=data, update=update, progress=False, batch_size=batch, group_envs=group)
     d = derived(cfg, arch, spec.task)
     params = stage_parameters(net, stage)
     opt = torch.optim.RMSprop(params, lr=d.lr, alpha=0.9)
-    ds = TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=1)
+    ds = TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=1, group_envs=group)
     stream = BatchStream(ds, workers)
     train_batch(net, next(stream.take(1)), stage, opt, params, cfg, spec.task)  # warm-up
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     trajs = steps = updates = 0
     for b in stream.take(n):
         _, s, _, u = train_batch(net, b, stage, opt, params, cfg, spec.task)
         trajs, steps, updates = trajs + len(b["length"]), steps + s, updates + u
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     lr = loader_rate(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=2),
                      n, workers)
-    return {"arch": arch, "regime": "e2e", "update": update, "stage": stage.name, "batches": n, "batch": batch,
-            "traj_per_s": trajs / dt, "steps_per_s": steps / dt, "s_per_batch": dt / n,
+    return {"arch": arch, "regime": "e2e", "update": update, "group_envs": group, "stage": stage.name, "batches": n,
+            "batch": batch, "traj_per_s": trajs / dt, "traj_per_cpu_s": trajs / cpu, "steps_per_s": steps / dt, "s_per_batch": dt / n,
             "updates_per_batch": updates / n, "loader_batches_per_s": lr, "loader_traj_per_s": lr * batch,
             "loader_share": (1 / lr) / (dt / n)}
 
@@ -102,36 +103,46 @@ def val_seconds(arch: str, data: Path, stage_index: int, batch: int) -> tuple[fl
     return time.perf_counter() - t0, sum(len(b["length"]) for b in val)
 
 
+RACE = (("segment", False), ("segment", True), ("trajectory", True))  # (update, whole envs per batch)
+
+
 def schedule_race(arch: str, data: Path, minutes: float, batch: int, every_s: float) -> dict:
-    """Train the row's full-task stage with each schedule for the same wall time; validation
-    loss (excluded from the clock) every ``every_s`` seconds of training."""
+    """Train the row's full-task stage under each (schedule, batching) for the same CPU time:
+    the paper's per-segment updates on random batches, the same on batches of whole
+    environments, and one update per batch of whole environments. Validation loss (excluded
+    from the clock) every ``every_s`` CPU seconds of training. The clock is this process's CPU
+    time (one thread), so other load on a shared machine does not favour either side."""
     out = {}
-    for update in ("segment", "trajectory"):
+    for update, group in RACE:
         torch.manual_seed(0)
         net = build(arch, seed=0)
         spec = net.spec
         stage = [st for st in spec.curriculum if st.observation != "image"][-1]  # the full task without images
-        cfg = TrainConfig(arch=arch, data=data, update=update, progress=False, batch_size=batch)
+        cfg = TrainConfig(arch=arch, data=data, update=update, progress=False, batch_size=batch, group_envs=group)
         d = derived(cfg, arch, spec.task)
         params = stage_parameters(net, stage)
         opt = torch.optim.RMSprop(params, lr=d.lr, alpha=0.9)
         stream = BatchStream(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt,
-                                                seed=1))
-        val = list(TrajectorySegments(data, "val", spec.task, batch_size=batch, shuffle=False))
-        curve = [(0.0, 0, evaluate(net, val, stage, cfg, spec.task)["loss"])]
-        clock, next_eval, batches = 0.0, every_s, 0
+                                                seed=1, group_envs=group))
+        val = list(TrajectorySegments(data, "val", spec.task, batch_size=batch, shuffle=False, envs=200))
+        curve = [(0.0, 0, evaluate(net, val, stage, cfg, spec.task)["loss"], 0.0)]
+        clock, wall, next_eval, batches = 0.0, 0.0, every_s, 0
         while clock < minutes * 60:
             b = next(stream.take(1))
             net.train()
-            t0 = time.perf_counter()
+            t0, w0 = time.process_time(), time.perf_counter()
             train_batch(net, b, stage, opt, params, cfg, spec.task)
-            clock += time.perf_counter() - t0
+            clock += time.process_time() - t0
+            wall += time.perf_counter() - w0
             batches += 1
             if clock >= next_eval:
-                curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"]))
+                curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"], wall))
                 next_eval += every_s
-        curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"]))
-        out[update] = curve
+        curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"], wall))
+        out[f"{update}/{'envs' if group else 'random'}"] = curve
+        print(f"{arch} {update:10s} {'whole envs' if group else 'random':10s} val loss by training CPU time: "
+              + ", ".join(f"{t / 60:.1f} min: {v:.4f}" for t, _, v, _ in curve)
+              + f" ({curve[-1][1]} batches, {curve[-1][3] / 60:.1f} wall min)", flush=True)
     return out
 
 
@@ -153,14 +164,20 @@ def main() -> None:
     res: dict = {"threads": a.threads, "workers": a.workers, "cpus": os.cpu_count(), "load_avg": os.getloadavg(),
                  "data": str(a.data), "rates": []}
     rows = [] if a.skip_rates else [("A4", 0, 100), ("B4", 1, 100)]
+    combos = (("trajectory", False), ("trajectory", True), ("segment", True))  # random batches = the old form
     for arch, st, bs in rows:
-        for update in ("trajectory", "segment"):
+        for update, group in combos:
             b = bs if update == "trajectory" else a.segment_batch
-            r = e2e_rate(arch, a.data, a.batches, update, st, b, a.workers)
+            r = e2e_rate(arch, a.data, a.batches, update, st, b, a.workers, group)
             res["rates"].append(r)
-            print(f"{arch} e2e {update:10s} stage {r['stage']:8s}: {r['traj_per_s']:7.1f} traj/s "
+            print(f"{arch} e2e {update:10s} {'whole envs' if group else 'random':10s} stage {r['stage']:8s}: "
+                  f"{r['traj_per_s']:7.1f} traj/s wall, {r['traj_per_cpu_s']:7.1f} per CPU s "
                   f"({r['s_per_batch']:.2f} s/batch of {b}, {r['updates_per_batch']:.1f} updates); loader alone "
                   f"{r['loader_traj_per_s']:.0f} traj/s = {100 * r['loader_share']:.1f} % of the step", flush=True)
+        old = next(x for x in res["rates"] if x["arch"] == arch and x["update"] == "trajectory" and not x["group_envs"])
+        new = next(x for x in res["rates"] if x["arch"] == arch and x["update"] == "trajectory" and x["group_envs"])
+        print(f"{arch}: whole-env batches {new['traj_per_cpu_s'] / old['traj_per_cpu_s']:.2f}x the random batches' "
+              f"trajectories per CPU second (one update per batch)", flush=True)
     for arch in () if a.skip_rates else ("A1", "B3"):
         for r in independent_rate(arch, a.data, a.batches, 256, a.workers):
             res["rates"].append(r)
@@ -177,23 +194,24 @@ def main() -> None:
     res["epoch"] = {}
     for arch, st, _ in rows:
         vs, vt = val_seconds(arch, a.data, st, 100)
-        for update in ("trajectory", "segment"):
-            r = next(x for x in res["rates"] if x["arch"] == arch and x.get("update") == update)
+        for update, group in combos:
+            r = next(x for x in res["rates"] if x["arch"] == arch and x.get("update") == update
+                     and x.get("group_envs") == group)
             epoch = 100 * 100 / r["traj_per_s"] + vs * 1000 / vt  # 100 batches of 100 trajectories
-            res["epoch"][f"{arch}/{update}"] = epoch
-            print(f"{arch} {update}: one epoch (100 batches + val on 1,000 trajectories) ~ {epoch / 60:.1f} min; "
+            key = f"{update}/{'envs' if group else 'random'}"
+            res["epoch"][f"{arch}/{key}"] = epoch
+            print(f"{arch} {key}: one epoch (100 batches + val on 1,000 trajectories) ~ {epoch / 60:.1f} min; "
                   f"early stop needs >= 41 epochs per stage", flush=True)
     if a.minutes > 0:
         res["race"] = {}
         for arch in a.race_rows.split(","):
             race = schedule_race(arch, a.data, a.minutes, 100, every_s=a.minutes * 60 / 6)
             res["race"][arch] = race
-            for upd, curve in race.items():
-                pts = ", ".join(f"{t / 60:.1f} min: {v:.4f}" for t, _, v in curve)
-                print(f"{arch} {upd:10s} val loss by training wall time: {pts} ({curve[-1][1]} batches)", flush=True)
-            seg, traj = race["segment"][-1][2], race["trajectory"][-1][2]
-            print(f"{arch}: after {a.minutes} min, val loss segment {seg:.4f} vs trajectory {traj:.4f} "
-                  f"(ratio trajectory/segment {traj / seg:.3f})", flush=True)
+            final = {k: c[-1][2] for k, c in race.items()}
+            best = min(final, key=final.get)
+            print(f"{arch}: after {a.minutes} CPU min, val loss " + ", ".join(f"{k} {v:.4f}" for k, v in final.items())
+                  + f"; lowest: {best} (trajectory/envs vs segment/random: "
+                  f"{final['trajectory/envs'] / final['segment/random']:.3f})", flush=True)
     if a.out:
         a.out.write_text(json.dumps(res, indent=1, default=float))
 

@@ -35,6 +35,8 @@ def train(ctx: typer.Context,
           = _D.workers,
           update: Annotated[str, typer.Option(help="e2e updates: segment (per BPTT segment, the paper's) | trajectory "
                                                    "(per batch)")] = _D.update,
+          group_envs: Annotated[bool, typer.Option("--group-envs/--no-group-envs",
+                                                   help="e2e batches of whole environments (Q once per map)")] = _D.group_envs,
           epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = _D.epoch_batches,
           threads: Annotated[int, typer.Option(help="torch intra-op threads")] = _D.threads,
           progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = _D.progress,
@@ -54,7 +56,7 @@ def train(ctx: typer.Context,
     from dan.training.train import train as run
 
     cfg = TrainConfig(arch=arch, arch_file=arch_file, regime=regime, data=data, out=out, device=device,
-                      max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update,
+                      max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update, group_envs=group_envs,
                       epoch_batches=epoch_batches, threads=threads, progress=progress)
     s = run(cfg)
     if s["already_complete"]:

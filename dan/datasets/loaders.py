@@ -121,9 +121,16 @@ class TrajectorySegments(_ShardStream):
 
     def __init__(self, root: str | Path, split: str = "train", task: str = "B", batch_size: int = 100,
                  segment_len: int | None = None, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
-                 shards_in_memory: int = 2, verify: bool = True, bucket: bool = False, envs: int | None = None):
+                 shards_in_memory: int = 2, verify: bool = True, bucket: bool = False, envs: int | None = None,
+                 group_envs: bool = False):
         super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify, envs)
+        if bucket and group_envs:
+            raise DanError("bucket and group_envs are exclusive (an environment's trajectories differ in length)")
         self.bucket = bucket  # batch trajectories of similar length (less padding; batch order still shuffled)
+        # Keep an environment's trajectories together (shuffled by environment): a batch of 100 then
+        # holds 20 maps instead of ~75, and everything that depends only on the map (Q, T kernels,
+        # Z's map features) is computed once per map.
+        self.group_envs = group_envs
         self.segment_len = segment_len or self.spec.segment_len
         if self.segment_len < 1:
             raise DanError(f"segment_len must be >= 1, got {segment_len}")
@@ -146,6 +153,11 @@ class TrajectorySegments(_ShardStream):
                 pending += self._episodes(self._cache_get(s, self.keys))
             if self.shuffle:
                 pending = [pending[j] for j in rng.permutation(len(pending))]
+            if self.group_envs:  # stable: environments in their shuffled order of first appearance
+                rank: dict[int, int] = {}
+                for ep in pending:
+                    rank.setdefault(int(ep["env"]), len(rank))
+                pending.sort(key=lambda ep: (rank[int(ep["env"])], int(ep["traj"])))
             B = self.batch_size
             n_full = len(pending) // B
             if self.bucket:  # stable sort after the shuffle: ties stay in random order

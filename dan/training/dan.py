@@ -36,6 +36,7 @@ from dan.training.models._grid import goal_channel
 from dan.training.policy import EpisodeContext, _Stepwise, bit_heads
 
 FEATURES = 16   # CNN-f / f-HF / f-LSTM feature size (SPEC §4)
+PER_ROW_FEATURES = ("unstructured",)  # DANState.features kept per row; the others are per distinct map
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,18 @@ class DANState:
         if recurrent_only:
             return out
         return replace(out, q=det(self.q), features={k: v.detach() for k, v in self.features.items()})
+
+    def head(self, k: int) -> "DANState":
+        """The first ``k`` rows (a trainer drops trajectories that have ended, rows sorted by length
+        descending). Map tensors stay whole: rows point into them by ``env_index``/``q_index``."""
+        if k == len(self.env_index):
+            return self
+        row = lambda x: None if x is None else x[:k]  # noqa: E731
+        feats = {name: (v[:k] if name in PER_ROW_FEATURES else v) for name, v in self.features.items()}
+        return replace(self, belief=row(self.belief), lstm=None if self.lstm is None else (self.lstm[0][:k], self.lstm[1][:k]),
+                       q_index=self.q_index[:k], env_index=self.env_index[:k], features=feats, map=self.map[:k],
+                       goal=self.goal[:k], init_belief=self.init_belief[:k], last_action=self.last_action[:k],
+                       sarsop=None if self.sarsop is None else self.sarsop[:k])
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ def imitation(values: Tensor, seg: dict, weight_unexpected: float | None) -> tup
 def train_batch(net, batch: dict, stage, opt, params, cfg, task: str) -> tuple[float, int, int, int]:
     """One batch of trajectories under the configured update schedule; returns (loss sum, real
     steps, correct argmaxes, optimizer updates). Batches stay on the CPU: the DAN moves what it reads."""
+    batch = longest_first(batch)
     ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
     prev_all = shift_actions(batch["action"])
     w = cfg.unexpected_weight
@@ -60,6 +61,11 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str) -> tuple[f
     tot, steps, correct, updates = 0.0, 0, 0, 0
     pending: list[Tensor] = []
     for seg in segments(batch):
+        # Rows are longest first: the trajectories still running are a prefix, and only they
+        # are computed (a batch's mean length is about a third of its longest).
+        alive = int((batch["length"] > seg["t0"]).sum())
+        seg, state = _rows(seg, alive), state.head(alive)
+        prev_all = prev_all[:alive]
         L = seg["mask"].shape[1]
         if not seg["first"]:
             state = state.detach(recurrent_only=True) if cfg.update == "trajectory" else net.refresh(state.detach())
@@ -80,6 +86,24 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str) -> tuple[f
     return tot, steps, correct, updates
 
 
+def longest_first(batch: dict) -> dict:
+    """The batch's trajectories reordered by length, longest first (stable: ties keep their order).
+    The loss is a sum over trajectories, so the order changes nothing but which rows are a prefix."""
+    order = torch.sort(batch["length"], descending=True, stable=True).indices
+    if torch.equal(order, torch.arange(len(order))):
+        return batch
+    return {k: (v[order] if isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == len(order) else v)
+            for k, v in batch.items()}
+
+
+def _rows(seg: dict, k: int) -> dict:
+    """The first ``k`` rows of a segment (every per-row tensor)."""
+    B = seg["mask"].shape[0]
+    if k == B:
+        return seg
+    return {key: (v[:k] if isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == B else v) for key, v in seg.items()}
+
+
 def _update(opt, params, loss: Tensor, clip: float) -> None:
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -89,16 +113,24 @@ def _update(opt, params, loss: Tensor, clip: float) -> None:
 
 @torch.no_grad()
 def evaluate(net, batches, stage, cfg, task: str) -> dict[str, float]:
-    """Validation: each trajectory rolled out whole (equal to its segments: nothing is updated)."""
+    """Validation: each trajectory from its first step to its end; nothing is updated, so the
+    segments (those of training) change nothing but which rows are still computed."""
     net.eval()
     w = cfg.unexpected_weight
     tot, steps, correct = 0.0, 0, 0
     for batch in batches:
+        batch = longest_first(batch)
         ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
         state = net.reset(ctx)
-        values, _ = net.rollout(state, observations(batch, task, stage.observation), shift_actions(batch["action"]))
-        loss_sum, n, ok = imitation(values, batch, w)
-        tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+        prev_all = shift_actions(batch["action"])
+        for seg in segments(batch):  # segments only to drop ended trajectories, as in training
+            alive = int((batch["length"] > seg["t0"]).sum())
+            seg, state, prev_all = _rows(seg, alive), state.head(alive), prev_all[:alive]
+            L = seg["mask"].shape[1]
+            values, state = net.rollout(state, observations(seg, task, stage.observation),
+                                        prev_all[:, seg["t0"]:seg["t0"] + L])
+            loss_sum, n, ok = imitation(values, seg, w)
+            tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
     return {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}
 
 
@@ -119,7 +151,7 @@ def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: in
         params = stage_parameters(net, stage)
         opt = torch.optim.RMSprop(params, lr=d.lr, alpha=cfg.rmsprop_decay, eps=cfg.rmsprop_eps)
         train_ds = TrajectorySegments(cfg.data, "train", task, batch_size=d.batch_size, segment_len=d.bptt,
-                                      seed=cfg.seed * 7919 + index, envs=cfg.envs)
+                                      seed=cfg.seed * 7919 + index, envs=cfg.envs, group_envs=cfg.group_envs)
         val_ds = TrajectorySegments(cfg.data, "val", task, batch_size=d.batch_size, segment_len=d.bptt,
                                     shuffle=False, envs=min(cfg.val_envs, n_envs(cfg.data, "val")))
         # Without images the validation set is small: decode it once per stage.

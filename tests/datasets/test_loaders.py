@@ -150,3 +150,27 @@ def test_envs_limits_both_loaders_to_the_first_environments(sim_dataset):
         assert got == ep["length"][rows & (ep["env"] < n)].sum()
     with pytest.raises(DanError, match="has 3 environments, asked for 4"):
         TrajectorySegments(sim_dataset, "train", "B", envs=4)
+
+
+def test_group_envs_batches_hold_whole_environments(sim_dataset):
+    """group_envs: every trajectory once per pass, each environment's trajectories in one batch,
+    environments in a seeded shuffled order (another epoch, another order)."""
+    def passes(epoch):
+        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=2, seed=4, group_envs=True)
+        ds.set_epoch(epoch)
+        return list(ds)
+    batches = passes(0)
+    seen = [(int(e), int(t)) for b in batches for e, t in zip(b["env"], b["traj"])]
+    plain = [(int(e), int(t)) for b in TrajectorySegments(sim_dataset, "train", "B", batch_size=2, seed=4)
+             for e, t in zip(b["env"], b["traj"])]
+    assert sorted(seen) == sorted(plain) and len(set(seen)) == len(seen)
+    per_env = {e: sum(1 for x, _ in seen if x == e) for e, _ in seen}
+    k = max(per_env.values())
+    assert k > 1
+    for b in batches[:-1]:                        # full batches: whole environments only
+        envs = b["env"].tolist()
+        assert all(envs.count(e) == per_env[e] for e in set(envs))
+    order = lambda bs: [int(e) for b in bs for e in b["env"]]  # noqa: E731
+    assert order(passes(0)) == order(batches) and order(passes(1)) != order(batches)
+    with pytest.raises(DanError, match="exclusive"):
+        TrajectorySegments(sim_dataset, "train", "B", bucket=True, group_envs=True)

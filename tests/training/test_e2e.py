@@ -70,3 +70,65 @@ def test_task_D_weights_unexpected_steps_ten_times():
     weighted, n2, _ = imitation(values, seg, 10.0)
     ln4 = torch.log(torch.tensor(4.0))
     assert n == n2 == 2 and torch.isclose(plain, 2 * ln4) and torch.isclose(weighted, 11 * ln4)
+
+
+def _full_rows_loss(net, batch, stage, task):
+    """The reference: every row through every segment (no reordering, no dropped rows), the
+    recurrent state detached between segments, the losses summed: the trajectory schedule's loss."""
+    from dan.datasets.loaders import segments
+    from dan.training.policy import EpisodeContext, observations, shift_actions
+    ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
+    prev = shift_actions(batch["action"])
+    state, tot, steps = net.reset(ctx), 0.0, 0
+    for seg in segments(batch):
+        if not seg["first"]:
+            state = state.detach(recurrent_only=True)
+        L = seg["mask"].shape[1]
+        values, state = net.rollout(state, observations(seg, task, stage.observation), prev[:, seg["t0"]:seg["t0"] + L])
+        s, n, _ = imitation(values, seg, None)
+        tot, steps = tot + s, steps + int(n)
+    return tot, steps
+
+
+@pytest.mark.parametrize("arch", ["B4", "A4", "U-B"])
+def test_dropping_ended_trajectories_changes_neither_loss_nor_gradient(toy_noimg_dataset, arch):
+    """train_batch sorts rows longest first and computes only the trajectories still running:
+    the same loss and the same gradient as every row through every segment."""
+    from dan.datasets.loaders import TrajectorySegments
+    from dan.training.dan import build
+    from dan.training.e2e import stage_parameters, train_batch
+    torch.manual_seed(0)
+    net = build(arch, seed=0)
+    stage = net.spec.curriculum[-1]
+    params = stage_parameters(net, stage)
+    ds = TrajectorySegments(toy_noimg_dataset, "train", net.spec.task, batch_size=12, seed=3)
+    batch = next(iter(ds))
+    assert len(set(batch["length"].tolist())) > 2, "the test needs trajectories of different lengths"
+    ref, n_ref = _full_rows_loss(net, batch, stage, net.spec.task)
+    (ref / n_ref).backward()
+    g_ref = [p.grad.clone() for p in params]
+    opt = torch.optim.SGD(params, lr=0.0)      # lr 0: the step leaves the weights, the gradient is kept
+    cfg = TrainConfig(arch=arch, update="trajectory", clip_norm=1e9)
+    loss, steps, _, _ = train_batch(net, batch, stage, opt, params, cfg, net.spec.task)
+    assert steps == n_ref and loss == pytest.approx(float(ref), rel=1e-5)
+    for p, g in zip(params, g_ref):
+        assert torch.allclose(p.grad, g, rtol=1e-4, atol=1e-6)
+
+
+def test_validation_with_ended_rows_dropped_equals_whole_rollouts(toy_noimg_dataset):
+    from dan.datasets.loaders import TrajectorySegments
+    from dan.training.dan import build
+    from dan.training.e2e import evaluate
+    from dan.training.policy import EpisodeContext, observations, shift_actions
+    net = build("B4", seed=0)
+    stage = net.spec.curriculum[-1]
+    batches = list(TrajectorySegments(toy_noimg_dataset, "val", "B", batch_size=7, shuffle=False))
+    tot = steps = 0
+    with torch.no_grad():
+        for b in batches:
+            v, _ = net.rollout(net.reset(EpisodeContext.from_batch(b, "B")), observations(b, "B"),
+                               shift_actions(b["action"]))
+            s, n, _ = imitation(v, b, None)
+            tot, steps = tot + float(s), steps + int(n)
+    got = evaluate(net, batches, stage, TrainConfig(arch="B4"), "B")
+    assert got["loss"] == pytest.approx(tot / steps, rel=1e-5)
