@@ -105,7 +105,8 @@ class Run:
         self.rows: list[dict[str, Any]] = []
         self.steps = 0              # optimizer updates so far (all phases)
         self.wall = 0.0             # training wall seconds before this process (resumes add up)
-        self._t_start = time.perf_counter()
+        self.cpu = 0.0              # and CPU seconds of the training process (the clock load does not stretch)
+        self._t_start, self._c_start = time.perf_counter(), time.process_time()
         self._ckpt: dict[str, Any] | None = None
         self.extra: dict[str, Any] = {}  # regime-specific state saved with every checkpoint
 
@@ -115,6 +116,7 @@ class Run:
         ck = load_checkpoint(self.rd.path / LAST, arch=self.arch, model=self.net, kind="last")
         self.net.load_state_dict(ck["model"])
         self.rows, self.steps, self.wall = list(ck["rows"]), int(ck["steps"]), float(ck["wall_s"])
+        self.cpu = float(ck.get("cpu_s", 0.0))
         self.extra = dict(ck.get("extra", {}))
         self._ckpt = ck
         set_rng_state(ck["rng"], self.np_rng)  # the next phase (if this one was done) starts from here
@@ -154,7 +156,8 @@ class Run:
             for g in phase.optimizer.param_groups:
                 g["lr"] = phase.base_lr * es.lr_scale
         row = {"stage": phase.name, "epoch": es.epoch, "step": self.steps, "event": event,
-               "lr": phase.optimizer.param_groups[0]["lr"], "epoch_s": epoch_s, "wall_s": self.wall_s()}
+               "lr": phase.optimizer.param_groups[0]["lr"], "epoch_s": epoch_s, "wall_s": self.wall_s(),
+               "cpu_s": self.cpu_s()}
         row.update({f"train/{k}": v for k, v in train.items()})
         row.update({f"val/{k}": v for k, v in val.items()})
         self.rows.append(row)
@@ -183,7 +186,7 @@ class Run:
                    "phase_done": done, "optimizer": phase.optimizer.state_dict(),
                    "early_stop": phase.stopping.state_dict(), "stream": phase.stream.state_dict(),
                    "best_model": phase.best_state, "rng": rng_state(self.np_rng), "rows": self.rows,
-                   "steps": self.steps, "wall_s": self.wall_s(), "extra": self.extra}
+                   "steps": self.steps, "wall_s": self.wall_s(), "cpu_s": self.cpu_s(), "extra": self.extra}
         save_checkpoint(self.rd.path / LAST, payload, self.arch, kind="last")
         self.rd.write_metrics(self.rows)
 
@@ -204,6 +207,9 @@ class Run:
 
     def wall_s(self) -> float:
         return self.wall + (time.perf_counter() - self._t_start)
+
+    def cpu_s(self) -> float:
+        return self.cpu + (time.process_time() - self._c_start)
 
 
 def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

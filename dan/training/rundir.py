@@ -39,7 +39,7 @@ RUN_FORMAT = "danctl-run"
 
 # metrics.csv columns; losses of models that a row does not train are left empty.
 METRIC_COLUMNS = ("stage", "epoch", "step", "train/loss", "val/loss", "train/acc", "val/acc", "lr", "event",
-                  "epoch_s", "wall_s")
+                  "epoch_s", "wall_s", "cpu_s")
 
 
 def dataset_fingerprint(data: str | Path) -> str:

@@ -77,7 +77,7 @@ def _train(root, out, interrupt_after=None, resume=False, max_epochs=12):
 
 
 def _rows(out):
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(out)]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s", "cpu_s")} for r in read_metrics(out)]
 
 
 @pytest.mark.parametrize("cut", [2, 6, 8])  # 6: right after the first phase stopped

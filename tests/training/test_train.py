@@ -86,7 +86,7 @@ def _run(data, out, resume=False):
 
 
 def _rows(out):
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(out)]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s", "cpu_s")} for r in read_metrics(out)]
 
 
 def test_kill_9_then_resume_equals_an_uninterrupted_run(toy_noimg_dataset, tmp_path):
