@@ -7,25 +7,29 @@ from typing import Annotated
 
 import typer
 
+from dan.eval.config import EvalConfig
+
+_D = EvalConfig()  # every flag's default is the config's (stated once, in dan/eval/config.py; no torch)
+
 
 def eval_cmd(
-    split: Annotated[str, typer.Option(help="split whose fixed episodes are evaluated")] = "test500",
-    run: Annotated[Path | None, typer.Option(help="training run directory (runs/<arch>__<regime>__s<seed>)")] = None,
-    policy: Annotated[str | None, typer.Option(help="reference policy: expert | optimal | stay | random")] = None,
-    task: Annotated[str | None, typer.Option(help="A | B | C | D (with --run: the run's own task)")] = None,
-    envs: Annotated[int, typer.Option(help="evaluate envs 0..N-1 of the split")] = 500,
-    episodes_per_env: Annotated[int, typer.Option(help="fixed episodes 0..K-1 of each env")] = 1,
-    workers: Annotated[int, typer.Option(help="worker processes")] = 1,
-    batch: Annotated[int, typer.Option(help="envs stepped in lockstep per process")] = 50,
-    video: Annotated[int, typer.Option(help="write the first K episodes as MP4 (camera, belief map, action)")] = 0,
+    split: Annotated[str, typer.Option(help="split whose fixed episodes are evaluated")] = _D.split,
+    run: Annotated[Path | None, typer.Option(help="training run directory (runs/<arch>__<regime>__s<seed>)")] = _D.run,
+    policy: Annotated[str | None, typer.Option(help="reference policy: expert | optimal | stay | random")] = _D.policy,
+    task: Annotated[str | None, typer.Option(help="A | B | C | D (with --run: the run's own task)")] = _D.task,
+    envs: Annotated[int, typer.Option(help="evaluate envs 0..N-1 of the split")] = _D.envs,
+    episodes_per_env: Annotated[int, typer.Option(help="fixed episodes 0..K-1 of each env")] = _D.episodes_per_env,
+    workers: Annotated[int, typer.Option(help="worker processes")] = _D.workers,
+    batch: Annotated[int, typer.Option(help="envs stepped in lockstep per process")] = _D.batch,
+    video: Annotated[int, typer.Option(help="write the first K episodes as MP4 (camera, belief map, action)")] = _D.video,
     out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
                                              help="output directory (default <run>/eval_<split> or "
-                                                  "runs/ref_<policy>_<task>/eval_<split>)")] = None,
-    seed: Annotated[int, typer.Option(help="seed of the random policy")] = 0,
-    threads: Annotated[int, typer.Option(help="torch threads per process")] = 1,
+                                                  "runs/ref_<policy>_<task>/eval_<split>)")] = _D.out,
+    seed: Annotated[int, typer.Option(help="seed of the random policy")] = _D.seed,
+    threads: Annotated[int, typer.Option(help="torch threads per process")] = _D.threads,
 ) -> None:
     """Evaluate a trained run or a reference policy in closed loop; per-episode CSV + summary JSON."""
-    from dan.eval.evaluate import EvalConfig, evaluate
+    from dan.eval.evaluate import evaluate
 
     cfg = EvalConfig(split=split, task=task, policy=policy, run=run, envs=envs, episodes_per_env=episodes_per_env,
                      workers=workers, batch=batch, video=video, out=out, seed=seed,

@@ -21,16 +21,18 @@ def train(ctx: typer.Context,
           list_: Annotated[bool, typer.Option("--list", help="print the architectures (id, task, architecture, V, F, P, C)")]
           = False,
           regime: Annotated[str, typer.Option(help="e2e | independent")] = _D.regime,
-          arch: Annotated[str | None, typer.Option(help="architecture id of the table (see --list)")] = None,
-          arch_file: Annotated[Path | None, typer.Option(help="or a JSON/TOML architecture file")] = None,
-          data: Annotated[Path | None, typer.Option(help="dataset directory (danctl gen)")] = None,
+          arch: Annotated[str | None, typer.Option(help="architecture id of the table (see --list)")] = _D.arch,
+          arch_file: Annotated[Path | None, typer.Option(help="or a JSON/TOML architecture file")] = _D.arch_file,
+          data: Annotated[Path | None, typer.Option(help="dataset directory (danctl gen); required")] = None,
           out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
-                                                   help="run directory (default runs/<arch>__<regime>__s<seed>)")] = None,
+                                                   help="run directory (default runs/<arch>__<regime>__s<seed>)")] = _D.out,
           device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _D.device,
-          max_epochs: Annotated[int | None, typer.Option(help="cap on epochs per stage / model (default: early stop)")] = None,
-          envs: Annotated[int | None, typer.Option(help="train on the first N train environments")] = None,
+          max_epochs: Annotated[int | None, typer.Option(help="cap on epochs per stage / model (default: early stop)")]
+          = _D.max_epochs,
+          envs: Annotated[int | None, typer.Option(help="train on the first N train environments")] = _D.envs,
           seed: Annotated[int, typer.Option(help="seed of weights, data order and every RNG")] = _D.seed,
-          resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out from its last checkpoint")] = False,
+          resume: Annotated[bool, typer.Option("--resume", help="continue the run in --out from its last checkpoint")]
+          = _D.resume,
           workers: Annotated[int, typer.Option(help="loader worker processes (fixed per run: part of the data order)")]
           = _D.workers,
           update: Annotated[str, typer.Option(help="e2e updates: segment (per BPTT segment, the paper's) | trajectory "
@@ -52,7 +54,6 @@ def train(ctx: typer.Context,
         raise typer.Exit(0)
     if data is None:
         raise DanError("--data DIR is required (a dataset made by `danctl gen`)")
-    from dan.training.config import TrainConfig
     from dan.training.train import train as run
 
     cfg = TrainConfig(arch=arch, arch_file=arch_file, regime=regime, data=data, out=out, device=device,

@@ -20,9 +20,8 @@ import torch
 from torch import Tensor
 
 from dan.errors import DanError
+from dan.eval.config import REFERENCE_POLICIES
 from dan.sim import MAX_STEPS, N_ACTIONS, STAY
-
-REFERENCE_POLICIES = ("expert", "optimal", "stay", "random")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ import typer.main
 
 import dan
 from dan.cli.main import app
+from tests.conftest import one_error_line
 
 
 def run(*args):
@@ -46,18 +47,65 @@ def test_flags_show_no_value_placeholder(command):
     assert r.returncode == 0 and "<bool>" not in r.stdout and "--help" in r.stdout, r.stdout
 
 
-def test_flag_defaults_are_the_config_defaults():
-    """gen's and expert solve's defaults come from GenConfig / SolverConfig, not retyped."""
-    from dan.datasets import GenConfig
-    from dan.expert import SolverConfig
+# Every command built from a config dataclass: (module, class, {flag parameter: the field it sets,
+# "a.b" inside a nested config}, {parameters that are no field of it}). Any other parameter must be
+# a field of the same name whose default the flag shows unchanged.
+CONFIGS = {
+    ("gen",): ("dan.datasets.config", "GenConfig", {"output": "out", "gap": "solver.epsilon", "solver": "solver.solver"},
+               set()),
+    ("train",): ("dan.training.config", "TrainConfig", {}, {"list_", "data"}),  # --data is required on the CLI
+    ("eval",): ("dan.eval.config", "EvalConfig", {}, set()),
+    # the episode flags pick dan.sim.episode's arguments; SolverConfig holds the solver's
+    ("expert", "solve"): ("dan.expert.trajectory", "SolverConfig", {},
+                          {"split", "index", "episode", "belief", "seed", "expert", "as_json"}),
+}
 
-    cmds = dict(_commands())
-    gen = {p.name: p.default for p in cmds[("gen",)].params}
-    d = GenConfig()
-    assert (gen["envs"], gen["test"], gen["traj_per_env"], gen["shard_envs"], gen["seed"], gen["expert"],
-            gen["images"], gen["d_bounds"], gen["gap"], gen["solver"]) == (
-        d.envs, d.test, d.traj_per_env, d.shard_envs, d.seed, d.expert, d.images, d.d_bounds, d.solver.epsilon,
-        d.solver.solver)
-    solve = {p.name: p.default for p in cmds[("expert", "solve")].params}
-    s = SolverConfig()
-    assert (solve["epsilon"], solve["max_nodes"], solve["solver"]) == (s.epsilon, s.max_nodes, s.solver)
+
+@pytest.mark.parametrize("path", list(CONFIGS), ids=[" ".join(p) for p in CONFIGS])
+def test_flag_defaults_are_the_config_defaults(path):
+    """Each flag's default is read from its config dataclass, never retyped (issue 8, item 6)."""
+    import importlib
+    from functools import reduce
+
+    module, name, renamed, not_fields = CONFIGS[path]
+    config = getattr(importlib.import_module(module), name)()
+    params = {p.name: p.default for p in dict(_commands())[path].params}
+    assert not_fields <= set(params), "a parameter listed as no config field is gone: update CONFIGS"
+    checked = 0
+    for param, default in params.items():
+        if param in not_fields:
+            continue
+        field = renamed.get(param, param)
+        value = reduce(getattr, field.split("."), config)  # AttributeError: a flag with no config field
+        if isinstance(default, str) and not isinstance(value, str):
+            value = str(value)  # a flag that also takes a word (gen --workers auto)
+        assert default == value, f"danctl {' '.join(path)} --{param.replace('_', '-')}: {default!r} != {name}.{field}"
+        checked += 1
+    assert checked >= 3
+
+
+def test_help_imports_no_torch():
+    """Every command's --help (and so each flag default) is read without importing torch."""
+    code = ("import sys\nfrom dan.cli.main import main\n"
+            "for cmd in sys.argv[1:]:\n"
+            "    sys.argv = ['danctl', *cmd.split(), '--help']\n"
+            "    try:\n        main()\n    except SystemExit as e:\n        assert e.code == 0, (cmd, e.code)\n"
+            "print(sorted(m for m in ('torch', 'dan.training.dan', 'dan.eval.evaluate') if m in sys.modules))\n")
+    cmds = [" ".join(p) for p, _ in _commands()]
+    r = subprocess.run([sys.executable, "-c", code, *cmds], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout[-500:]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["check"], "Missing argument"),
+    (["info", "a", "b"], "unexpected extra argument"),
+    (["export", "somewhere"], "Missing option '-o'"),
+    (["show", "env", "--index", "x", "-o", "x.png"], "Invalid value for '--index'"),
+    (["nosuchcommand"], "No such command"),
+    (["expert", "solve", "--epsilon", "abc"], "Invalid value for '--epsilon'"),
+])
+def test_parser_errors_are_one_line(danctl, tmp_path, args, needle):
+    code, out, err = danctl(*args)
+    assert code == 2 and needle in one_error_line(err), err
+    assert out == ""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+from dan.training.archs import ARCHS, format_table
 from dan.training.rundir import read_metrics
 
 
@@ -34,3 +35,13 @@ def test_bad_input_is_one_line_exit_2(toy_noimg_dataset, tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert r.stderr.startswith("danctl: error: ") and needle in r.stderr and r.stderr.count("\n") == 1
         assert not (tmp_path / "x").exists()
+
+
+def test_train_list_prints_the_33_rows():
+    r = subprocess.run([sys.executable, "-m", "dan.cli.main", "train", "--list"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].split() == ["id", "task", "architecture", "V", "F", "P", "C"]
+    assert [ln.split()[0] for ln in lines[1:]] == list(ARCHS)
+    assert r.stdout == format_table()
+    assert "V+DAN(F+P)+C*" in r.stdout and "LSTM (C*: trained alone behind fixed HF, VI)" in r.stdout

@@ -285,43 +285,22 @@ def test_resume_refuses_other_config_and_foreign_dirs(noimg_w1, tmp_path):
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
-    r = _run_cli("gen", "--out", str(foreign), "--envs", "1")
-    assert r.returncode == 2 and r.stderr.startswith("danctl: error: ") and "not a danctl dataset" in r.stderr
-    assert (foreign / "notes.txt").read_text() == "mine"
+    with pytest.raises(DanError, match="not a danctl dataset"):  # the CLI's line: tests/cli/test_gen.py
+        _gen(foreign, images=False)
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"] and (foreign / "notes.txt").read_text() == "mine"
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--envs", "0"], "--envs must be a positive integer"),
-    (["--envs", "-3"], "--envs must be a positive integer"),
-    (["--traj-per-env", "0"], "--traj-per-env must be"),
-    (["--val", "0"], "--val must be"),
-    (["--test", "501"], "at most 500"),
-    (["--expert", "sarsop"], "unknown expert"),
-    (["--workers", "many"], "--workers must be"),
-    (["--solver", "sarsop"], "unknown solver"),
-])
-def test_gen_bad_input(tmp_path, args, needle):
-    r = _run_cli("gen", "--out", str(tmp_path / "d"), *args)
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.strip().startswith("danctl: error:") and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert not (tmp_path / "d").exists()
-
-
-def test_check_info_export_cli(image_dataset, tmp_path):
-    r = _run_cli("check", str(image_dataset))
-    assert r.returncode == 0 and r.stdout.startswith("ok ")
-    r = _run_cli("info", str(image_dataset))
-    assert r.returncode == 0 and "train: 3 envs" in r.stdout
-    out = tmp_path / "c.hdf5"
-    r = _run_cli("export", str(image_dataset), "--format", "hdf5", "--task", "C", "-o", str(out))
-    assert r.returncode == 0, r.stderr
+def test_hdf5_export_carries_the_images(image_dataset, tmp_path):
+    """Tasks C and D export their camera images (the command line: tests/cli/test_data.py)."""
     import h5py
+
+    from dan.datasets.export import export_hdf5
+
+    out = tmp_path / "c.hdf5"
+    res = export_hdf5(image_dataset, out, task="C", progress=False)
     with h5py.File(out, "r") as f:
-        assert f["data/demo_0/obs/image"].shape[1:] == (40, 80, 3)
-    r = _run_cli("export", str(image_dataset), "--format", "csv", "-o", str(out))
-    assert r.returncode == 2 and "unknown export format" in r.stderr
-    r = _run_cli("check", str(tmp_path))
-    assert r.returncode == 2 and "not a danctl dataset" in r.stderr
+        assert f["data/demo_0/obs/image"].shape[1:] == (40, 80, 3) and f["data/demo_0/obs/image"].dtype == np.uint8
+        assert sum(len(f[f"data/demo_{n}/obs/image"]) for n in range(res["demos"])) == res["steps"]
 
 
 def test_disk_full_is_one_line_and_leaves_nothing_half_written(tmp_path):

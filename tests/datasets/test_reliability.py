@@ -1,7 +1,8 @@
 """Issue 9: a dataset from elsewhere, a hostile user's arguments — each case one line, exit 2,
 nothing written, nothing read outside the dataset. One table per kind of input, cases that
 passed before the issue included so they stay so. (The killed-parent and resume cases need the
-real generator: tests/datasets/test_generate.py.)"""
+real generator: tests/datasets/test_generate.py; gen's bad arguments are a command-line table,
+tests/cli/test_gen.py, and the parser's own errors tests/cli/test_main.py.)"""
 
 from __future__ import annotations
 
@@ -205,52 +206,3 @@ def test_export_of_a_sound_dataset_still_matches_the_index(sim_dataset):
             for kind in ("A", "BC", "D"):
                 assert len(ds.shard_rows(split, shard, kind)) > 0
     assert np.isfinite(ds.episodes["discounted_return"]).all()
-
-
-# --- the arguments (items 10, 12, and those that passed before) -----------------------------
-
-GEN_CASES = [
-    (["--envs", "abc"], "Invalid value for '--envs'", True),
-    (["--bogus"], "No such option: --bogus", True),
-    (["--envs", "1.5"], "Invalid value for '--envs'", True),
-    (["--envs", "1000000000000"], "--envs must be at most 100000", True),
-    (["--traj-per-env", "1000000000"], "--traj-per-env must be at most 100", True),
-    (["--seed", str(10**20)], "--seed must be at most 9223372036854775807", True),
-    (["--shard-envs", "1000000"], "--shard-envs must be at most 1000", True),
-    (["--shard-envs", "1000", "--traj-per-env", "10"], "--shard-envs x --traj-per-env must be at most", True),
-    (["--envs", "100000", "--traj-per-env", "20"], "trajectories fit one dataset's index", True),
-    (["--val", str(10**9)], "--val must be at most 100000", True),
-    (["--workers", "100000"], "--workers must be at most", True),
-    (["--gap", "nan"], "--gap must be in (0, 1]", True),
-    (["--gap", "5"], "--gap must be in (0, 1]", True),
-    (["--seed", "-1"], "--seed must be", False),
-    (["--envs", "0"], "--envs must be a positive integer", False),
-    (["--envs", "-3"], "--envs must be a positive integer", False),
-    (["--traj-per-env", "0"], "--traj-per-env must be", False),
-    (["--val", "0"], "--val must be", False),
-    (["--test", "501"], "at most 500", False),
-    (["--expert", "sarsop"], "unknown expert", False),
-    (["--workers", "many"], "--workers must be", False),
-    (["--solver", "sarsop"], "unknown solver", False),
-]
-
-
-@pytest.mark.parametrize("args,needle,new", GEN_CASES, ids=[" ".join(c[0]) for c in GEN_CASES])
-def test_gen_bad_arguments_are_one_line_and_write_nothing(tmp_path, danctl, args, needle, new):
-    code, out, err = danctl("gen", "--out", tmp_path / "d", *args)
-    assert code == 2 and needle in one_error_line(err), err
-    assert not (tmp_path / "d").exists()
-
-
-@pytest.mark.parametrize("args,needle", [
-    (["check"], "Missing argument"),
-    (["info", "a", "b"], "unexpected extra argument"),
-    (["export", "somewhere"], "Missing option '-o'"),
-    (["show", "env", "--index", "x", "-o", "x.png"], "Invalid value for '--index'"),
-    (["nosuchcommand"], "No such command"),
-    (["expert", "solve", "--epsilon", "abc"], "Invalid value for '--epsilon'"),
-])
-def test_parser_errors_are_one_line(danctl, tmp_path, args, needle):
-    code, out, err = danctl(*args)
-    assert code == 2 and needle in one_error_line(err), err
-    assert out == ""

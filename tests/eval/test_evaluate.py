@@ -4,8 +4,6 @@ exactly, results do not depend on workers or batching, bad input writes nothing.
 from __future__ import annotations
 
 import csv
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -123,43 +121,6 @@ def test_video_is_written(tmp_path):
     assert ok and frame.shape[1] > frame.shape[0] > 300
     assert int(v.get(cv2.CAP_PROP_FRAME_COUNT)) == int(rows[0]["steps"]) + 1
     assert sorted(p.name for p in (tmp_path / "ev" / "videos").iterdir()) == ["env000_ep0.mp4", "env000_ep0.png"]
-
-
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "dan.cli.main", *args], capture_output=True, text=True, cwd=cwd)
-
-
-def main_in_process(monkeypatch, capsys, *args):
-    """(exit code, stderr) of ``danctl args`` run in this process (a subprocess costs seconds)."""
-    from dan.cli.main import main
-    monkeypatch.setattr(sys, "argv", ["danctl", *args])
-    with pytest.raises(SystemExit) as e:
-        main()
-    return e.value.code, capsys.readouterr().err
-
-
-@pytest.mark.parametrize("args,needle", [
-    (["--policy", "stay", "--task", "B", "--split", "nope"], "unknown split"),
-    (["--policy", "stay", "--task", "B", "--envs", "0"], "--envs must be in 1..500"),
-    (["--policy", "stay", "--task", "B", "--envs", "501"], "--envs must be in 1..500"),
-    (["--policy", "greedy", "--task", "B"], "unknown policy"),
-    (["--policy", "stay"], "needs --task"),
-    (["--policy", "stay", "--task", "E"], "unknown task"),
-    (["--task", "B"], "exactly one of"),
-    (["--policy", "stay", "--task", "B", "--video", "2", "--envs", "1"], "--video must be in 0..1"),
-])
-def test_bad_input_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, args, needle):
-    monkeypatch.chdir(tmp_path)
-    code, err = main_in_process(monkeypatch, capsys, "eval", *args, "--out", str(tmp_path / "ev"))
-    assert code == 2 and needle in err and err.startswith("danctl: error: ") and err.count("\n") == 1, err
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_cli_writes_summary(tmp_path):
-    r = run_cli("eval", "--policy", "optimal", "--task", "A", "--envs", "3", "--out", str(tmp_path / "ev"))
-    assert r.returncode == 0, r.stderr
-    assert "success 100.0%" in r.stdout
-    assert sorted(p.name for p in (tmp_path / "ev").iterdir()) == ["config.json", "episodes.csv", "summary.json"]
 
 
 def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):

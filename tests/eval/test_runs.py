@@ -1,31 +1,17 @@
-"""Training runs under eval: a real (tiny) trained B4 row evaluates, draws its models, and a bad
-run directory is one line that writes nothing."""
+"""Training runs under eval: a real (tiny) trained B4 row (``b4_run``, tests/conftest.py) evaluates
+deterministically, and a bad run directory is a one-line DanError. (`danctl eval --run` and
+`danctl show run` on it: tests/cli/test_eval.py, tests/cli/test_show_run.py.)"""
 
 from __future__ import annotations
 
 import json
 import shutil
 
-import cv2
 import pytest
 
 from dan.errors import DanError
 from dan.eval.evaluate import EvalConfig, evaluate
 from dan.eval.runs import open_run
-from tests.eval.test_evaluate import main_in_process
-
-pytest.importorskip("dan.training.train", reason="the training stage (danctl train) is not on this branch yet")
-
-
-@pytest.fixture(scope="session")
-def b4_run(gen_dataset, tmp_path_factory):
-    """B4 trained for 2 batches on the fixture dataset by danctl train's library call."""
-    from dan.training.config import TrainConfig
-    from dan.training.train import train
-    out = tmp_path_factory.mktemp("runs") / "B4__e2e__s0"
-    train(TrainConfig(arch="B4", regime="e2e", data=gen_dataset, out=out, max_epochs=1, epoch_batches=2, val_envs=1,
-                      progress=False))
-    return out
 
 
 def test_trained_row_evaluates_deterministically(b4_run, tmp_path):
@@ -37,15 +23,10 @@ def test_trained_row_evaluates_deterministically(b4_run, tmp_path):
     assert "envs" in row["train_scale"]
 
 
-def test_show_run_draws_the_models(b4_run, tmp_path, monkeypatch, capsys):
-    out = tmp_path / "model.png"
-    code, err = main_in_process(monkeypatch, capsys, "show", "run", str(b4_run), "-o", str(out), "--index", "1")
-    assert code == 0, err
-    img = cv2.imread(str(out))
-    assert img is not None and img.shape[0] > 500 and img.shape[1] > 1000
 
 
-def test_bad_runs(b4_run, tmp_path, monkeypatch, capsys):
+def bad_runs(b4_run, tmp_path) -> list[tuple]:
+    """(run directory, the refusal's words) for each way a run directory can be unusable."""
     no_model = tmp_path / "no_model"
     shutil.copytree(b4_run, no_model)
     (no_model / "best.pt").unlink()
@@ -54,14 +35,13 @@ def test_bad_runs(b4_run, tmp_path, monkeypatch, capsys):
     damaged = tmp_path / "damaged"
     shutil.copytree(b4_run, damaged)
     (damaged / "config.json").write_text(json.dumps({"nothing": 1}))
-    for path, needle in ((tmp_path / "nope", "does not exist"), (foreign, "not a training run"),
-                         (damaged, "damaged"), (no_model, "no trained model")):
+    return [(tmp_path / "nope", "does not exist"), (foreign, "not a training run"), (damaged, "damaged"),
+            (no_model, "no trained model")]
+
+
+def test_bad_runs(b4_run, tmp_path):
+    for path, needle in bad_runs(b4_run, tmp_path):
         with pytest.raises(DanError, match=needle):
             open_run(path)
-        code, err = main_in_process(monkeypatch, capsys, "eval", "--run", str(path), "--envs", "2",
-                                    "--out", str(tmp_path / "ev"))
-        assert code == 2 and needle in err and err.count("\n") == 1
-    code, err = main_in_process(monkeypatch, capsys, "eval", "--run", str(b4_run), "--task", "A",
-                                "--out", str(tmp_path / "ev"))
-    assert code == 2 and "B4 is a Task B row" in err and "cannot run Task A" in err
-    assert not (tmp_path / "ev").exists()
+    with pytest.raises(DanError, match="B4 is a Task B row.*cannot run Task A"):
+        open_run(b4_run, "A")

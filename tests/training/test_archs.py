@@ -1,17 +1,15 @@
-"""The 33 rows as data: the paper's table, derived fields, arch files (JSON, TOML) and their errors,
-and ``danctl train --list``."""
+"""The 33 rows as data: the paper's table, derived fields, arch files (JSON, TOML) and their errors
+(``danctl train --list``: tests/cli/test_train.py)."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
 from dan.errors import DanError
 from dan.training import algorithms as alg
-from dan.training.archs import (ARCHS, DEFAULT_TEMPERATURE, ArchSpec, Stage, format_table, get_arch, load_arch_file,
+from dan.training.archs import (ARCHS, DEFAULT_TEMPERATURE, ArchSpec, Stage, get_arch, load_arch_file,
                                 spec_from_dict)
 
 # SPEC §6, cell for cell (id, task, architecture, V, F, P, C).
@@ -159,13 +157,3 @@ def test_specs_are_frozen_and_lookup_fails_in_one_line():
     with pytest.raises(DanError, match="unknown architecture 'Q1'"):
         get_arch("Q1")
     assert isinstance(spec_from_dict({"id": "x", "task": "A", "planner": "vi_short", "joint": "P"}), ArchSpec)
-
-
-def test_train_list_prints_the_33_rows():
-    r = subprocess.run([sys.executable, "-m", "dan.cli.main", "train", "--list"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    lines = r.stdout.splitlines()
-    assert lines[0].split() == ["id", "task", "architecture", "V", "F", "P", "C"]
-    assert [ln.split()[0] for ln in lines[1:]] == list(ARCHS)
-    assert r.stdout == format_table()
-    assert "V+DAN(F+P)+C*" in r.stdout and "LSTM (C*: trained alone behind fixed HF, VI)" in r.stdout

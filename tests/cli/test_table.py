@@ -1,0 +1,28 @@
+"""`danctl table` (dan/cli/table.py): Markdown on stdout, the same rows as CSV with --csv, and
+bad paths as one line. (How rows are merged: tests/eval/test_table.py.)"""
+
+from __future__ import annotations
+
+import csv
+
+from dan.eval.evaluate import EvalConfig, evaluate
+from tests.conftest import one_error_line
+
+
+def test_table_prints_markdown_and_writes_csv(tmp_path, danctl):
+    for policy in ("stay", "optimal"):
+        evaluate(EvalConfig(policy=policy, task="B", envs=2, out=tmp_path / "runs" / f"ref_{policy}_B" / "eval_test500"))
+    code, out, err = danctl("table", *sorted((tmp_path / "runs").iterdir()), "--csv", tmp_path / "t.csv")
+    assert code == 0, err
+    rows = [ln for ln in out.splitlines() if ln.startswith("| B ")]
+    assert len(rows) == 2 and "always stay" in out and "| 100.0 [" in out
+    table = list(csv.DictReader(open(tmp_path / "t.csv")))
+    assert sorted(t["id"] for t in table) == ["optimal", "stay"]
+
+
+def test_bad_paths_are_one_line_and_write_nothing(tmp_path, danctl):
+    (tmp_path / "empty").mkdir()
+    for paths, needle in (([tmp_path / "nope"], "does not exist"), ([tmp_path / "empty"], "no eval results")):
+        code, out, err = danctl("table", *paths, "--csv", tmp_path / "t.csv")
+        assert code == 2 and needle in one_error_line(err) and out == ""
+    assert not (tmp_path / "t.csv").exists()
