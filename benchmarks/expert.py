@@ -40,8 +40,7 @@ from tqdm import tqdm  # noqa: E402
 
 from dan.expert import ExpertCache, SolverConfig, expert_trajectory  # noqa: E402
 from dan.expert.setbelief import evaluate_traced, lookahead_chooser, qmdp_chooser, root_classes  # noqa: E402
-from dan.expert.solve import episode  # noqa: E402
-from dan.sim import MAX_STEPS  # noqa: E402
+from dan.sim import MAX_STEPS, probe_episode  # noqa: E402
 
 
 
@@ -62,7 +61,8 @@ def _arrival_stats(arr: np.ndarray) -> tuple[float, float]:
 
 
 def one_env(index: int, kind: str) -> dict:
-    world, mask, _ = episode("test500", index, kind)
+    ep = probe_episode("test500", index, kind)
+    world, mask = ep.world, ep.belief
     members = np.flatnonzero(mask)
     rec = {"index": index, "kind": kind, "b0": int(mask.sum())}
     # Ours (search): solve at b0 on fresh tables, then every member's own trajectory.
@@ -169,7 +169,7 @@ def pomdp_models(nav_worlds: int) -> list[tuple[str, object, Path | None]]:
     import tempfile
 
     from dan.expert.pomdp_io import read_pomdp, write_pomdp
-    from dan.expert.solve import episode, nav_pomdp_model
+    from dan.expert.solve import nav_pomdp_model
     from dan.sim import NavPOMDP
 
     out = []
@@ -180,7 +180,8 @@ def pomdp_models(nav_worlds: int) -> list[tuple[str, object, Path | None]]:
     tmp = Path(tempfile.mkdtemp(prefix="dan-bench-"))
     for i in range(nav_worlds):
         for kind in ("full", "subset"):
-            world, mask, _ = episode("test500", i, kind)
+            ep = probe_episode("test500", i, kind)
+            world, mask = ep.world, ep.belief
             model = nav_pomdp_model(NavPOMDP.from_world(world), mask)
             path = tmp / f"nav{i}_{kind}.pomdp"
             write_pomdp(path, model)
@@ -195,7 +196,7 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
     CPU time to reach 1 % of it, and our policy rolled out from every start of b0."""
     from dan.expert.learned import BeliefPolicy, rollout
     from dan.expert.pointbased import solve_pomdp
-    from dan.expert.solve import episode, solve_env
+    from dan.expert.solve import solve_env
     from dan.sim import GAMMA, NavPOMDP, probe_episode
 
     old_solve = _baseline_cpu() if old else None
@@ -221,9 +222,10 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
         rec["sarsop"] = sar if sar is not None else "skipped: no pomdpsol on PATH"
         if nav:
             i, kind = int(name.split("/")[1].split()[0]), name.split()[-1]
-            world, mask, _ = episode("test500", i, kind)
+            ep = probe_episode("test500", i, kind)
+            world, mask = ep.world, ep.belief
             pomdp = NavPOMDP.from_world(world)
-            ex = solve_env(probe_episode("test500", i, kind))
+            ex = solve_env(ep)
             ref = GAMMA * ex.lower_bound
             rows = sol.trace[sol.trace[:, 2] >= ref - 0.01 * abs(ref)]
             runs = [rollout(BeliefPolicy(m, sol, np.flatnonzero(pomdp.valid)), pomdp, int(s)) for s in np.flatnonzero(mask)]
@@ -257,20 +259,21 @@ def b1_true_models(n_worlds: int, seconds: float) -> dict:
     """The B1/C1 path on the true models of the first test500 worlds: success from every start of
     the episode's b0, beside the set-belief expert's."""
     from dan.expert.learned import rollout, solve_world
-    from dan.expert.solve import episode, solve_env
+    from dan.expert.solve import solve_env
     from dan.sim import NavPOMDP, probe_episode
 
     out = {}
     for i in range(n_worlds):
         for kind in ("full", "subset"):
-            world, mask, _ = episode("test500", i, kind)
+            ep = probe_episode("test500", i, kind)
+            world, mask = ep.world, ep.belief
             p = NavPOMDP.from_world(world)
             c0 = time.process_time()
             pol = solve_world(p.transition_dense(), p.observation_dense(), p.reward_dense(), mask.astype(float),
                               time_limit=seconds)
             cpu = time.process_time() - c0
             runs = [rollout(pol, p, int(s)) for s in np.flatnonzero(mask)]
-            ex = solve_env(probe_episode("test500", i, kind))
+            ex = solve_env(ep)
             cache = ExpertCache(world)
             ex_ok = np.mean([expert_trajectory(world, "BC", mask, int(s), cache=cache).success for s in np.flatnonzero(mask)])
             out[f"{i} {kind}"] = {"cpu_s": cpu, "lower": pol.lower_bound, "upper": pol.upper_bound,

@@ -41,10 +41,10 @@ from gymnasium.vector.utils import batch_space
 from dan.errors import DanError
 from dan.render.settings import CAMERA, CameraSpec, SceneOptions
 from dan.sim import GAMMA, MAX_STEPS, NavBatch, TaskSpec, env_episodes, front_cells, state_xyt, task_spec
-from dan.worldgen import SPLIT_SIZES, World
+from dan.worldgen import GRID, SPLIT_SIZES, World
 
 ENV_ID = "dan/Maze-v0"
-N = 19                     # grid size of every generated world
+N = GRID                   # grid size of every generated world
 IMAGE_SHAPE = CAMERA.image_shape   # the default camera's (dan.render.settings: one CameraSpec)
 # Envs reset() draws from when no index is given and the split has no fixed size (ours: gen's defaults).
 DEFAULT_SPLIT_ENVS = {"train": 10_000, "val": 1_000}

@@ -42,6 +42,7 @@ from dan.eval.reference import reference_policy
 from dan.eval.env import MazeVectorEnv
 from dan.eval.metrics import summarize
 from dan.sim import GAMMA, task_spec
+from dan.worldgen import GRID
 
 CSV_COLUMNS = ("env", "episode", "success", "steps", "collisions", "discounted_return", "unexpected_steps")
 
@@ -135,7 +136,7 @@ def _record(frames, exact, recording, eng, state, actions) -> None:
         image = eng.image[r] if eng.images is not None else None
         text = (f"env {int(eng.index[r])} episode {int(eng.episode[r])}\nbelief: {whose}\n"
                 f"return {eng.ret[r]:.2f}  collisions {int(eng.collisions[r])}")
-        frames[r].append(frame(eng.worlds[r], int(eng.state[r]), image, belief.reshape(4, 19, 19), a, int(eng.t[r]),
+        frames[r].append(frame(eng.worlds[r], int(eng.state[r]), image, belief.reshape(4, GRID, GRID), a, int(eng.t[r]),
                                text))
         if a is not None and held is None:
             nxt = int(eng.batch.next_state[r, eng.state[r], a])

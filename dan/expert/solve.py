@@ -4,23 +4,13 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from dan.expert.pomdp_io import PomdpModel, write_pomdp
 from dan.expert.trajectory import Expert, ExpertCache, SolverConfig, expert_trajectory
-from dan.sim import ACTION_NAMES, GAMMA, N_ACTIONS, N_OBS, Episode, NavPOMDP, probe_episode, state_xyt
-from dan.worldgen import HEADINGS, World
-
-BeliefKind = Literal["full", "subset"]
-
-
-def episode(split: str, index: int, belief: BeliefKind = "full", root_seed: int = 0) -> tuple[World, np.ndarray, int]:
-    """(world, mask, start) of ``dan.sim.probe_episode``: kept for ``benchmarks/expert.py``.
-    Episodes are drawn only in :mod:`dan.sim.episodes`; new code calls it directly."""
-    ep = probe_episode(split, index, belief, root_seed)
-    return ep.world, ep.belief, ep.start
+from dan.sim import ACTION_NAMES, GAMMA, N_ACTIONS, N_OBS, Episode, NavPOMDP, state_xyt
+from dan.worldgen import HEADINGS
 
 
 @dataclass(frozen=True)

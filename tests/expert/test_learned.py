@@ -8,12 +8,13 @@ import pytest
 
 from dan.errors import DanError
 from dan.expert.learned import observe_first_model, rollout, solve_world
-from dan.expert.solve import episode, solve_env
+from dan.expert.solve import solve_env
 from dan.sim import NavPOMDP, probe_episode
 
 
 def _true_models(index: int, kind: str):
-    world, mask, start = episode("test500", index, kind)
+    ep = probe_episode("test500", index, kind)
+    world, mask, start = ep.world, ep.belief, ep.start
     p = NavPOMDP.from_world(world)
     return p, mask, p.transition_dense(), p.observation_dense(), p.reward_dense()
 

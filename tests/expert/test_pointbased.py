@@ -169,13 +169,14 @@ def _nav_check(index: int, kind: str, seconds: float) -> None:
     within ``seconds`` of CPU, and the policy, filtering with its own belief over the exported
     model, reaches the goal from every start of b0 with the value it promised."""
     from dan.expert.learned import rollout
-    from dan.expert.solve import episode, nav_pomdp_model, solve_env
+    from dan.expert.solve import nav_pomdp_model, solve_env
     from dan.sim import GAMMA, NavPOMDP, probe_episode
 
-    world, mask, _ = episode("test500", index, kind)
+    ep = probe_episode("test500", index, kind)
+    world, mask = ep.world, ep.belief
     pomdp = NavPOMDP.from_world(world)
     model = nav_pomdp_model(pomdp, mask)
-    expert = solve_env(probe_episode("test500", index, kind))
+    expert = solve_env(ep)
     sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0, time_limit=seconds, clock="cpu",
                       epsilon=1e-3)
     ref = GAMMA * expert.lower_bound                        # the exported model's value is γ x ours

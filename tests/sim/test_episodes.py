@@ -95,3 +95,10 @@ def test_no_second_episode_stream():
     assert _calls("split_seed") <= {"dan/worldgen/splits.py", "dan/sim/episodes.py"}
     assert _calls("SPLITS") <= {"dan/worldgen/splits.py"}
     assert _calls("sample_initial_belief") <= {"dan/sim/episodes.py"}
+    # ... and no second door to them: no wrapper of the episode functions elsewhere (issue 8 found
+    # dan.expert.solve.episode re-packing probe_episode; its users now call dan.sim directly).
+    wrappers = [f"{path.relative_to(DAN.parent)}:{node.name}" for path in DAN.rglob("*.py")
+                for node in ast.parse(path.read_text()).body  # module-level functions
+                if isinstance(node, ast.FunctionDef) and node.name in {"episode", "probe_episode", "env_episodes"}
+                and str(path.relative_to(DAN.parent)) != "dan/sim/episodes.py"]
+    assert wrappers == []

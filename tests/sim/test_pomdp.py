@@ -123,7 +123,8 @@ def test_goal_distance_is_the_shortest_path(pomdps):
 
 
 def test_domain_constants_are_defined_once():
-    """−0.1, −10, +20, 0.99 and the heading letters live in dan.sim / dan.worldgen only."""
+    """−0.1, −10, +20, 0.99, the heading letters, the 238-step limit and the grid's size (19, 361
+    cells, 1444 states) live in dan.sim / dan.worldgen only: the learning half imports them too."""
     import ast
     from pathlib import Path
 
@@ -140,4 +141,31 @@ def test_domain_constants_are_defined_once():
                     found.append(f"{rel}:{node.lineno}")
             elif isinstance(node, ast.Constant) and (node.value in (0.99, "ENWS") and not isinstance(node.value, bool)):
                 found.append(f"{rel}:{node.lineno}")
+            elif isinstance(node, ast.Constant) and type(node.value) is int and node.value in (19, 238, 361, 1444):
+                found.append(f"{rel}:{node.lineno}")
+    assert found == []
+
+
+def test_no_module_redefines_a_domain_constant():
+    """dan.sim's and dan.worldgen's constants (N_ACTIONS, N_OBS, GAMMA, MAX_STEPS, R_*, the action
+    ids, GRID, ...) are imported where they are used, never assigned again under their name."""
+    import ast
+    from pathlib import Path
+
+    import dan.sim
+    import dan.worldgen
+
+    names = {n for mod in (dan.sim, dan.worldgen) for n in dir(mod)
+             if n.isupper() and isinstance(getattr(mod, n), (int, float, str, tuple))}
+    assert {"N_ACTIONS", "N_OBS", "GAMMA", "MAX_STEPS", "R_STEP", "STAY", "GRID"} <= names
+    dan_root = Path(__file__).resolve().parents[2] / "dan"
+    found = []
+    for path in dan_root.rglob("*.py"):
+        rel = str(path.relative_to(dan_root.parent))
+        if rel.startswith(("dan/sim/", "dan/worldgen/")):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(
+                node, (ast.AnnAssign, ast.AugAssign)) else []
+            found += [f"{rel}:{node.lineno} {t.id}" for t in targets if isinstance(t, ast.Name) and t.id in names]
     assert found == []

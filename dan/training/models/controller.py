@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-N_ACTIONS = 4
+from dan.sim import N_ACTIONS
 
 
 def last_action_onehot(action: Tensor) -> Tensor:

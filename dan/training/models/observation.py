@@ -27,9 +27,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dan.sim import N_OBS
 from dan.training.models._grid import map_input
 
-N_OBS = 8
 # (8, 3) the bits of each packed observation o = 4·fl + 2·f + fr
 OBS_BITS = torch.tensor([[(o >> 2) & 1, (o >> 1) & 1, o & 1] for o in range(N_OBS)], dtype=torch.float32)
 

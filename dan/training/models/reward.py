@@ -10,9 +10,8 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from dan.sim import N_ACTIONS
 from dan.training.models._grid import map_input
-
-N_ACTIONS = 4
 
 
 class RewardModel(nn.Module):

@@ -17,9 +17,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from dan.sim import N_ACTIONS
 from dan.training.models._grid import map_input
-
-N_ACTIONS = 4
 
 
 def _rotation_index() -> Tensor:

@@ -19,16 +19,17 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from dan.sim import N_ACTIONS
 from dan.training.models._grid import goal_channel
 from dan.training.models.controller import last_action_onehot
+from dan.worldgen import GRID
 
-N_ACTIONS = 4
 MAP_OUT = 8  # channels of the flattened map encoding (ours)
 
 
 class UnstructuredNet(nn.Module):
     def __init__(self, obs: Literal["state", "bits", "features"], obs_dim: int = 3, n_conv: int = 3,
-                 lstm: int = 256, hidden: int = 512, channels: int = 256, n: int = 19):
+                 lstm: int = 256, hidden: int = 512, channels: int = 256, n: int = GRID):
         super().__init__()
         if obs not in ("state", "bits", "features"):
             raise ValueError(f"obs must be state, bits or features, got {obs!r}")
