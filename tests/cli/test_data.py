@@ -18,7 +18,7 @@ def test_check_info_export_cli(toy_noimg_dataset, tmp_path, danctl):
     code, out, _ = danctl("info", toy_noimg_dataset)
     assert code == 0 and "train: 6 envs" in out
     code, out, _ = danctl("info", toy_noimg_dataset, "--json")
-    assert code == 0 and json.loads(out)["splits"]["train"]["n_envs"] == 6
+    assert code == 0 and json.loads(out)["splits"]["train"]["envs"] == 6
     h5 = tmp_path / "b.hdf5"
     code, out, err = danctl("export", toy_noimg_dataset, "--format", "hdf5", "--task", "B", "-o", h5)
     assert code == 0, err
