@@ -232,6 +232,10 @@ MUTATIONS: list[Mutation] = [
       "collided = np.asarray(collisions)",
       "collision rate = % of episodes with >= 1 collision (not collisions per episode)",
       ("tests/eval/test_metrics.py",)),
+    M(12, "eval-video-belief-walls-bits", "dan/eval/evaluate.py", "nb = nb * ((pomdp.bits_all == bits_all)",
+      "nb = nb * ((pomdp.bits_walls == bits_all)",
+      "the videos' exact Bayes belief is the expert's set-belief (all-obstacle bits)",
+      ("tests/eval/test_evaluate.py::test_exact_belief_of_videos_is_the_experts_set_belief",)),
 ]
 
 

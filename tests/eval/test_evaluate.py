@@ -139,3 +139,28 @@ def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="disk on fire"):
         evaluate(EvalConfig(policy="stay", task="B", envs=4, batch=2, out=tmp_path / "a" / "b" / "ev"))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_exact_belief_of_videos_is_the_experts_set_belief():
+    """The videos' and `show run`'s "exact (true model)" belief is the expert's set-belief update
+    (dan.expert.SetModel, the one definition of that rule), not a variant of it."""
+    from dan.eval.evaluate import exact_belief_update
+    from dan.expert import SetModel
+    from dan.rng import make_rng
+
+    rng = make_rng([7, 1])
+    for index, k in ((0, 0), (3, 1)):
+        ep = episode("test500", index, k)
+        p, s = ep.pomdp, ep.start
+        model = SetModel.build(p, "all")
+        members = model.observe_first(np.flatnonzero(ep.belief), int(p.obs("all")[s]))
+        b = exact_belief_update(p, ep.belief / ep.belief.sum(), None, p.bits_all[s])
+        for t in range(60):
+            counts = np.bincount(members, minlength=p.n_states)
+            np.testing.assert_allclose(b, counts / counts.sum(), atol=1e-12, err_msg=f"step {t}")
+            a = int(rng.choice(4, p=[0.6, 0.15, 0.15, 0.1]))
+            s = int(p.next_state[s, a])
+            if p.is_goal[s]:
+                break
+            members = model.update(members, a, int(p.obs("all")[s]))
+            b = exact_belief_update(p, b, a, p.bits_all[s])
