@@ -42,6 +42,14 @@ def train(ctx: typer.Context,
           epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = _D.epoch_batches,
           threads: Annotated[int, typer.Option(help="torch intra-op threads")] = _D.threads,
           progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = _D.progress,
+          reuse: Annotated[list[str] | None, typer.Option(help="ROW=DIR: the run of a row whose trained part this row "
+                                                             "reuses (D7: D5, D8: D6; default: beside --out)")] = None,
+          search_epochs: Annotated[int, typer.Option(help="unstructured rows: epoch cap of each N x L x D search "
+                                                          "point (0: no search)")] = _D.search_epochs,
+          search_envs: Annotated[int | None, typer.Option(help="unstructured rows: train environments per search "
+                                                               "point (default: as --envs)")] = None,
+          search_grid: Annotated[str | None, typer.Option(help="unstructured rows: N:L:D comma lists, e.g. "
+                                                               "3,4,5:128,256,512:512,1024,2048 (SPEC's)")] = None,
           ) -> None:
     """Train an architecture (--regime e2e|independent --arch ID --data DIR), or list them (--list)."""
     if list_:
@@ -57,11 +65,15 @@ def train(ctx: typer.Context,
     from dan.training.train import train as run
 
     cfg = TrainConfig(arch=arch, arch_file=arch_file, regime=regime, data=data, out=out, device=device,
-                      max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update, group_envs=group_envs,
-                      epoch_batches=epoch_batches, threads=threads, progress=progress)
+                      max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update,
+                      group_envs=group_envs, epoch_batches=epoch_batches, threads=threads, progress=progress,
+                      reuse=tuple(reuse or ()), search_epochs=search_epochs, search_envs=search_envs,
+                      search_grid=search_grid)
     s = run(cfg)
     if s["already_complete"]:
         typer.echo(f"{s['out']}: the run is already complete ({s['epochs']} epochs)")
         return
     typer.echo(f"trained {arch or arch_file} ({regime}) -> {s['out']}: {s['epochs']} epochs, {s['updates']} updates, "
-               f"best val loss {s['best_val_loss']:.4f} ({s['last_stage']}), {s['wall_s'] / 60:.1f} min")
+               f"best val loss {s['best_val_loss']:.4f} ({s['last_stage']}), {s['wall_s'] / 60:.1f} min"
+               + (f"; search chose N={s['search']['n_conv']} L={s['search']['lstm']} D={s['search']['hidden']}"
+                  if "search" in s else ""))

@@ -74,6 +74,12 @@ class TrainConfig:
     ind_lr: float = 1e-3                   # Adam lr of the independently trained models
     vision_l2: float = 1e-4                # L2 weight on the vision CNN's conv layers
     vision_dir: Path | None = None         # shared vision pre-training; None -> runs/vision__<data>__s<seed>
+    # --- reuse of another row's trained part (D7 <- D5's C, D8 <- D6's C*; dan/training/reuse.py) ---
+    reuse: tuple[str, ...] = ()            # "ROW=DIR" run directories of reused rows; default: beside --out
+    # --- the unstructured baselines' N x L x D search (SPEC §4; dan/training/search.py) ----------
+    search_epochs: int = 10                # (ours) epoch cap of each search point ("shorter training"); 0: no search
+    search_envs: int | None = None         # train environments of each search point (None: as --envs)
+    search_grid: str | None = None         # "N:L:D" comma lists, e.g. "3,4:128:512"; None: the spec's (SPEC §4)
 
     def validate(self) -> None:
         if (self.arch is None) == (self.arch_file is None):
@@ -107,6 +113,15 @@ class TrainConfig:
                 raise DanError(f"--{name.replace('_', '-')} must be in (0, 1), got {v!r}")
         if not (isinstance(self.vision_l2, (int, float)) and self.vision_l2 >= 0):
             raise DanError(f"--vision-l2 must be >= 0, got {self.vision_l2!r}")
+        _check_int("search-epochs", self.search_epochs, 0)
+        if self.search_envs is not None:
+            _check_int("search-envs", self.search_envs, 1)
+        if self.search_grid is not None:
+            parse_grid(self.search_grid)
+        if not isinstance(self.reuse, (tuple, list)):
+            raise DanError(f"--reuse must be a list of ROW=DIR, got {self.reuse!r}")
+        for r in self.reuse:
+            parse_reuse(r)
 
     def to_json(self) -> dict[str, Any]:
         """Plain JSON types (paths as strings), for config.json."""
@@ -122,6 +137,8 @@ class TrainConfig:
         for k in ("arch_file", "data", "out", "vision_dir"):
             if kw.get(k) is not None:
                 kw[k] = Path(kw[k])
+        if isinstance(kw.get("reuse"), list):
+            kw["reuse"] = tuple(kw["reuse"])
         return cls(**kw)
 
 
@@ -176,9 +193,31 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     Everything but what only affects speed or the bookkeeping of this invocation.
     """
     d = cfg.to_json()
-    for k in ("resume", "device", "threads", "out", "max_epochs", "progress"):
+    # reuse: where a reused run lives is bookkeeping; what it holds enters the identity as its fingerprint.
+    for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "reuse"):
         d.pop(k)
     return json.loads(json.dumps(d))
+
+
+def parse_reuse(item: str) -> tuple[str, Path]:
+    """``--reuse ROW=DIR`` -> (row id, run directory)."""
+    if not isinstance(item, str) or item.count("=") != 1 or not all(x.strip() for x in item.split("=")):
+        raise DanError(f"--reuse takes ROW=DIR (e.g. D5=runs/D5__independent__s0), got {item!r}")
+    row, path = (x.strip() for x in item.split("="))
+    return row, Path(path)
+
+
+def parse_grid(text: str) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
+    """``--search-grid "N:L:D"`` (each a comma list of positive integers) -> (N values, L values, D values)."""
+    parts = text.split(":") if isinstance(text, str) else []
+    try:
+        out = tuple(tuple(int(x) for x in p.split(",")) for p in parts)
+    except ValueError:
+        out = ()
+    if len(out) != 3 or not all(out) or any(v < 1 for p in out for v in p):
+        raise DanError(f"--search-grid takes N:L:D, each a comma list of positive integers "
+                       f"(e.g. 3,4,5:128,256,512:512,1024,2048), got {text!r}")
+    return out  # type: ignore[return-value]
 
 
 def _positive(v: object) -> bool:

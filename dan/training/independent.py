@@ -119,14 +119,17 @@ def independent_models(net) -> list[tuple[str, str]]:
     spec, models = net.spec, net.models
     todo = []
     pre = spec.pretrained if spec.joint else spec.learned
+    from dan.training.reuse import reused_names
     trained_alone = {name for name in models if net.parts_of[name] & pre and not net.parts_of[name] & spec.joint}
+    trained_alone -= reused_names(net)  # copied from another row's run, never retrained
     for name, kind in (("transition", "T"), ("reward", "R"), ("z", "Z")):
         if name in trained_alone:
             todo.append((kind, kind))
-    unsupported = trained_alone - {"transition", "reward", "z", "vision"}
+    # The C / C* controllers are trained alone by dan.training.controllers, after these.
+    unsupported = trained_alone - {"transition", "reward", "z", "vision", "controller"}
     if unsupported:
         raise DanError(f"architecture {spec.id}: training {', '.join(sorted(unsupported))} alone is not "
-                       f"implemented yet (the C / C* controllers and f-HF's Z)")
+                       f"implemented yet (f-HF's Z, the f-LSTM)")
     return todo
 
 

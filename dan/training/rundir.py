@@ -70,7 +70,7 @@ class RunDir:
     Nothing is written until :meth:`start`.
     """
 
-    def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool):
+    def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool, checkpoint_required: bool = True):
         self.path = Path(path)
         self.identity = json.loads(json.dumps(identity))
         self.resume = resume
@@ -86,7 +86,8 @@ class RunDir:
                 raise DanError(f"--resume: {self.path} holds a run of another configuration "
                                f"({_first_difference(saved.get('identity'), self.identity)}); "
                                f"resume with the same arguments or choose another --out")
-            if not (self.path / LAST).is_file():
+            # (the unstructured search resumes from its points' own checkpoints, before the first of ours)
+            if checkpoint_required and not (self.path / LAST).is_file():
                 raise DanError(f"--resume: {self.path} has no checkpoint yet ({LAST}); start it again "
                                f"without --resume after removing the directory")
         elif existing:
@@ -126,6 +127,14 @@ class RunDir:
         if tensorboard and importlib.util.find_spec("tensorboard") is not None:
             from torch.utils.tensorboard import SummaryWriter
             self.tb = SummaryWriter(str(self.path / TB), purge_step=purge_step)
+
+    def update_record(self, fields: dict[str, Any]) -> None:
+        """Replace fields of config.json's record, atomically (the identity stays): the unstructured
+        search writes the point it chose, which is known only after the run directory started."""
+        doc = self._read_config(self.path / CONFIG)
+        doc.update(json.loads(json.dumps(fields)))
+        doc["identity"] = self.identity
+        write_text_atomic(self.path / CONFIG, json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
     def info(self, msg: str) -> None:
         if self.log is not None:

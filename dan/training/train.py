@@ -1,14 +1,17 @@
 """``train(cfg)``: the one entry of `danctl train` (both regimes, fresh or resumed).
 
-Order: validate the config, the architecture, the regime and the dataset — every refusal
-happens here, before anything is written — then seed, build, open the run directory, load the
-shared vision CNN where the row needs it, run the regime's loop, and mark the run complete.
+Order (:func:`prepare`): validate the config, the architecture, the regime, the dataset and the
+runs a row reuses parts from — every refusal happens here, before anything is written — then
+seed and build; (:func:`execute`) open the run directory, load the shared vision CNN where the
+row needs it, train the independent models, the C / C* controller, the e2e curriculum, and mark
+the run complete. The unstructured baselines first search N x L x D (:mod:`dan.training.search`).
 """
 
 from __future__ import annotations
 
 import platform
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -19,7 +22,7 @@ from dan.rng import seed_everything
 from dan.sim import task_spec
 from dan.training.config import TrainConfig, config_identity, derived, resolve_device
 from dan.training.harness import Run
-from dan.training.rundir import RunDir, dataset_fingerprint, package_version
+from dan.training.rundir import LAST, RunDir, dataset_fingerprint, package_version
 
 
 def load_spec(cfg: TrainConfig):
@@ -56,27 +59,57 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     want = admitted_regime(spec)
     if cfg.regime != want:
         raise DanError(f"architecture {spec.id} ({spec.architecture}) trains with --regime {want}, not {cfg.regime}")
-    if spec.unstructured is not None:
-        raise DanError(f"{spec.id}: the unstructured baselines' N x L x D search is not implemented yet")
-    if spec.reused:
-        reused = ", ".join(f"{p} from {r}" for p, r in spec.reused)
-        raise DanError(f"{spec.id} reuses trained parts of other rows ({reused}); not implemented yet")
+    if spec.unstructured is not None and cfg.search_epochs > 0:
+        from dan.training.search import train_with_search
+        return train_with_search(cfg, spec)
+    return execute(prepare(cfg, spec))
+
+
+@dataclass
+class Prepared:
+    """A run validated and built, nothing written yet (:func:`prepare`); :func:`execute` runs it."""
+
+    cfg: TrainConfig
+    spec: Any
+    d: Any
+    device: torch.device
+    net: torch.nn.Module
+    alone: list
+    needs_vision: bool
+    fingerprint: str
+    record: dict[str, Any]
+    rd: RunDir
+
+
+def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None) -> Prepared:
+    """Every refusal of a run (architecture, dataset, reused runs, --out) and its network; writes nothing.
+    ``search``: the unstructured search's identity (its run directory starts before any checkpoint)."""
     d = derived(cfg, spec.id, spec.task, unstructured=spec.unstructured is not None)
     device = resolve_device(cfg.device)
 
+    from dan.training import reuse
+    from dan.training.controllers import controller_phase
     from dan.training.dan import build
-    from dan.training.independent import independent_models, pretrained_vision, train_independent
+    from dan.training.independent import independent_models
     seed_everything(cfg.seed, cfg.deterministic)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     net = build(spec, seed=cfg.seed).to(device)
     alone = independent_models(net)  # refuses rows whose parts we cannot train alone yet
+    ctrl_phase = controller_phase(net)
     needs_vision = "vision" in net.models and "V" in spec.pretrained
     reader = _check_dataset(cfg, spec, needs_vision)
     fingerprint = dataset_fingerprint(cfg.data)
+    reused = reuse.resolve(cfg, spec, net, d.out, fingerprint)  # refuses a missing or foreign reused run
+    reuse.apply(net, reused)
     identity = {"spec": spec.to_dict(), "config": config_identity(cfg), "derived": d.to_json() | {"out": None},
                 "data_fingerprint": fingerprint}
-    rd = RunDir(d.out, identity, resume=cfg.resume)  # refuses a foreign --out before anything is written
+    if reused:
+        identity["reused"] = {r.part: r.fingerprint for r in reused}
+    if search is not None:
+        identity["search"] = search
+    # refuses a foreign --out before anything is written
+    rd = RunDir(d.out, identity, resume=cfg.resume, checkpoint_required=search is None)
 
     splits = reader.info["splits"]
     record = {
@@ -90,21 +123,35 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                   "epoch_batches": cfg.epoch_batches, "batch_size": d.batch_size},
         "device": str(device), "torch": torch.__version__, "package_version": package_version(),
         "host": platform.node(), "threads": torch.get_num_threads(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "phases": [name for name, _ in alone] + ([st.name for st in spec.curriculum] if spec.joint else []),
+        "phases": [name for name, _ in alone] + ([ctrl_phase] if ctrl_phase else [])
+                  + ([st.name for st in spec.curriculum] if spec.joint else []),
     }
-    rd.start(record)
+    if reused:
+        record["reused"] = [r.record() for r in reused]
+    return Prepared(cfg, spec, d, device, net, alone, needs_vision, fingerprint, record, rd)
+
+
+def execute(p: Prepared, started: bool = False) -> dict[str, Any]:
+    """Run a prepared run: open its directory (unless ``started``), train every phase, mark it complete."""
+    from dan.training.controllers import train_controller
+    from dan.training.independent import pretrained_vision, train_independent
+
+    cfg, spec, net, rd, device, d = p.cfg, p.spec, p.net, p.rd, p.device, p.d
+    if not started:
+        rd.start(p.record)
     rd.info(f"{'resume' if cfg.resume else 'start'} {spec.id} --regime {cfg.regime} on {cfg.data} ({device})")
     run = Run(rd, spec.id, net, cfg.max_epochs)
     try:
-        if cfg.resume:
+        if cfg.resume and (rd.path / LAST).is_file():
             run.load()
             if run.was_complete:
                 rd.info("nothing to do: the run is complete")
                 return _summary(run, d, already=True)
-        if needs_vision:
-            cnn = pretrained_vision(cfg, net, device, fingerprint, log=rd.info)
+        if p.needs_vision:
+            cnn = pretrained_vision(cfg, net, device, p.fingerprint, log=rd.info)
             net.load_pretrained_vision(cnn)
         nxt = train_independent(cfg, spec, net, run, device)
+        nxt = train_controller(cfg, spec, net, run, device, d, first_phase=nxt)
         if spec.joint:
             from dan.training.e2e import train_e2e
             train_e2e(cfg, spec, net, run, device, d, first_phase=nxt)
@@ -122,4 +169,4 @@ def _summary(run: Run, d, already: bool = False) -> dict[str, Any]:
             "best_val_loss": best, "last_stage": last_stage, "already_complete": already}
 
 
-__all__ = ["train", "load_spec", "admitted_regime"]
+__all__ = ["train", "prepare", "execute", "Prepared", "load_spec", "admitted_regime"]

@@ -1,0 +1,160 @@
+"""LSTM controllers trained alone (SPEC §5, rows D5 and D6): *C* and *C**.
+
+Both are trained by the imitation loss (NLL of the expert action at every step, Task D's
+unexpected steps x10, as in the e2e regime), the rest of the row fixed, with the e2e regime's
+optimiser (RMSProp, the task's lr and batch, truncated BPTT over consecutive segments from each
+trajectory's first step, the LSTM state carried detached) and its own early stop: one phase,
+after the row's independently trained T, R and Z.
+
+- **C** (``control_training = "fully_observed"``): the robot's state is known. (ours) The
+  controller's planner input is the row's own independently trained VI (on the task's partial,
+  walls-only map) read at the **true state**, Q(s_t, ·); no filter runs.
+- **C*** (``"behind_fixed"``): the controller sits behind the row's fixed, independently trained
+  HF (HF-bel from the episode's initial belief) and VI — the composed row, with only the
+  controller's weights trained.
+
+(ours) Both read the ground-truth bits while trained (walls-only for the filter, all-obstacles
+for the controller): vision is trained alone on those bits and joins only when the row is
+composed. Q is computed once per batch without gradients (nothing it depends on is trained here).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from dan.datasets.loaders import TrajectorySegments, segments
+from dan.errors import DanError
+from dan.training.harness import BatchStream, Phase, Run
+from dan.training.policy import EpisodeContext, observations, shift_actions
+
+PHASE_NAMES = {"fully_observed": "C", "behind_fixed": "C*"}
+
+
+def controller_phase(net) -> str | None:
+    """The phase name ("C" or "C*") when ``net``'s row trains its LSTM controller alone, else None
+    (a controller inside DAN(...), a reused one, SM or none)."""
+    from dan.training.reuse import reused_names
+
+    spec = net.spec
+    names = [k for k in ("controller", "controller_f") if k in net.models]
+    if not names or "C" in spec.joint or "C" not in (spec.pretrained if spec.joint else spec.learned):
+        return None
+    if set(names) <= reused_names(net):
+        return None
+    if "controller_f" in names:
+        raise DanError(f"architecture {spec.id}: training the f-LSTM controller alone is not implemented "
+                       f"(it reads CNN-f features; train it inside DAN(...))")
+    return PHASE_NAMES[spec.control_training]
+
+
+def controller_values(net, state, seg: dict, prev: Tensor, fully_observed: bool):
+    """The controller's action values over a segment (B, L, 4) and the next state."""
+    obs = observations(seg, net.spec.task, "bits")
+    if not fully_observed:
+        return net.rollout(state, obs, prev)
+    dev = net.device
+    q = state.q[state.q_index].flatten(2)                                   # (B, A, S)
+    s = seg["state"].to(dev).long()                                          # (B, L) the true states
+    v = q.gather(2, s.unsqueeze(1).expand(-1, q.shape[1], -1)).transpose(1, 2)
+    values, lstm = net.models["controller"].rollout(obs[..., net.ctrl_head, :].to(dev), v, prev.to(dev).long(),
+                                                   state.lstm)
+    return values, replace(state, lstm=lstm, last_action=prev[:, -1].to(dev).long(), t=state.t + prev.shape[1])
+
+
+def controller_batch(net, batch: dict, fully_observed: bool, opt, params, cfg) -> tuple[float, int, int, int]:
+    """One batch of whole trajectories: (loss sum, real steps, correct argmaxes, updates)."""
+    from dan.training.e2e import imitation
+
+    with torch.no_grad():
+        state = net.reset(EpisodeContext.from_batch(batch, net.spec.task))
+    prev_all = shift_actions(batch["action"])
+    tot, steps, correct, updates = 0.0, 0, 0, 0
+    pending: list[Tensor] = []
+    for seg in segments(batch):
+        L = seg["mask"].shape[1]
+        if not seg["first"]:
+            state = state.detach(recurrent_only=True)
+        values, state = controller_values(net, state, seg, prev_all[:, seg["t0"]:seg["t0"] + L], fully_observed)
+        loss_sum, n, ok = imitation(values, seg, cfg.unexpected_weight)
+        tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+        if cfg.update == "segment":
+            if int(n):
+                _update(opt, params, loss_sum / n, cfg.clip_norm)
+                updates += 1
+        else:
+            pending.append(loss_sum)
+    if cfg.update == "trajectory" and pending:
+        _update(opt, params, torch.stack(pending).sum() / max(steps, 1), cfg.clip_norm)
+        updates += 1
+    return tot, steps, correct, updates
+
+
+def _update(opt, params, loss: Tensor, clip: float) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+
+
+@torch.no_grad()
+def evaluate_controller(net, batches, fully_observed: bool, cfg) -> dict[str, float]:
+    from dan.training.e2e import imitation
+
+    net.eval()
+    tot, steps, correct = 0.0, 0, 0
+    for batch in batches:
+        state = net.reset(EpisodeContext.from_batch(batch, net.spec.task))
+        values, _ = controller_values(net, state, batch, shift_actions(batch["action"]), fully_observed)
+        loss_sum, n, ok = imitation(values, batch, cfg.unexpected_weight)
+        tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+    return {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}
+
+
+def train_controller(cfg, spec, net, run: Run, device: torch.device, d, first_phase: int) -> int:
+    """The C / C* phase of ``spec`` (if it has one) to its own early stop; returns the next phase index."""
+    from dan.training.independent import early_stopping, n_envs
+
+    name = controller_phase(net)
+    if name is None:
+        return first_phase
+    index = first_phase
+    if run.phase_finished(index):
+        return index + 1
+    fully = spec.control_training == "fully_observed"
+    ctrl = net.models["controller"]
+    flags = {k: p.requires_grad for k, p in net.named_parameters()}
+    net.requires_grad_(False)          # everything but the controller is fixed
+    ctrl.requires_grad_(True)
+    params = list(ctrl.parameters())
+    opt = torch.optim.RMSprop(params, lr=d.lr, alpha=cfg.rmsprop_decay, eps=cfg.rmsprop_eps)
+    train_ds = TrajectorySegments(cfg.data, "train", spec.task, batch_size=d.batch_size, segment_len=d.bptt,
+                                  seed=cfg.seed * 7919 + index, envs=cfg.envs)
+    val = list(TrajectorySegments(cfg.data, "val", spec.task, batch_size=d.batch_size, segment_len=d.bptt,
+                                  shuffle=False, envs=min(cfg.val_envs, n_envs(cfg.data, "val"))))
+    ph = run.begin(Phase(index, name, opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), d.lr))
+    while run.epochs_left(ph):
+        t0 = time.perf_counter()
+        net.train()
+        tot, steps, correct = 0.0, 0, 0
+        bar = tqdm(ph.stream.take(cfg.epoch_batches), total=cfg.epoch_batches or None, leave=False,
+                   desc=f"{spec.id} {name} epoch {ph.stopping.epoch + 1}", disable=not cfg.progress)
+        for batch in bar:
+            t, n, c, u = controller_batch(net, batch, fully, opt, params, cfg)
+            tot, steps, correct = tot + t, steps + n, correct + c
+            run.steps += u
+            bar.set_postfix(loss=f"{tot / max(steps, 1):.4f}")
+        val_m = evaluate_controller(net, val, fully, cfg)
+        run.end_epoch(ph, {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}, val_m,
+                      time.perf_counter() - t0)
+    for k, p in net.named_parameters():
+        p.requires_grad_(flags[k])
+    return index + 1
+
+
+__all__ = ["controller_phase", "controller_values", "controller_batch", "evaluate_controller", "train_controller",
+           "PHASE_NAMES"]

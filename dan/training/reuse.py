@@ -1,0 +1,140 @@
+"""Parts copied from another row's trained run (``ArchSpec.reused``): D7 <- D5's C, D8 <- D6's C*.
+
+A row that reuses part X of row R finds R's run directory — ``--reuse R=DIR``, or by default
+``<--out's parent>/<R>__<R's regime>__s<seed>`` (the name ``danctl train`` gives R's run beside
+ours) — and copies the weights of every model of part X from R's final ``best.pt``. Everything is
+checked before anything is written, each failure one line: the directory holds a finished run
+(``best.pt`` of the final composed model, written when the run completed) of row R on the same
+dataset, its part X was trained the way this row says (``control_training``: C fully observed,
+C* behind fixed HF and VI), and the checkpoint loads with ``weights_only=True`` and fits our
+models' shapes. The reused run's path and the sha256 of its ``best.pt`` go into config.json; the
+fingerprint is part of the run's identity, so ``--resume`` against a changed reused run is refused.
+
+Reused models are not trained again: the independent regime skips them and the e2e regime keeps
+them frozen (they are outside ``DAN(...)``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dan.errors import DanError
+from dan.training.checkpoint import load_checkpoint
+from dan.training.config import parse_reuse, run_name
+from dan.training.rundir import BEST, CONFIG
+
+# The parts whose reuse this module implements (C1's reuse of B1's SARSOP models is not yet wired).
+SUPPORTED_PARTS = frozenset("C")
+
+
+@dataclass(frozen=True)
+class Reused:
+    """One reused part, validated: where it came from and the weights to copy."""
+
+    part: str
+    row: str
+    path: Path
+    fingerprint: str                     # sha256 of the reused run's best.pt
+    state: dict[str, torch.Tensor]       # keys relative to ``net.models`` ("controller.lstm.weight_ih_l0", ...)
+
+    def record(self) -> dict[str, Any]:
+        return {"part": self.part, "row": self.row, "path": str(self.path.resolve()), "best_sha256": self.fingerprint}
+
+
+def reused_models(net, part: str) -> list[str]:
+    """Names of ``net``'s models that belong to ``part`` (e.g. "C" -> controller, controller_f)."""
+    return [name for name in net.models if part in net.parts_of[name]]
+
+
+def default_dir(row: str, out: Path, seed: int) -> Path:
+    from dan.training.archs import get_arch
+    from dan.training.train import admitted_regime
+    return Path(out).parent / run_name(row, admitted_regime(get_arch(row)), seed)
+
+
+def resolve(cfg, spec, net, out: Path, fingerprint: str) -> list[Reused]:
+    """Find and validate every reused part of ``spec`` (nothing is written)."""
+    given: dict[str, Path] = {}
+    for item in cfg.reuse:
+        row, path = parse_reuse(item)
+        if row in given:
+            raise DanError(f"--reuse names {row} twice")
+        given[row] = path
+    wanted = {row for _, row in spec.reused}
+    extra = sorted(set(given) - wanted)
+    if extra:
+        raise DanError(f"--reuse {extra[0]}=...: {spec.id} reuses nothing from {extra[0]}"
+                       + (f" (it reuses {', '.join(sorted(wanted))})" if wanted else ""))
+    out_list = []
+    for part, row in spec.reused:
+        if part not in SUPPORTED_PARTS:
+            raise DanError(f"{spec.id} reuses {part} from {row}; reusing part {part} is not implemented yet")
+        path = given.get(row) or default_dir(row, out, cfg.seed)
+        out_list.append(_load(spec, net, part, row, path, fingerprint, row in given))
+    return out_list
+
+
+def _load(spec, net, part: str, row: str, path: Path, fingerprint: str, explicit: bool) -> Reused:
+    how = "" if explicit else f" (the default place beside --out; or pass --reuse {row}=DIR)"
+    what = f"{spec.id} reuses {part} from {row}"
+    if not (path / CONFIG).is_file():
+        raise DanError(f"{what}: {path} holds no run{how}; train {row} first")
+    try:
+        rec = json.loads((path / CONFIG).read_text())
+        their = rec["spec"]
+        their_data = rec["data"]["fingerprint"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise DanError(f"{what}: {path / CONFIG} is damaged or not a danctl run config") from None
+    if their.get("id") != row:
+        raise DanError(f"{what}: {path} is a run of {their.get('id')!r}, not {row}")
+    if part == "C":
+        for k in ("control", "control_training"):
+            if their.get(k) != getattr(spec, k):
+                raise DanError(f"{what}: that run's controller has {k} {their.get(k)!r}, {spec.id} needs "
+                               f"{getattr(spec, k)!r}")
+    if their_data != fingerprint:
+        raise DanError(f"{what}: {path} was trained on another dataset (fingerprint {their_data[:12]}, "
+                       f"ours {fingerprint[:12]})")
+    best = path / BEST
+    if not best.is_file():
+        raise DanError(f"{what}: {path} has no {BEST}; finish training {row} first (--resume)")
+    ck = load_checkpoint(best, arch=row, kind="best")  # weights_only: a crafted pickle is refused
+    if ck.get("stage") != "final":
+        raise DanError(f"{what}: {path} is not finished ({BEST} is the best of stage {ck.get('stage')!r}); "
+                       f"finish training {row} first (--resume)")
+    names = reused_models(net, part)
+    state: dict[str, torch.Tensor] = {}
+    model = ck.get("model")
+    if not isinstance(model, dict):
+        raise DanError(f"{best}: checkpoint has no model state")
+    for name in names:
+        prefix = f"models.{name}."
+        sub = {k[len(prefix):]: v for k, v in model.items() if k.startswith(prefix)}
+        mine = net.models[name].state_dict()
+        if set(sub) != set(mine) or any(tuple(sub[k].shape) != tuple(mine[k].shape) for k in mine):
+            raise DanError(f"{what}: {best} has no {name} of the shape {spec.id} needs")
+        state.update({f"{name}.{k}": v for k, v in sub.items()})
+    return Reused(part, row, path, hashlib.sha256(best.read_bytes()).hexdigest(), state)
+
+
+def apply(net, reused: list[Reused]) -> None:
+    """Copy the reused weights into ``net`` and keep them from being trained again."""
+    for r in reused:
+        for name in reused_models(net, r.part):
+            prefix = f"{name}."
+            net.models[name].load_state_dict({k[len(prefix):]: v for k, v in r.state.items() if k.startswith(prefix)})
+            net.models[name].requires_grad_(False)
+
+
+def reused_names(net) -> set[str]:
+    """Models of ``net`` that its spec copies from another row (never trained by this run)."""
+    return {name for part, _ in net.spec.reused for name in reused_models(net, part)}
+
+
+__all__ = ["Reused", "resolve", "apply", "reused_models", "reused_names", "default_dir", "SUPPORTED_PARTS"]
