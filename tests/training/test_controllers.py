@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from dan.datasets.loaders import TrajectorySegments, segments
@@ -77,3 +78,38 @@ def test_D5_D6_train_C_and_C_star_alone_and_D7_D8_reuse_them_frozen(toy_image_da
         from dan.eval.runs import load_policy, open_run
         net = load_policy(open_run(out, task="D"))
         assert torch.equal(net.models["controller"].out.weight, ck[src]["models.controller.out.weight"])
+
+
+def test_C_star_phase_interrupted_and_resumed_equals_uninterrupted(toy_image_dataset, tmp_path, monkeypatch):
+    from dan.training.harness import Run
+    vis = tmp_path / "vision"
+    kw = dict(max_epochs=2, epoch_batches=1)
+    train(_cfg(toy_image_dataset, tmp_path / "ref", "D6", "independent", vis, **kw))
+    end_epoch, calls = Run.end_epoch, []
+
+    def crash_after(self, *a, **k):  # T, R, Z two epochs each, then C*'s first: the checkpoint, then "dies"
+        event = end_epoch(self, *a, **k)
+        calls.append(1)
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+        return event
+
+    monkeypatch.setattr(Run, "end_epoch", crash_after)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(toy_image_dataset, tmp_path / "cut", "D6", "independent", vis, **kw))
+    monkeypatch.setattr(Run, "end_epoch", end_epoch)
+    train(_cfg(toy_image_dataset, tmp_path / "cut", "D6", "independent", vis, resume=True, **kw))
+    rows = [[{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(tmp_path / d)]
+            for d in ("ref", "cut")]
+    assert rows[0] == rows[1] and [r["stage"] for r in rows[0]][-2:] == ["C*", "C*"]
+    a, b = (load_checkpoint(tmp_path / d / "best.pt", arch="D6")["model"] for d in ("ref", "cut"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_rows_with_controllers_need_images(toy_noimg_dataset, tmp_path):
+    from dan.errors import DanError
+    for arch, regime in (("D5", "independent"), ("D6", "independent"), ("U-D", "e2e"), ("U-C", "e2e")):
+        out = tmp_path / arch
+        with pytest.raises(DanError, match=f"has no images .*{arch} .*needs them"):
+            train(_cfg(toy_noimg_dataset, out, arch, regime, tmp_path / "vision"))
+        assert not out.exists() and not (tmp_path / "vision").exists()
