@@ -193,8 +193,11 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     Everything but what only affects speed or the bookkeeping of this invocation.
     """
     d = cfg.to_json()
-    # reuse: where a reused run lives is bookkeeping; what it holds enters the identity as its fingerprint.
-    for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "reuse"):
+    # reuse: where a reused run lives is bookkeeping; what it holds enters the identity as its
+    # fingerprint. search_*: the unstructured search's scale enters as the identity's "search"
+    # (train.prepare); other rows ignore these fields, and runs started before they existed resume.
+    for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "reuse", "search_epochs",
+              "search_envs", "search_grid"):
         d.pop(k)
     return json.loads(json.dumps(d))
 

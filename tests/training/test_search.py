@@ -50,6 +50,8 @@ def test_search_trains_each_point_briefly_then_retrains_the_best(toy_noimg_datas
     net = load_policy(open_run(out, task="B"))
     assert net.models["unstructured"].lstm_size == best["lstm"]
     assert train(_cfg(toy_noimg_dataset, out, resume=True))["already_complete"]
+    with pytest.raises(DanError, match=r"another configuration \(search.grid.lstm"):
+        train(_cfg(toy_noimg_dataset, out, resume=True, search_grid="3:16:32"))
 
 
 @pytest.mark.parametrize("cut", [3, 5])  # inside the second point; inside the final retraining
