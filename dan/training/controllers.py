@@ -68,14 +68,17 @@ def controller_values(net, state, seg: dict, prev: Tensor, fully_observed: bool)
 
 def controller_batch(net, batch: dict, fully_observed: bool, opt, params, cfg) -> tuple[float, int, int, int]:
     """One batch of whole trajectories: (loss sum, real steps, correct argmaxes, updates)."""
-    from dan.training.e2e import imitation
+    from dan.training.e2e import _rows, imitation, longest_first
 
+    batch = longest_first(batch)  # as the e2e loop: only the trajectories still running are computed
     with torch.no_grad():
         state = net.reset(EpisodeContext.from_batch(batch, net.spec.task))
     prev_all = shift_actions(batch["action"])
     tot, steps, correct, updates = 0.0, 0, 0, 0
     pending: list[Tensor] = []
     for seg in segments(batch):
+        alive = int((batch["length"] > seg["t0"]).sum())
+        seg, state, prev_all = _rows(seg, alive), state.head(alive), prev_all[:alive]
         L = seg["mask"].shape[1]
         if not seg["first"]:
             state = state.detach(recurrent_only=True)
@@ -133,7 +136,7 @@ def train_controller(cfg, spec, net, run: Run, device: torch.device, d, first_ph
     params = list(ctrl.parameters())
     opt = torch.optim.RMSprop(params, lr=d.lr, alpha=cfg.rmsprop_decay, eps=cfg.rmsprop_eps)
     train_ds = TrajectorySegments(cfg.data, "train", spec.task, batch_size=d.batch_size, segment_len=d.bptt,
-                                  seed=cfg.seed * 7919 + index, envs=cfg.envs)
+                                  seed=cfg.seed * 7919 + index, envs=cfg.envs, group_envs=cfg.group_envs)
     val = list(TrajectorySegments(cfg.data, "val", spec.task, batch_size=d.batch_size, segment_len=d.bptt,
                                   shuffle=False, envs=min(cfg.val_envs, n_envs(cfg.data, "val"))))
     ph = run.begin(Phase(index, name, opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), d.lr))

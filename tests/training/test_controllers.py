@@ -99,7 +99,7 @@ def test_C_star_phase_interrupted_and_resumed_equals_uninterrupted(toy_image_dat
         train(_cfg(toy_image_dataset, tmp_path / "cut", "D6", "independent", vis, **kw))
     monkeypatch.setattr(Run, "end_epoch", end_epoch)
     train(_cfg(toy_image_dataset, tmp_path / "cut", "D6", "independent", vis, resume=True, **kw))
-    rows = [[{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(tmp_path / d)]
+    rows = [[{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s", "cpu_s")} for r in read_metrics(tmp_path / d)]
             for d in ("ref", "cut")]
     assert rows[0] == rows[1] and [r["stage"] for r in rows[0]][-2:] == ["C*", "C*"]
     a, b = (load_checkpoint(tmp_path / d / "best.pt", arch="D6")["model"] for d in ("ref", "cut"))

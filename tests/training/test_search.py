@@ -26,7 +26,7 @@ def _cfg(data, out, **kw):
 
 
 def _rows(out):
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(out)]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s", "cpu_s")} for r in read_metrics(out)]
 
 
 def test_search_trains_each_point_briefly_then_retrains_the_best(toy_noimg_dataset, tmp_path):
@@ -73,7 +73,7 @@ def test_search_interrupted_and_resumed_equals_uninterrupted(toy_noimg_dataset, 
     monkeypatch.setattr(Run, "end_epoch", end_epoch)
     train(_cfg(toy_noimg_dataset, tmp_path / "cut", resume=True, **kw))
     ref, cut_ = (json.loads((tmp_path / d / "search.json").read_text()) for d in ("ref", "cut"))
-    strip = lambda d: [{k: v for k, v in r.items() if k != "wall_s"} for r in d["results"]]  # noqa: E731
+    strip = lambda d: [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in d["results"]]  # noqa: E731
     assert strip(ref) == strip(cut_) and ref["chosen"] == cut_["chosen"]
     assert _rows(tmp_path / "ref") == _rows(tmp_path / "cut")
     a, b = (load_checkpoint(tmp_path / d / "best.pt", arch="U-B")["model"] for d in ("ref", "cut"))
