@@ -43,13 +43,13 @@ def train(ctx: typer.Context,
           threads: Annotated[int, typer.Option(help="torch intra-op threads")] = _D.threads,
           progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = _D.progress,
           reuse: Annotated[list[str] | None, typer.Option(help="ROW=DIR: the run of a row whose trained part this row "
-                                                             "reuses (D7: D5, D8: D6; default: beside --out)")] = None,
+                                                             "reuses (D7: D5, D8: D6; default: beside --out)")] = _D.reuse,
           search_epochs: Annotated[int, typer.Option(help="unstructured rows: epoch cap of each N x L x D search "
                                                           "point (0: no search)")] = _D.search_epochs,
           search_envs: Annotated[int | None, typer.Option(help="unstructured rows: train environments per search "
-                                                               "point (default: as --envs)")] = None,
+                                                               "point (default: as --envs)")] = _D.search_envs,
           search_grid: Annotated[str | None, typer.Option(help="unstructured rows: N:L:D comma lists, e.g. "
-                                                               "3,4,5:128,256,512:512,1024,2048 (SPEC's)")] = None,
+                                                               "3,4,5:128,256,512:512,1024,2048 (SPEC's)")] = _D.search_grid,
           ) -> None:
     """Train an architecture (--regime e2e|independent --arch ID --data DIR), or list them (--list)."""
     if list_:
