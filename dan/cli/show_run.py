@@ -30,6 +30,6 @@ def show_run(
     dataset_episode(split, index, episode)        # a bad split, index or episode fails before any work
     from dan.eval.inspect import model_sheet
     torch.set_num_threads(1)
-    img = model_sheet(load_policy(info), split, index, episode)
+    img = model_sheet(load_policy(info), split, index, episode, camera=info.camera)
     write_image(output, img)
     print(f"wrote {output}: {info.spec.id} on {split}[{index}] episode {episode}, {img.shape[1]} x {img.shape[0]} pixels")

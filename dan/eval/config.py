@@ -10,6 +10,7 @@ from pathlib import Path
 
 from dan.errors import DanError
 from dan.eval.env import check_split
+from dan.render.settings import CameraSpec, SceneOptions
 from dan.sim import MAX_STEPS, task_spec
 
 # The reference rows (dan.eval.reference builds them).
@@ -33,6 +34,8 @@ class EvalConfig:
     seed: int = 0                     # the random policy's seed
     max_steps: int = MAX_STEPS        # step limit (the paper's 238)
     threads: int = 1                  # torch threads per process (ours: more oversubscribe a shared CPU)
+    camera: CameraSpec | None = None  # images' camera; None: a run's dataset's (dan.eval.runs), else the default
+    scene: SceneOptions | None = None # likewise the scene options
 
     def validate(self) -> None:
         size = check_split(self.split)
@@ -72,3 +75,12 @@ class EvalConfig:
 
     def to_json(self) -> dict:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+    def resolved(self) -> "EvalConfig":
+        """The run's task, camera and scene filled in (a bad run directory is one line here)."""
+        if self.run is None:
+            return self
+        from dan.eval.runs import open_run
+        info = open_run(self.run, self.task)
+        return dataclasses.replace(self, task=info.task, camera=self.camera or info.camera,
+                                   scene=self.scene or info.scene)

@@ -13,8 +13,10 @@ The observation is what the task gives the robot (``dan.sim.tasks``), a ``Dict``
 - ``belief`` (4, n, n) float32 ``[θ, y, x]``: the initial belief, uniform over its set (constant
   within an episode, so every observation carries what the robot was given at reset);
 - then by task: ``state`` (Discrete 1444: A), ``bits`` ((3,) int8 front-left, front, front-right
-  occupancy, the task's bit variant: B) or ``image`` ((40, 80, 3) uint8 robot camera, rendered
-  online by ``dan.render.CameraRenderer``: C, D).
+  occupancy, the task's bit variant: B) or ``image`` ((H, W, 3) uint8 robot camera, rendered
+  online by ``dan.render.CameraRenderer``: C, D). The camera is the ``camera`` argument (a
+  ``CameraSpec`` or its dict; default the default 80 x 40 camera): a trained run's eval passes the
+  camera its dataset was rendered with (``dan.eval.runs``).
 
 ``info`` holds ground truth the robot must not use, for reference policies and metrics:
 ``state``, ``bits_all``, ``collided``, ``revealed`` (obstacle cells missing from the robot's map
@@ -45,17 +47,16 @@ from dan.worldgen import GRID, SPLIT_SIZES, World
 
 ENV_ID = "dan/Maze-v0"
 N = GRID                   # grid size of every generated world
-IMAGE_SHAPE = CAMERA.image_shape   # the default camera's (dan.render.settings: one CameraSpec)
 # Envs reset() draws from when no index is given and the split has no fixed size (ours: gen's defaults).
 DEFAULT_SPLIT_ENVS = {"train": 10_000, "val": 1_000}
 DEFAULT_EPISODES_PER_ENV = 5   # what `danctl gen` stores per env by default
 
 
-def observation_space(task: TaskSpec, n: int = N) -> spaces.Dict:
+def observation_space(task: TaskSpec, n: int = N, camera: CameraSpec = CAMERA) -> spaces.Dict:
     """The single-env observation space of ``task`` (see the module docstring)."""
     per_task = {"state": spaces.Discrete(4 * n * n),
                 "bits": spaces.MultiBinary(3),
-                "image": spaces.Box(0, 255, IMAGE_SHAPE, np.uint8)}[task.observation]
+                "image": spaces.Box(0, 255, camera.image_shape, np.uint8)}[task.observation]
     return spaces.Dict({"map": spaces.Box(0, 1, (n, n), np.int8),
                         "goal": spaces.Box(0, n - 1, (2,), np.int64),
                         "belief": spaces.Box(0.0, 1.0, (4, n, n), np.float32),
@@ -70,6 +71,19 @@ def check_split(split: str, root_seed: int = 0) -> int | None:
     if root_seed < 0:
         raise DanError(f"seed must be non-negative, got {root_seed}")
     return SPLIT_SIZES[split]
+
+
+def render_options(camera: CameraSpec | dict | None, scene: SceneOptions | dict | None) -> tuple[CameraSpec, SceneOptions]:
+    """``camera``/``scene`` as given to the env (a spec, its dict as JSON env kwargs hold it, or
+    None for the default), validated."""
+    try:
+        cam = CAMERA if camera is None else camera if isinstance(camera, CameraSpec) else CameraSpec(**camera)
+        sc = SceneOptions() if scene is None else scene if isinstance(scene, SceneOptions) else SceneOptions(**scene)
+    except TypeError as e:
+        raise DanError(f"bad camera or scene options ({e})") from None
+    cam.validate()
+    sc.validate()
+    return cam, sc
 
 
 class ImageSource:
@@ -92,7 +106,7 @@ class ImageSource:
             self._cache.pop(key)
 
     def images(self, worlds: Sequence[World], states: np.ndarray) -> np.ndarray:
-        """(E, 40, 80, 3) uint8: world e's camera at state e, new states rendered world by world."""
+        """(E, H, W, 3) uint8: world e's camera at state e, new states rendered world by world."""
         from dan.render import CameraRenderer  # imported lazily: tasks A and B never need GL
 
         out = np.empty((len(worlds), *self.camera.image_shape), np.uint8)
@@ -122,14 +136,16 @@ class ImageSource:
 class _Engine:
     """E fixed episodes of one task stepped in lockstep (the core of both env forms)."""
 
-    def __init__(self, task: str, split: str, root_seed: int, max_steps: int):
+    def __init__(self, task: str, split: str, root_seed: int, max_steps: int,
+                 camera: CameraSpec = CAMERA, scene: SceneOptions = SceneOptions()):
         self.task = task_spec(task)
         self.split, self.root_seed = split, root_seed
         check_split(split, root_seed)
         if max_steps < 1:
             raise DanError(f"max_steps must be >= 1, got {max_steps}")
         self.max_steps = max_steps
-        self.images = ImageSource() if self.task.observation == "image" else None
+        self.camera = camera
+        self.images = ImageSource(camera, scene) if self.task.observation == "image" else None
         self._env_cache: dict[int, Any] = {}   # env index -> its EnvEpisodes (kept while the env is live)
 
     # --- episodes -----------------------------------------------------------------------
@@ -240,15 +256,18 @@ class MazeEnv(gym.Env):
 
     def __init__(self, task: str = "B", split: str = "test500", root_seed: int = 0, max_steps: int = MAX_STEPS,
                  n_envs: int | None = None, episodes_per_env: int = DEFAULT_EPISODES_PER_ENV,
-                 render_mode: str | None = None):
-        """``n_envs``, ``episodes_per_env``: the range ``reset`` draws from without options."""
+                 render_mode: str | None = None, camera: CameraSpec | dict | None = None,
+                 scene: SceneOptions | dict | None = None):
+        """``n_envs``, ``episodes_per_env``: the range ``reset`` draws from without options;
+        ``camera``, ``scene``: what images are rendered with (default: the default camera)."""
         if render_mode not in (None, "rgb_array"):
             raise DanError(f"unknown render_mode {render_mode!r}; choose rgb_array or None")
-        self._engine = _Engine(task, split, root_seed, max_steps)
+        cam, sc = render_options(camera, scene)
+        self._engine = _Engine(task, split, root_seed, max_steps, cam, sc)
         self.task, self.split = self._engine.task, split
         self.n_envs, self.episodes_per_env = n_envs, episodes_per_env
         self.render_mode = render_mode
-        self.observation_space = observation_space(self.task)
+        self.observation_space = observation_space(self.task, camera=cam)
         self.action_space = spaces.Discrete(4)
         self._loaded = False
 
@@ -308,14 +327,16 @@ class MazeVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int, task: str = "B", split: str = "test500", root_seed: int = 0,
                  max_steps: int = MAX_STEPS, n_envs: int | None = None,
-                 episodes_per_env: int = DEFAULT_EPISODES_PER_ENV):
+                 episodes_per_env: int = DEFAULT_EPISODES_PER_ENV, camera: CameraSpec | dict | None = None,
+                 scene: SceneOptions | dict | None = None):
         if num_envs < 1:
             raise DanError(f"num_envs must be >= 1, got {num_envs}")
-        self._engine = _Engine(task, split, root_seed, max_steps)
+        cam, sc = render_options(camera, scene)
+        self._engine = _Engine(task, split, root_seed, max_steps, cam, sc)
         self.task, self.split = self._engine.task, split
         self.num_envs = num_envs
         self.n_envs, self.episodes_per_env = n_envs, episodes_per_env
-        self.single_observation_space = observation_space(self.task)
+        self.single_observation_space = observation_space(self.task, camera=cam)
         self.single_action_space = spaces.Discrete(4)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)

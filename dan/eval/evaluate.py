@@ -85,7 +85,7 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
     torch.set_num_threads(cfg.threads)
     policy = _build_policy(cfg) if policy is None else policy
     spec = task_spec(cfg.task)
-    env = MazeVectorEnv(len(pairs), cfg.task, cfg.split, max_steps=cfg.max_steps)
+    env = MazeVectorEnv(len(pairs), cfg.task, cfg.split, max_steps=cfg.max_steps, camera=cfg.camera, scene=cfg.scene)
     try:
         idx = np.array([p[0] for p in pairs], np.int64)
         eps = np.array([p[1] for p in pairs], np.int64)
@@ -185,9 +185,7 @@ def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
     """Run the evaluation and publish its files into ``cfg.out_dir()``."""
     cfg.validate()
     if cfg.run is not None:
-        from dan.eval.runs import open_run
-        info = open_run(cfg.run, cfg.task)        # a bad run dir fails before anything is written
-        cfg = dataclasses.replace(cfg, task=info.task)
+        cfg = cfg.resolved()                      # a bad run dir fails before anything is written
         _build_policy(cfg)                        # and so do weights that do not fit the row
     out = cfg.out_dir()
     batches = plan_batches(cfg)

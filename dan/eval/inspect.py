@@ -93,9 +93,11 @@ def _kernel_panel(K: np.ndarray) -> np.ndarray:
     return img
 
 
-def model_sheet(net, split: str = "test500", index: int = 0, k: int = 0, belief_steps: int = 6) -> np.ndarray:
+def model_sheet(net, split: str = "test500", index: int = 0, k: int = 0, belief_steps: int = 6,
+                camera=None) -> np.ndarray:
     """The picture of ``net`` (a built, trained ``dan.training.dan.DAN``) on episode k of env
-    (split, index): learned vs true T, R, Z and the belief over the closed-loop episode."""
+    (split, index): learned vs true T, R, Z and the belief over the closed-loop episode.
+    ``camera``: the run's (``RunInfo.camera``) for image rows; default the default camera."""
     from dan.eval.env import MazeEnv
     from dan.eval.evaluate import exact_belief_update, obs_tensor
     from dan.training.models.transition import HomogeneousTransition
@@ -143,7 +145,7 @@ def model_sheet(net, split: str = "test500", index: int = 0, k: int = 0, belief_
             rows.append(_tile(panels, f"Z(o | s) for o = bits {tuple(int(b) for b in bits)} ({variant})"))
         # belief over the closed-loop episode
         if state.belief is not None:
-            env = MazeEnv(task=task, split=split)
+            env = MazeEnv(task=task, split=split, camera=camera)
             obs, info = env.reset(options={"index": index, "episode": k})
             kind = task_spec(task).observation
             exact = exact_belief_update(p, ep.belief / ep.belief.sum(), None, p.bits_all[ep.start])

@@ -1,7 +1,7 @@
 """Training runs as policies: ``runs/<arch>__<regime>__s<seed>/`` (written by ``danctl train``).
 
-A run directory holds ``config.json`` (the architecture spec, the TrainConfig, the scale) and
-``best.pt`` (the best-validation model). ``open_run`` checks both before anything is loaded, so a
+A run directory holds ``config.json`` (the architecture spec, the TrainConfig, the scale, the
+dataset's camera and scene options) and ``best.pt`` (the best-validation model). ``open_run`` checks both before anything is loaded, so a
 bad directory is one line; ``load_policy`` builds the row's DAN and loads its weights: the DAN
 itself is the policy (``dan.training.policy``).
 """
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dan.errors import DanError
+from dan.render.settings import CameraSpec, SceneOptions
 from dan.sim import task_spec
 
 CONFIG, BEST = "config.json", "best.pt"
@@ -27,6 +28,38 @@ class RunInfo:
     @property
     def task(self) -> str:
         return self.spec.task
+
+    @property
+    def render(self):
+        """The camera and scene options the run's dataset was rendered with
+        (``dan.datasets.schema.RenderSettings``): eval renders and sizes the vision input with them."""
+        return run_render_settings(self.record)
+
+    @property
+    def camera(self) -> CameraSpec:
+        return self.render.camera
+
+    @property
+    def scene(self) -> SceneOptions:
+        return self.render.scene
+
+
+def run_render_settings(record: dict):
+    """From config.json's ``camera``/``scene`` (written by train); for a run that predates them,
+    from its dataset's manifest when it is still there; else the default camera (all datasets
+    before schema v1.1 used it)."""
+    from dan.datasets.schema import RenderSettings, render_settings
+    if isinstance(record.get("camera"), dict):
+        return render_settings({"camera": record["camera"], "scene": record.get("scene")})
+    path = (record.get("data") or {}).get("path")
+    if path:
+        try:
+            info = json.loads((Path(path) / "meta" / "info.json").read_text())
+        except (OSError, ValueError):
+            info = None
+        if isinstance(info, dict):
+            return render_settings(info)
+    return RenderSettings(CameraSpec(), SceneOptions(), recorded=False)
 
 
 def open_run(path: str | Path, task: str | None = None) -> RunInfo:
@@ -49,6 +82,11 @@ def open_run(path: str | Path, task: str | None = None) -> RunInfo:
     except (ValueError, KeyError, TypeError):
         raise DanError(f"{p}/{CONFIG} is damaged (no architecture spec); retrain or pick another run") from None
     spec = spec_from_dict(spec_dict)
+    try:
+        run_render_settings(record)
+    except (DanError, TypeError, AttributeError):
+        raise DanError(f"{p}/{CONFIG} (or its dataset's manifest) has a malformed camera entry; retrain or pick "
+                       f"another run") from None
     if not (p / BEST).is_file():
         raise DanError(f"{p} has no trained model ({BEST}); finish its training with danctl train, or pick another run")
     if task is not None and task != spec.task:
@@ -63,7 +101,7 @@ def load_policy(info: RunInfo):
     from dan.training.checkpoint import load_checkpoint
     from dan.training.dan import build
 
-    net = build(info.spec)
+    net = build(info.spec, camera=info.camera)
     ck = load_checkpoint(info.path / BEST, arch=info.spec.id, model=net, kind="best")
     net.load_state_dict(ck["model"])
     return net.eval()

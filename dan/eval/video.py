@@ -17,7 +17,7 @@ from dan.worldgen import HEADING_DXY, World
 from dan.worldgen.draw import draw_world
 
 MAP_SCALE = 16          # pixels per cell of the top-down map (19 cells -> 304 px)
-CAMERA_ZOOM = 4         # the 80 x 40 image drawn 320 x 160
+PANEL_W = 320           # the camera image drawn this wide (the default 80 x 40 at 4x), aspect kept
 FPS = 4
 
 
@@ -47,14 +47,16 @@ def frame(world: World, state: int, image: np.ndarray | None, belief: np.ndarray
     dx, dy = HEADING_DXY[th] * 0.45 * MAP_SCALE
     cv2.arrowedLine(top, c, (int(c[0] + dx), int(c[1] - dy)), (40, 40, 220), 2, tipLength=0.5)
     cv2.circle(top, c, MAP_SCALE // 6, (40, 40, 220), -1)
-    right_w = 80 * CAMERA_ZOOM
+    right_w = PANEL_W
     panel = np.full((H, right_w, 3), 255, np.uint8)
+    cam_h = 0
     if image is not None:
-        cam = cv2.resize(np.asarray(image)[..., ::-1], (right_w, 40 * CAMERA_ZOOM), interpolation=cv2.INTER_NEAREST)
-        panel[:40 * CAMERA_ZOOM] = cam
+        ih, iw = np.asarray(image).shape[:2]
+        cam_h = min(H // 2, max(1, round(right_w * ih / iw)))
+        panel[:cam_h] = cv2.resize(np.asarray(image)[..., ::-1], (right_w, cam_h), interpolation=cv2.INTER_NEAREST)
     lines = [f"t = {t}", f"action: {ACTION_NAMES[action] if action is not None else '-'}"] + \
         [s for s in text.split("\n") if s]
-    y0 = 40 * CAMERA_ZOOM + 28 if image is not None else 28
+    y0 = cam_h + 28
     for i, line in enumerate(lines):
         cv2.putText(panel, line, (10, y0 + 24 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     return np.ascontiguousarray(np.concatenate([top, panel], axis=1)[..., ::-1])

@@ -27,6 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from dan.errors import DanError
+from dan.render.settings import CAMERA, CameraSpec
 from dan.sim import N_ACTIONS, task_spec
 from dan.training import algorithms as alg
 from dan.training.archs import ArchSpec, get_arch
@@ -402,8 +403,9 @@ def _embed(belief: np.ndarray, policy) -> np.ndarray:
 
 
 # --- the builder ---------------------------------------------------------------------------------
-def build(spec: ArchSpec | str, seed: int | None = None) -> DAN:
-    """The network of ``spec`` (a row id or a spec). ``seed`` fixes the initial weights."""
+def build(spec: ArchSpec | str, seed: int | None = None, camera: CameraSpec | None = None) -> DAN:
+    """The network of ``spec`` (a row id or a spec). ``seed`` fixes the initial weights; ``camera``
+    (the dataset's, from its manifest; default the default camera) sizes the vision input."""
     spec = get_arch(spec) if isinstance(spec, str) else spec
     if not isinstance(spec, ArchSpec):
         raise DanError(f"expected an ArchSpec or a row id, got {type(spec).__name__}")
@@ -417,7 +419,8 @@ def build(spec: ArchSpec | str, seed: int | None = None) -> DAN:
         models[name], parts[name] = module, frozenset(part)
 
     if spec.vision is not None:
-        add("vision", VisionCNN(heads, out=3 if spec.vision == "cnn" else FEATURES), "V")
+        add("vision", VisionCNN(heads, out=3 if spec.vision == "cnn" else FEATURES,
+                                image_shape=(camera or CAMERA).image_shape), "V")
     if spec.unstructured is not None:
         u = spec.unstructured
         kind = {"state": "state", "bits": "bits", "image": "features"}[task_spec(spec.task).observation]

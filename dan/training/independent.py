@@ -231,7 +231,7 @@ def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=prin
     path = vision_dir(cfg, heads, fingerprint)
     torch.manual_seed(cfg.seed)
     from dan.training.models import VisionCNN
-    cnn = VisionCNN(heads, out=3).to(device)
+    cnn = VisionCNN(heads, out=3, image_shape=net.models["vision"].image_shape).to(device)
     holder = nn.Module()
     holder.models = nn.ModuleDict({"vision": cnn})
     arch = f"vision-{'-'.join(heads)}"

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 
 from dan.datasets import DatasetReader
+from dan.datasets.schema import render_settings
 from dan.errors import DanError
 from dan.rng import seed_everything
 from dan.sim import task_spec
@@ -35,8 +36,7 @@ def admitted_regime(spec) -> str:
     return "e2e" if spec.joint else "independent"
 
 
-def _check_dataset(cfg: TrainConfig, spec, needs_vision_training: bool) -> DatasetReader:
-    reader = DatasetReader(cfg.data, verify=False)  # shards are verified by the loaders on first read
+def _check_dataset(reader: DatasetReader, cfg: TrainConfig, spec, needs_vision_training: bool) -> DatasetReader:
     ts = task_spec(spec.task)
     images_needed = any(st.observation == "image" for st in spec.curriculum) if cfg.regime == "e2e" else False
     if images_needed or needs_vision_training:
@@ -94,11 +94,13 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None) -> Pre
     seed_everything(cfg.seed, cfg.deterministic)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
-    net = build(spec, seed=cfg.seed).to(device)
+    reader = DatasetReader(cfg.data, verify=False)  # shards are verified by the loaders on first read
+    render = render_settings(reader.info)           # the dataset's camera sizes the vision input
+    net = build(spec, seed=cfg.seed, camera=render.camera).to(device)
     alone = independent_models(net)  # refuses rows whose parts we cannot train alone yet
     ctrl_phase = controller_phase(net)
     needs_vision = "vision" in net.models and "V" in spec.pretrained
-    reader = _check_dataset(cfg, spec, needs_vision)
+    _check_dataset(reader, cfg, spec, needs_vision)
     fingerprint = dataset_fingerprint(cfg.data)
     reused = reuse.resolve(cfg, spec, net, d.out, fingerprint)  # refuses a missing or foreign reused run
     reuse.apply(net, reused)
@@ -116,6 +118,8 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None) -> Pre
         "spec": spec.to_dict(), "config": cfg.to_json(), "derived": d.to_json(),
         "data": {"path": str(cfg.data.resolve()), "fingerprint": fingerprint,
                  "info_sha256_of": "meta/info.json"},
+        # what eval renders with (dan.eval.runs): the camera and scene of the dataset's images
+        "camera": render.camera.as_dict(), "scene": render.scene.as_dict(),
         "scale": {"train_envs": cfg.envs or int(splits["train"]["n_envs"]),
                   "train_envs_available": int(splits["train"]["n_envs"]),
                   "val_envs": min(cfg.val_envs, int(splits["val"]["n_envs"])),

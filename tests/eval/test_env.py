@@ -42,6 +42,31 @@ def test_observation_carries_what_the_task_gives(task, key):
     env.close()
 
 
+def test_images_come_from_the_camera_given():
+    """A non-default camera (as a spec or as the dict JSON env kwargs hold) sizes the space and
+    renders the images, equal to dan.render's own render of the same states."""
+    from dan.render import render_views
+    from dan.render.settings import CameraSpec
+    cam = CameraSpec(width=48, image_height=24, fovy_deg=80.0)
+    env = gym.make("dan/Maze-v0", task="D", split="test500", camera=cam.as_dict())
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(options={"index": 2, "episode": 0})
+    assert env.observation_space["image"].shape == (24, 48, 3)
+    obs2, *_, info2 = env.step(1)
+    ep = episode("test500", 2, 0)
+    want = render_views(ep.world, np.array([info["state"], info2["state"]]), cam)
+    assert np.array_equal(obs["image"], want[0]) and np.array_equal(obs2["image"], want[1])
+    env.close()
+    vec = MazeVectorEnv(2, task="C", camera=cam)
+    o, _ = vec.reset(options={"index": np.array([2, 3]), "episode": np.array([0, 0])})
+    assert o["image"].shape == (2, 24, 48, 3) and vec.single_observation_space["image"].shape == (24, 48, 3)
+    vec.close()
+    with pytest.raises(DanError, match="camera"):
+        MazeEnv(task="C", camera={"width": 0})
+    with pytest.raises(DanError, match="camera or scene"):
+        MazeEnv(task="C", camera={"lens": 1})
+
+
 def test_stay_is_truncated_at_238_with_the_step_penalty():
     env = MazeEnv(task="B")
     env.reset(options={"index": 0, "episode": 0})

@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import shutil
 
+import cv2
+
 import pytest
 
 from dan.errors import DanError
@@ -45,3 +47,51 @@ def test_bad_runs(b4_run, tmp_path):
             open_run(path)
     with pytest.raises(DanError, match="B4 is a Task B row.*cannot run Task A"):
         open_run(b4_run, "A")
+
+
+SMALL_CAMERA = dict(width=48, image_height=24, fovy_deg=80.0)
+
+
+@pytest.fixture(scope="session")
+def small_camera_run(tmp_path_factory):
+    """C3 trained briefly on a dataset rendered with a non-default 48 x 24 camera."""
+    from dan.datasets import GenConfig, generate
+    from dan.render.settings import CameraSpec
+    from dan.training.config import TrainConfig
+    from dan.training.train import train
+    root = tmp_path_factory.mktemp("cam")
+    generate(GenConfig(envs=1, val=1, test=1, traj_per_env=2, out=root / "ds", images=True, workers=1,
+                       camera=CameraSpec(**SMALL_CAMERA)))
+    out = root / "C3__independent__s0"
+    train(TrainConfig(arch="C3", regime="independent", data=root / "ds", out=out, max_epochs=1, epoch_batches=1,
+                      val_envs=1, ind_batch_size=32, progress=False, vision_dir=root / "vision"))
+    return out
+
+
+def test_a_run_evaluates_with_its_datasets_camera(small_camera_run, tmp_path):
+    """The camera recorded in the dataset's manifest reaches the run, sizes its vision input, and
+    is what eval renders with (the default 80 x 40 camera would not fit the trained CNN)."""
+    from dan.eval.runs import load_policy
+    from dan.render.settings import CameraSpec
+    info = open_run(small_camera_run)
+    assert info.camera == CameraSpec(**SMALL_CAMERA)
+    assert json.loads((small_camera_run / "config.json").read_text())["camera"]["width"] == 48
+    assert load_policy(info).models["vision"].image_shape == (24, 48, 3)
+    res = evaluate(EvalConfig(run=small_camera_run, envs=1, video=1, max_steps=6, out=tmp_path / "ev"))
+    assert res.summary["frames_rendered"] > 0
+    assert json.loads((tmp_path / "ev" / "config.json").read_text())["camera"]["image_height"] == 24
+    assert cv2.imread(str(tmp_path / "ev" / "videos" / "env000_ep0.png")) is not None
+
+
+def test_a_run_without_a_recorded_camera_takes_its_datasets(small_camera_run, tmp_path):
+    """Runs written before train recorded the camera read it from their dataset's manifest."""
+    from dan.render.settings import CameraSpec
+    old = tmp_path / "old"
+    shutil.copytree(small_camera_run, old)
+    rec = json.loads((old / "config.json").read_text())
+    rec.pop("camera"), rec.pop("scene")
+    (old / "config.json").write_text(json.dumps(rec))
+    assert open_run(old).camera == CameraSpec(**SMALL_CAMERA)
+    rec["data"]["path"] = str(tmp_path / "gone")
+    (old / "config.json").write_text(json.dumps(rec))
+    assert open_run(old).camera == CameraSpec()
