@@ -1,29 +1,52 @@
 #!/usr/bin/env bash
-# Set up (if needed) and run the main job at toy scale, printing its results:
-# a small dataset (worlds -> expert trajectories -> rendered images -> verified zarr shards),
-# its check and summary, and pictures of a world and of the camera along a path.
-# then closed-loop evaluation of the reference policies and the results table.
-# Training joins this run when its stage lands.
+# Set up (if needed), then run the main job end to end at toy scale and print its results:
+# a small dataset (worlds -> expert trajectories -> rendered images -> verified zarr shards), a
+# world and the camera along a path past furniture, one Task B row and its DAN twin trained
+# briefly (B3 independent, B4 end to end), both evaluated in closed loop beside the reference
+# policies, and the results table. About 3-5 minutes after setup on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 OUT=${OUT:-out/demo}
-mkdir -p "$OUT"
 DANCTL=.venv/bin/danctl
-"$DANCTL" gen --envs 20 --val 2 --test 10 -o "$OUT/data"
+
+# Toy scale (tests/test_demo_script.py runs these same settings): 20 training envs, a few
+# hundred updates at most, evaluation in the first 10 of the 500 test envs, one episode each.
+GEN_ARGS="--envs 20 --val 2 --test 10"
+TRAIN_B3="--max-epochs 3 --epoch-batches 10"
+TRAIN_B4="--max-epochs 3 --epoch-batches 3 --update trajectory"
+EVAL_ENVS=10
+
+STEP=0
+step() { STEP=$((STEP + 1)); echo; echo "== demo step $STEP/8 ($SECONDS s): $*"; }
+
+rm -rf "$OUT/runs"          # a rerun trains afresh; gen resumes (keeps) a finished dataset
+mkdir -p "$OUT"
+step "generate a toy dataset (20 train, 2 val, the first 10 test500 worlds)"
+"$DANCTL" gen $GEN_ARGS -o "$OUT/data"
+step "verify it and summarise it"
 "$DANCTL" check "$OUT/data"
 "$DANCTL" info "$OUT/data"
-"$DANCTL" show env --split test500 --index 0 -o "$OUT/env_test500_0.png"
-# a path along which furniture comes into view (a desk, a cabinet, a bookshelf)
+step "draw a world, and the robot's camera along a path past furniture (a desk, a cabinet, a bookshelf)"
+"$DANCTL" show env --split test500 --index 2 -o "$OUT/env_test500_2.png"
 "$DANCTL" show views --split test500 --index 2 --start 1,13,E --steps 12 -o "$OUT/views_test500_2.png"
-"$DANCTL" expert solve --split test500 --index 0 --episode 0
-# closed loop in the first 10 test500 envs (toy scale): the reference rows of Task B, then the table
-rm -rf "$OUT/runs"
-"$DANCTL" eval --split test500 --policy expert --task B --envs 10 --out "$OUT/runs/ref_expert_B/eval_test500"
-"$DANCTL" eval --split test500 --policy optimal --task B --envs 10 --out "$OUT/runs/ref_optimal_B/eval_test500"
-"$DANCTL" eval --split test500 --policy stay --task B --envs 10 --out "$OUT/runs/ref_stay_B/eval_test500"
-"$DANCTL" eval --split test500 --policy expert --task D --envs 10 --video 1 --out "$OUT/runs/ref_expert_D/eval_test500"
-echo "toy scale: 10 of the 500 test envs, 1 episode each"
+step "train B3 (filter + planner, each model trained alone; toy: $TRAIN_B3)"
+"$DANCTL" train --regime independent --arch B3 --data "$OUT/data" -o "$OUT/runs/B3__independent__s0" $TRAIN_B3 --no-progress
+step "train B4, its DAN twin, end to end (toy: $TRAIN_B4)"
+"$DANCTL" train --regime e2e --arch B4 --data "$OUT/data" -o "$OUT/runs/B4__e2e__s0" $TRAIN_B4 --no-progress
+step "evaluate both in closed loop in the first $EVAL_ENVS test500 envs (B4 with a video of its own belief)"
+"$DANCTL" eval --run "$OUT/runs/B3__independent__s0" --envs $EVAL_ENVS
+"$DANCTL" eval --run "$OUT/runs/B4__e2e__s0" --envs $EVAL_ENVS --video 1
+step "the reference rows in the same envs (and the Task D expert with the camera, one video)"
+for p in expert optimal stay random; do
+    "$DANCTL" eval --policy $p --task B --envs $EVAL_ENVS -o "$OUT/runs/ref_${p}_B/eval_test500"
+done
+"$DANCTL" eval --policy expert --task D --envs $EVAL_ENVS --video 1 -o "$OUT/runs/ref_expert_D/eval_test500"
+step "the results table"
+echo "TOY SCALE: trained on 20 envs for a few dozen updates (the paper: 10,000 envs to early stop),"
+echo "evaluated in $EVAL_ENVS of the 500 test envs; the numbers show the pipeline runs, not the paper's results."
 "$DANCTL" table "$OUT"/runs/* --csv "$OUT/table.csv"
-echo "demo: dataset in $OUT/data, pictures in $OUT/, eval results in $OUT/runs/, video $OUT/runs/ref_expert_D/eval_test500/videos/"
+echo
+echo "demo done in $SECONDS s: dataset $OUT/data, pictures $OUT/*.png, runs and eval results $OUT/runs/,"
+echo "videos $OUT/runs/B4__e2e__s0/eval_test500/videos/ and $OUT/runs/ref_expert_D/eval_test500/videos/, table $OUT/table.csv"

@@ -21,10 +21,30 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
     fi
 fi
 
+# A line every 15 s while a long step runs: pip prints nothing while it unpacks and installs
+# (about 1.5 min for torch and the rest), and creating the venv can take a minute on a busy machine.
+heartbeat() {
+    local what=$1 t0=$SECONDS
+    while sleep 15; do echo "setup: ... still $what ($((SECONDS - t0)) s)" >&2; done
+}
+run_with_heartbeat() {
+    local what=$1; shift
+    heartbeat "$what" &
+    local hb=$!
+    local rc=0
+    "$@" || rc=$?
+    kill "$hb" 2>/dev/null || true
+    wait "$hb" 2>/dev/null || true
+    return "$rc"
+}
+
 PY=${PYTHON:-python3}
 "$PY" -c 'import sys; assert sys.version_info >= (3, 11), sys.version' \
     || { echo "setup: Python >= 3.11 is required (set PYTHON=...)" >&2; exit 1; }
-[ -x .venv/bin/python ] || "$PY" -m venv .venv
+if [ ! -x .venv/bin/python ]; then
+    echo "setup: creating the virtual environment .venv" >&2
+    run_with_heartbeat "creating .venv" "$PY" -m venv .venv
+fi
 stamp=.venv/.danctl-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
@@ -32,7 +52,8 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
          "pip's progress follows)" >&2
     # torch is pinned to 2.13.0 in pyproject.toml: the CPU wheel, not a multi-GB CUDA build.
     # Not -q: a silent install of torch, mujoco and the rest looked hung for minutes.
-    .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on -e ".[test]" >&2 || true
+    run_with_heartbeat "installing (pip is silent while it unpacks packages)" \
+        .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on -e ".[test]" >&2 || true
     .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium" \
         || { echo "setup: installation failed" >&2; exit 1; }
     echo "$want" > "$stamp"

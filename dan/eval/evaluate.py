@@ -99,9 +99,9 @@ def run_batch(cfg: EvalConfig, pairs: list[tuple[int, int]], video_dir: str | No
         frames = {r: [] for r in recording}
         exact = {r: exact_belief_update(eng.batch.pomdps[r], eng.beliefs[r].reshape(-1).astype(np.float64), None,
                                   eng.batch.bits_all[r, eng.state[r]]) for r in recording}
-        state = policy.reset(ctx)
         prev = torch.full((len(pairs),), -1, dtype=torch.long)
-        with torch.no_grad():
+        with torch.no_grad():   # reset too: a trained row's VI would otherwise keep every sweep for backward
+            state = policy.reset(ctx)
             while not info["done"].all():
                 values, state = policy.step(state, obs_tensor(spec.observation, obs[spec.observation]), prev)
                 actions = values.argmax(1).cpu().numpy()
