@@ -16,6 +16,7 @@ The action is the export's: a one-hot (or any score vector) over the 4 actions, 
 
 from __future__ import annotations
 
+import functools
 import sys
 
 import numpy as np
@@ -41,14 +42,9 @@ class LegacyMazeEnv:
         return _legacy_class()(*args, **kwargs)
 
 
-_CLASS = None
-
-
+@functools.cache
 def _legacy_class():
     """The gym.Env subclass, made on first use so that this module imports without gym."""
-    global _CLASS
-    if _CLASS is not None:
-        return _CLASS
     import gym
 
     from dan.eval.env import MazeEnv
@@ -86,5 +82,4 @@ def _legacy_class():
         def close(self):
             self._env.close()
 
-    _CLASS = _Legacy
-    return _CLASS
+    return _Legacy
