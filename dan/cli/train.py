@@ -35,8 +35,8 @@ def train(ctx: typer.Context,
           = _D.resume,
           workers: Annotated[int, typer.Option(help="loader worker processes (fixed per run: part of the data order)")]
           = _D.workers,
-          update: Annotated[str, typer.Option(help="e2e updates: segment (per BPTT segment, the paper's) | trajectory "
-                                                   "(per batch)")] = _D.update,
+          update: Annotated[str, typer.Option(help="e2e updates: trajectory (one per batch, ours) | segment "
+                                                   "(per BPTT segment, the paper's)")] = _D.update,
           group_envs: Annotated[bool, typer.Option("--group-envs/--no-group-envs",
                                                    help="e2e batches of whole environments (Q once per map)")] = _D.group_envs,
           epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = _D.epoch_batches,

@@ -60,7 +60,7 @@ class TrainConfig:
     rmsprop_eps: float = 1e-8              # RMSProp epsilon (torch's default)
     clip_norm: float = 1.0                 # (ours) global gradient-norm clip of every update
     bptt: int | None = None                # BPTT segment length; None: 4 (A, B, C), 8 (D, unstructured)
-    update: Literal["segment", "trajectory"] = "segment"  # one update per BPTT segment (paper) or per batch
+    update: Literal["segment", "trajectory"] = "trajectory"  # (ours) one update per batch (won the race) or per segment (paper)
     group_envs: bool = True                # (ours) a batch holds whole environments (5 trajectories each): Q etc. once per map
     unexpected_weight: float = 10.0        # Task D: loss weight of unexpected-obstacle steps
     epoch_batches: int = 100               # (ours) training batches per epoch; 0 = one full pass

@@ -15,10 +15,13 @@ Two update schedules (``update``):
 - ``segment`` (the paper's): one optimizer step per segment; after it the parameter-dependent
   caches (Q, kernels, Z map features) are recomputed from the new parameters (``net.refresh``)
   while belief and LSTM state carry on detached;
-- ``trajectory`` (ours, for speed): the segments' losses are summed and one step is taken per
+- ``trajectory`` (ours, the default): the segments' losses are summed and one step is taken per
   batch; Q is computed once per batch and the gradient of every segment flows into it (the
-  recurrent state is still cut between segments). ``benchmarks/train.py`` compares the two by
-  validation loss per wall-clock minute.
+  recurrent state is still cut between segments). ``benchmarks/train.py`` races the two by
+  validation loss per CPU minute; this one reached the lower loss (README, Training).
+
+Rows run longest first and each segment computes only the trajectories still running
+(``longest_first``, ``DANState.head``): the same loss and gradient, about a third of the work.
 """
 
 from __future__ import annotations
