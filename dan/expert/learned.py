@@ -16,7 +16,8 @@ at its prediction rather than failing: the robot keeps acting.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -88,6 +89,7 @@ class BeliefPolicy:
     solution: PomdpSolution
     real: np.ndarray
     belief: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)   # from solve_world: the limit, the time used, the bounds
 
     @property
     def lower_bound(self) -> float:
@@ -121,13 +123,31 @@ class BeliefPolicy:
 
 def solve_world(T: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
                 gamma: float = GAMMA, *, clock: Literal["wall", "cpu"] = "cpu", epsilon: float = 1e-3,
-                **solver_options) -> BeliefPolicy:
+                spent: float = 0.0, **solver_options) -> BeliefPolicy:
     """B1/C1: solve one world's dense T (A,S,S), Z (S,O) or (A,S,O), R (S,A) from b0 within
-    ``time_limit`` seconds of ``clock`` and return the policy, ready to ``reset``."""
+    ``time_limit`` seconds of ``clock`` and return the policy, ready to ``reset``.
+
+    The limit bounds the whole path: ``spent`` seconds the caller already used (converting its
+    tensors), building the observe-first model and the solve itself (its setup included); the
+    solver gets what is left (at least 1 ms: it then returns its blind-policy bounds).
+    ``policy.stats`` records the limit and the time each part used."""
+    if not time_limit > 0:
+        raise DanError(f"time_limit must be positive, got {time_limit}")
+    if clock not in ("wall", "cpu"):
+        raise DanError(f"clock must be wall or cpu, got {clock!r}")
+    tick = time.process_time if clock == "cpu" else time.perf_counter
+    t0 = tick()
     model = observe_first_model(T, Z, R, b0, gamma)
-    sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0, time_limit=time_limit,
-                      epsilon=epsilon, clock=clock, **solver_options)
-    return BeliefPolicy(model=model, solution=sol, real=np.arange(np.asarray(R).shape[0]))
+    build = tick() - t0
+    sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0,
+                      time_limit=max(time_limit - spent - build, 1e-3), epsilon=epsilon, clock=clock, **solver_options)
+    used = spent + (tick() - t0)
+    stats = {"time_limit": float(time_limit), "clock": clock, "used_s": used, "convert_s": spent + build,
+             "setup_s": sol.setup["cpu_s" if clock == "cpu" else "wall_s"], "upper_init": sol.setup["upper"],
+             "solve_cpu_s": sol.cpu_time, "solve_wall_s": sol.solve_time, "trials": sol.trials,
+             "backups": sol.backups, "nodes": sol.nodes, "alphas": int(len(sol.alphas)),
+             "lower_bound": sol.lower_bound / model.gamma, "upper_bound": sol.upper_bound / model.gamma}
+    return BeliefPolicy(model=model, solution=sol, real=np.arange(np.asarray(R).shape[0]), stats=stats)
 
 
 @dataclass(frozen=True)

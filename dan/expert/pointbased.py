@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 
@@ -59,6 +59,11 @@ class PomdpSolution:
     nodes: int = 0                   # belief-tree nodes
     # (n, 4) rows (wall s, cpu s, lower, upper) at b0, recorded as the solve went
     trace: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    time_limit: float = float("nan")  # the limit it ran under, in seconds of ``clock``
+    clock: str = "wall"
+    # the initial bounds: how far each got before the deadline ("upper": rmax / mdp / mdp
+    # converged / fib / fib converged; iteration counts) and when the setup ended (wall_s, cpu_s)
+    setup: dict = field(default_factory=dict)
 
     def action(self, belief: np.ndarray) -> int:
         """The lower-bound policy's action at ``belief``."""
@@ -106,39 +111,49 @@ class _Node:
 
 
 class _Solver:
-    def __init__(self, T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float):
+    def __init__(self, T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float,
+                 stop: Callable[[], bool] = lambda: False, tol: float = 1e-7):
         self.A, self.S, _ = T.shape
         self.O = Z.shape[2]
         self.R, self.g = R, gamma
         A, S, O = self.A, self.S, self.O
-        # T ∘ Z as CSR over rows (a, s): entries (s', o, T(s'|s,a) Z(o|s',a)).
-        rows, cols, obs, w = [], [], [], []
-        self.t_ent = []
+        # T ∘ Z as CSR over rows (a, s): entries (s', o, T(s'|s,a) Z(o|s',a)), sorted by (row, o).
+        rows, cols, obs, w, t_rows, t_cols, t_p = [], [], [], [], [], [], []
         for a in range(A):
             r, c = np.nonzero(T[a])
             p = T[a][r, c]
-            self.t_ent.append((r, c, p))
+            t_rows.append(a * S + r)
+            t_cols.append(c)
+            t_p.append(p)
             zr, zo = np.nonzero(Z[a][c])
             rows.append(a * S + r[zr])
             cols.append(c[zr])
             obs.append(zo)
             w.append(p[zr] * Z[a][c[zr], zo])
+        self.t_row, self.t_col, self.t_p = map(np.concatenate, (t_rows, t_cols, t_p))
         rows, cols, obs, w = map(np.concatenate, (rows, cols, obs, w))
-        order = np.argsort(rows, kind="stable")
+        order = np.lexsort((obs, rows))
         self.e_row, self.e_col, self.e_obs, self.e_w = rows[order], cols[order], obs[order], w[order]
         self.indptr = np.concatenate(([0], np.cumsum(np.bincount(self.e_row, minlength=A * S))))
         # Per action slices of the entries (for α backups over every state).
         self.a_lo = self.indptr[np.arange(A) * S]
         self.a_hi = self.indptr[(np.arange(A) + 1) * S]
+        # (row, o) groups of the entries, for the FIB backup: start of each group, its row.
+        key = self.e_row * O + self.e_obs
+        self.g_start = np.flatnonzero(np.concatenate(([True], key[1:] != key[:-1]))) if len(key) else np.zeros(0, np.int64)
+        self.g_row = self.e_row[self.g_start]
 
         self.alphas = _Grow(S)
         self.alpha_act = _Grow(None, np.int64)
         self.alpha_succ = _Grow(O, np.int64)     # the α each observation continues with
+        # Initial bounds, anytime: each loop below stops when ``stop()`` says the setup's share of
+        # the time limit is spent, and what it has then is a valid (looser) bound; see _blind, _fib.
+        self.setup = {}
         for a in range(A):
-            self.alphas.add(self._blind(a))
+            self.alphas.add(self._blind(a, stop, tol))
             self.alpha_act.add(a)
             self.alpha_succ.add(np.full(O, a))
-        self.corner = self._fib()
+        self.corner = self._fib(stop, tol)
         self.alive_at = A                   # α count after the last compaction
         # Sawtooth points: dense beliefs, their corner value, their value; ulog = point ids changed.
         self.pts = _Grow(S)
@@ -157,44 +172,73 @@ class _Solver:
         self.backups = 0
 
     # --- initial bounds ----------------------------------------------------------------
+    # Each operator H below (fixed-action, MDP and FIB backups) is monotone, a γ-contraction and
+    # shifts with constants (H(v + c) = Hv + γc). Hence, for any v and d = Hv - v,
+    #     Hv + γ min(d) / (1-γ)  <=  v*  <=  Hv + γ max(d) / (1-γ)        (MacQueen's bounds)
+    # whatever v was: a loop may stop at any iteration (the deadline) and certify its iterate;
+    # it stops early, too, once the bracket is narrower than ``tol``.
     def _tv(self, a: int, v: np.ndarray) -> np.ndarray:
-        r, c, p = self.t_ent[a]
-        return np.bincount(r, weights=p * v[c], minlength=self.S)
+        lo, hi = np.searchsorted(self.t_row, [a * self.S, (a + 1) * self.S])
+        return np.bincount(self.t_row[lo:hi] - a * self.S, weights=self.t_p[lo:hi] * v[self.t_col[lo:hi]],
+                           minlength=self.S)
 
-    def _blind(self, a: int) -> np.ndarray:
-        """Value of always taking a (a valid α-vector), by iteration from below."""
-        v = np.full(self.S, self.R[:, a].min() / (1 - self.g))
+    def _blind(self, a: int, stop: Callable[[], bool], tol: float) -> np.ndarray:
+        """A valid α-vector for always taking a: the blind policy's value iterated from below, then
+        shifted down by MacQueen's bound so that α <= R_a + γ T_a α holds exactly (what makes the
+        greedy policy of an α set worth its bound)."""
+        g, r = self.g, self.R[:, a]
+        v = np.full(self.S, r.min() / (1 - g))
         for _ in range(100_000):
-            nv = self.R[:, a] + self.g * self._tv(a, v)
-            if np.abs(nv - v).max() < 1e-10:
-                break
+            nv = r + g * self._tv(a, v)
+            d = nv - v
             v = nv
-        return np.minimum(v, self.R[:, a] + self.g * self._tv(a, v))
+            if (d.max() - d.min()) * g / (1 - g) < tol or stop():
+                break
+        d = r + g * self._tv(a, v) - v
+        return v + min(float(d.min()), 0.0) / (1 - g)
 
-    def _fib(self, max_iter: int = 2000, tol: float = 1e-7) -> np.ndarray:
-        """Corner values: MDP VI (QMDP) to convergence, then FIB sweeps from above. Every
-        iterate from an upper bound stays one, so stopping early is safe."""
-        V = np.full(self.S, self.R.max() / (1 - self.g))
-        for _ in range(100_000):
-            nV = np.max([self.R[:, a] + self.g * self._tv(a, V) for a in range(self.A)], axis=0)
-            done = np.abs(nV - V).max() < tol
-            V = nV
-            if done:
+    def _mdp_backup(self, V: np.ndarray) -> np.ndarray:
+        tv = np.bincount(self.t_row, weights=self.t_p * V[self.t_col], minlength=self.A * self.S)
+        return (self.R.T + self.g * tv.reshape(self.A, self.S)).max(0)
+
+    def _fib_backup(self, Q: np.ndarray) -> np.ndarray:
+        """Q(s,a) <- R(s,a) + γ Σ_o max_a' Σ_s' T(s'|s,a) Z(o|s',a) Q(s',a'), all (s, a) at once."""
+        per = np.add.reduceat(self.e_w[:, None] * Q[self.e_col], self.g_start, axis=0) if len(self.g_start) else \
+            np.zeros((0, self.A))
+        back = np.bincount(self.g_row, weights=per.max(1), minlength=self.A * self.S).reshape(self.A, self.S)
+        return self.R + self.g * back.T
+
+    def _fib(self, stop: Callable[[], bool], tol: float, max_iter: int = 2000) -> np.ndarray:
+        """Corner values of the sawtooth bound, anytime: R_max / (1-γ); then MDP value iteration
+        (QMDP's bound) certified by MacQueen's upper bound; then FIB sweeps from it, each
+        certified the same way and kept where it improves. Every stage's result is a valid upper
+        bound, so the deadline may cut any of them; ``self.setup`` says how far it got."""
+        g = self.g
+        V = np.full(self.S, self.R.max() / (1 - g))
+        it, stage = 0, "rmax"
+        while not stop() and it < 100_000:
+            nV = self._mdp_backup(V)
+            d = nV - V
+            V = np.minimum(V, nV + g * d.max() / (1 - g))
+            it += 1
+            stage = "mdp"
+            if (d.max() - d.min()) * g / (1 - g) < tol:
+                stage = "mdp converged"
                 break
-        Q = np.stack([self.R[:, a] + self.g * self._tv(a, V) for a in range(self.A)], 1)
-        key = (self.e_row % self.S) * self.O + self.e_obs
-        for _ in range(max_iter):
-            nq = np.empty_like(Q)
-            for a in range(self.A):
-                lo, hi = self.a_lo[a], self.a_hi[a]
-                per = np.stack([np.bincount(key[lo:hi], weights=self.e_w[lo:hi] * Q[self.e_col[lo:hi], a2],
-                                            minlength=self.S * self.O) for a2 in range(self.A)], 1)
-                nq[:, a] = self.R[:, a] + self.g * per.reshape(self.S, self.O, self.A).max(2).sum(1)
-            nq = np.minimum(nq, Q)
-            done = np.abs(nq - Q).max() < tol
-            Q = nq
-            if done:
+        self.setup.update(mdp_iterations=it)
+        Q = (self.R + g * np.bincount(self.t_row, weights=self.t_p * V[self.t_col],
+                                      minlength=self.A * self.S).reshape(self.A, self.S).T)
+        it, go = 0, stage == "mdp converged"
+        while go and it < max_iter and not stop():
+            nq = self._fib_backup(Q)
+            d = nq - Q
+            Q = np.minimum(Q, nq + g * d.max() / (1 - g))
+            it += 1
+            stage = "fib"
+            if (d.max() - d.min()) * g / (1 - g) < tol:
+                stage = "fib converged"
                 break
+        self.setup.update(fib_iterations=it, upper=stage)
         return Q.max(1)
 
     # --- nodes -------------------------------------------------------------------------
@@ -396,13 +440,14 @@ class _Solver:
         return float(alpha[nd.idx] @ nd.p)
 
     # --- search ------------------------------------------------------------------------
-    def trial(self, root: int, eps: float, max_depth: int) -> None:
+    def trial(self, root: int, eps: float, max_depth: int, limit: float = np.inf, clock=lambda: 0.0) -> None:
         """One HSVI2 trial from the root: upper-bound-greedy action, the observation of largest
         weighted excess gap over eps * γ^-t; both bounds backed up on the way back. A trial that
-        would re-enter a node on its own path stops there (merged beliefs make cycles)."""
+        would re-enter a node on its own path stops there (merged beliefs make cycles). At the
+        clock's ``limit`` it stops descending and backing up (what was backed up stays valid)."""
         path, on_path = [], set()
         nid, t = root, 0
-        while t < max_depth and nid not in on_path:
+        while t < max_depth and nid not in on_path and clock() < limit:
             nd = self.nodes[nid]
             if nd.kids is None:
                 self.expand(nd)
@@ -420,6 +465,8 @@ class _Solver:
                 break
             nid, t = int(kids[j]), t + 1
         for nid in reversed(path):
+            if clock() >= limit:
+                return
             self.backup(nid)
 
     def sweep(self, limit: float, clock) -> None:
@@ -442,7 +489,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9,
-                max_nodes: int = 300_000) -> PomdpSolution:
+                max_nodes: int = 300_000, setup_share: float = 0.5) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
@@ -450,25 +497,33 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     trials (a budget that makes the result independent of machine speed), or once the belief
     tree holds ``max_nodes`` nodes (memory: a node keeps its sparse belief, an expanded one its
     successors'; dense beliefs of noisy learned models cost up to ~S x 16 bytes each). Every
-    ``sweep_every`` trials a PBVI sweep backs up all nodes. ``sweeps`` and ``sweep_points``
-    are accepted for compatibility with the landed solver and no longer used."""
+    ``sweep_every`` trials a PBVI sweep backs up all nodes.
+
+    The time limit bounds the whole call, checks and setup included: the initial bounds
+    (blind-policy α-vectors, the MDP and FIB upper bounds) stop after ``setup_share`` of it
+    with what they have (valid, looser bounds; ``solution.setup`` says how far they got), and a
+    trial or sweep in progress at the limit finishes its current backup only. ``sweeps`` and
+    ``sweep_points`` are accepted for compatibility with the landed solver and no longer used."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    now = (lambda: time.perf_counter() - w0) if clock == "wall" else (lambda: time.process_time() - c0)
+    if clock not in ("wall", "cpu"):
+        raise DanError(f"clock must be wall or cpu, got {clock!r}")
+    if not time_limit > 0:
+        raise DanError(f"time_limit must be positive, got {time_limit}")
+    if not 0 < setup_share <= 1:
+        raise DanError(f"setup_share must be in (0, 1], got {setup_share}")
+    if max_trials is not None and max_trials < 0:
+        raise DanError(f"max_trials must be >= 0, got {max_trials}")
     T = np.asarray(T, float)
     Z = np.asarray(Z, float)
     if Z.ndim == 2:
-        Z = np.broadcast_to(Z, (T.shape[0],) + Z.shape).copy()
+        Z = np.broadcast_to(Z, (T.shape[0],) + Z.shape)
     R, b0 = np.asarray(R, float), np.asarray(b0, float)
     validate_model(T, Z, R, gamma, b0)
     if gamma >= 1:
         raise DanError("the point-based solver needs a discount below 1")
-    if not time_limit > 0:
-        raise DanError(f"time_limit must be positive, got {time_limit}")
-    if clock not in ("wall", "cpu"):
-        raise DanError(f"clock must be wall or cpu, got {clock!r}")
-    if max_trials is not None and max_trials < 0:
-        raise DanError(f"max_trials must be >= 0, got {max_trials}")
-    w0, c0 = time.perf_counter(), time.process_time()
-    now = (lambda: time.perf_counter() - w0) if clock == "wall" else (lambda: time.process_time() - c0)
-    sv = _Solver(T, Z, R, gamma)
+    setup_end = setup_share * time_limit
+    sv = _Solver(T, Z, R, gamma, stop=lambda: now() >= setup_end)
     idx = np.flatnonzero(b0 > 0)
     p = b0[idx] / b0[idx].sum()
     root = sv.node(idx, p, 0)
@@ -479,12 +534,14 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
         trace.append((time.perf_counter() - w0, time.process_time() - c0, sv.nL.a[root], sv.nU.a[root]))
 
     record()
+    setup = dict(sv.setup, wall_s=trace[0][0], cpu_s=trace[0][1])
     trials = 0
     while now() < time_limit and (max_trials is None or trials < max_trials) and len(sv.nodes) < max_nodes:
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
         # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta).
-        sv.trial(root, max(epsilon, zeta * (sv.nU.a[root] - sv.nL.a[root])), max_depth)
+        sv.trial(root, max(epsilon, zeta * (sv.nU.a[root] - sv.nL.a[root])), max_depth,
+                 time_limit if max_trials is None else np.inf, now)
         trials += 1
         if trials % sweep_every == 0:
             sv.sweep(time_limit if max_trials is None else np.inf, now)
@@ -497,4 +554,5 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     trace.append((time.perf_counter() - w0, time.process_time() - c0, lower, upper))
     return PomdpSolution(lower_bound=lower, upper_bound=upper, alphas=alphas, alpha_actions=acts,
                          solve_time=time.perf_counter() - w0, trials=trials, backups=sv.backups,
-                         cpu_time=time.process_time() - c0, nodes=len(sv.nodes), trace=np.array(trace))
+                         cpu_time=time.process_time() - c0, nodes=len(sv.nodes), trace=np.array(trace),
+                         time_limit=float(time_limit), clock=clock, setup=setup)

@@ -212,3 +212,39 @@ def test_node_cap_stops_the_solve_with_valid_bounds():
     free = solve_pomdp(T, Z, R, 0.95, b0, time_limit=1e9, max_trials=capped.trials + 20)
     assert capped.nodes < 400 and free.nodes > capped.nodes    # checked between trials: one trial may overshoot
     assert capped.lower_bound <= free.upper_bound + 1e-9 and free.lower_bound <= capped.upper_bound + 1e-9
+
+
+def _slow_chain(S: int = 600, O: int = 10, slip: float = 0.2):
+    """A long corridor (left / right / stay, with slip), noisy position bins, γ = 0.999: the
+    initial bounds' value iterations need hundreds of sweeps, so setup is long."""
+    T = np.zeros((3, S, S))
+    s = np.arange(S)
+    for a, d in enumerate((-1, 1, 0)):
+        np.add.at(T[a], (s, np.clip(s + d, 0, S - 1)), 1 - slip)
+        np.add.at(T[a], (s, s), slip / 2)
+        np.add.at(T[a], (s, np.minimum(s + 1, S - 1)), slip / 4)
+        np.add.at(T[a], (s, np.maximum(s - 1, 0)), slip / 4)
+    Z = np.zeros((S, O))
+    b = s * O // S
+    for d, w in ((0, 0.6), (1, 0.2), (-1, 0.2)):
+        np.add.at(Z, (s, (b + d) % O), w)
+    R = np.full((S, 3), -0.01)
+    R[S - 1, 2], R[:S // 10, 2] = 1.0, 0.05
+    b0 = np.where(s < S // 2, 1.0 / (S // 2), 0.0)
+    return T, Z, R, b0
+
+
+def test_the_time_limit_bounds_the_setup_and_the_bounds_stay_valid():
+    T, Z, R, b0 = _slow_chain()
+    full = solve_pomdp(T, Z, R, 0.999, b0, time_limit=1e9, max_trials=0, clock="cpu")
+    assert full.setup["upper"] == "fib converged" and full.setup["cpu_s"] > 0.5     # what the cut saves
+    limit = 0.1
+    cut = solve_pomdp(T, Z, R, 0.999, b0, time_limit=limit, clock="cpu")
+    assert cut.cpu_time <= limit + 0.05, cut.cpu_time                                # setup included
+    assert cut.setup["upper"] != "fib converged" and cut.setup["cpu_s"] <= 0.5 * limit + 0.02
+    assert cut.time_limit == limit and cut.clock == "cpu"
+    # Looser but valid: each bracket contains the other's bounds' overlap (both hold V*(b0)).
+    assert cut.lower_bound <= full.upper_bound + 1e-9 and full.lower_bound <= cut.upper_bound + 1e-9
+    assert cut.upper_bound >= full.upper_bound - 1e-9
+    long = solve_pomdp(T, Z, R, 0.999, b0, time_limit=1.5, clock="cpu")
+    assert cut.lower_bound <= long.upper_bound + 1e-9 and long.lower_bound <= cut.upper_bound + 1e-9

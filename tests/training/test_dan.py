@@ -26,9 +26,8 @@ TEST_SARSOP_SECONDS = 1.0   # B1/C1 otherwise solve for a minute per env; every 
 
 
 def rows(*slow: str) -> list:
-    """All 33 ids; ``slow`` ones marked slow. The SARSOP rows' solver setup (its FIB bound, in
-    dan.expert) costs ~10 s of CPU per solve whatever the time limit, so by default B1 runs the
-    batched test and C1 the closed-loop one, and the rest of their cases run with -m slow."""
+    """All 33 ids; ``slow`` ones marked slow. (The SARSOP rows run with TEST_SARSOP_SECONDS: the
+    solver's time limit bounds its whole call, setup included, so they are fast too.)"""
     return [pytest.param(a, marks=pytest.mark.slow) if a in slow else a for a in ARCHS]
 
 
@@ -76,7 +75,7 @@ def _two_segments(dan: DAN, batch, segs, kind=None, st=None):
     return ctx, prev, outs, st
 
 
-@pytest.mark.parametrize("aid", rows("C1"))
+@pytest.mark.parametrize("aid", rows())
 def test_every_spec_runs_a_batch_and_its_segments_equal_steps(aid, small):
     dan = build(spec_of(aid), seed=0)
     batch, segs = small[dan.spec.task]
@@ -101,10 +100,10 @@ def test_every_spec_runs_a_batch_and_its_segments_equal_steps(aid, small):
             assert torch.allclose(s.lstm[0], st.lstm[0], atol=1e-5)
 
 
-@pytest.mark.parametrize("aid", [a for a in rows("C1") if "bits" in {st.observation for st in ARCHS[_id(a)].curriculum}
+@pytest.mark.parametrize("aid", [a for a in rows() if "bits" in {st.observation for st in ARCHS[_id(a)].curriculum}
                                  and task_spec(ARCHS[_id(a)].task).observation == "image"])
 def test_image_rows_also_run_their_ground_truth_bits_stages(aid, small):
-    dan = build(aid, seed=0)
+    dan = build(spec_of(_id(aid)), seed=0)
     batch, segs = small[dan.spec.task]
     with torch.no_grad():
         _, _, outs, _ = _two_segments(dan, batch, segs, "bits")
@@ -128,7 +127,7 @@ def _observe(task: str, pomdp: NavPOMDP, s: int, renderer, world) -> torch.Tenso
     return torch.from_numpy(renderer.render(np.array([s])))
 
 
-@pytest.mark.parametrize("aid", rows("B1"))
+@pytest.mark.parametrize("aid", rows())
 def test_every_spec_takes_closed_loop_steps_in_the_simulator(aid, renderer):
     dan = build(spec_of(aid), seed=0)
     task = dan.spec.task
@@ -150,6 +149,9 @@ def test_every_spec_takes_closed_loop_steps_in_the_simulator(aid, renderer):
             prev = torch.tensor([a])
             taken.append(a)
     assert st.t == 2 and int(st.last_action[0]) == taken[0]
+    if dan.spec.planner == "sarsop":          # the row's limit bounds its whole solve (CPU s), setup included
+        stats = st.sarsop[0].stats
+        assert stats["time_limit"] == TEST_SARSOP_SECONDS and stats["used_s"] <= TEST_SARSOP_SECONDS + 0.3, stats
 
 
 E2E = [a for a, s in ARCHS.items() if s.e2e]

@@ -12,12 +12,13 @@ outside) becomes a self-loop. Learned models give every entry some probability, 
 solver's cost grows with the non-zeros of T ∘ Z, so (ours) each row keeps at most ``top_k``
 entries (T: 6 successors of 36, Z: 4 observations of 8) and drops those below ``prune`` (but
 always its largest), then is renormalised. A well-trained model loses almost nothing; an
-untrained one is approximated. Note: the solver's setup (its QMDP and FIB upper bounds, in
-``dan.expert.pointbased``) runs before its clock starts counting against ``time_limit``, so
-a soft model can take longer than the limit there.
+untrained one is approximated. The time limit bounds everything (conversion, the solver's
+setup of its initial bounds, the search); the stats record the limit and the time used.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -101,7 +102,9 @@ def solve_learned(T: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, t
     if T.ndim != 3 or T.shape[0] != N_ACTIONS:
         raise DanError(f"T must be ({N_ACTIONS}, S, S), got {T.shape}")
     sol = solve_pomdp(T, Z, R, gamma, np.asarray(b0, np.float64), time_limit=time_limit, **solver_options)
-    stats = {"time_limit": float(time_limit), "solve_time": sol.solve_time, "lower_bound": sol.lower_bound,
+    stats = {"time_limit": float(time_limit), "clock": sol.clock, "solve_time": sol.solve_time,
+             "cpu_s": sol.cpu_time, "setup_s": sol.setup["cpu_s" if sol.clock == "cpu" else "wall_s"],
+             "upper_init": sol.setup["upper"], "lower_bound": sol.lower_bound,
              "upper_bound": sol.upper_bound, "trials": sol.trials, "backups": sol.backups,
              "alphas": int(len(sol.alphas))}
     return sol, stats
@@ -126,14 +129,18 @@ def solve_kernels_world(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndar
     observe-first model (the robot sees o_0 before its first action, as the experts do), the
     solve from b0, and a :class:`BeliefPolicy` that filters with its own model (``reset(o0)``,
     ``act()``, ``update(a, o)``). Prefer this to :func:`solve_kernels`, whose plain solve from
-    b0 does not know that the first observation comes before the first action. Not differentiable."""
-    policy = solve_world(kernels_to_dense(K, prune, top_k[0]), observation_to_dense(Z, prune, top_k[1]),
-                         reward_to_dense(R), b0, time_limit, gamma, **solver_options)
-    sol = policy.solution
-    stats = {"time_limit": float(time_limit), "solve_time": sol.solve_time, "lower_bound": policy.lower_bound,
-             "upper_bound": policy.upper_bound, "trials": sol.trials, "backups": sol.backups,
-             "alphas": int(len(sol.alphas))}
-    return policy, stats
+    b0 does not know that the first observation comes before the first action. Not differentiable.
+
+    ``time_limit`` (process CPU seconds unless ``clock="wall"``) bounds the whole call, the
+    conversion of the tensors included; the stats (also ``policy.stats``) record the limit and
+    the time used (``used_s``; ``convert_s``, ``setup_s`` of it)."""
+    if not time_limit > 0:
+        raise DanError(f"SARSOP time limit must be positive, got {time_limit}")
+    tick = time.perf_counter if solver_options.get("clock") == "wall" else time.process_time
+    t0 = tick()
+    T, Zd, Rd = kernels_to_dense(K, prune, top_k[0]), observation_to_dense(Z, prune, top_k[1]), reward_to_dense(R)
+    policy = solve_world(T, Zd, Rd, b0, time_limit, gamma, spent=tick() - t0, **solver_options)
+    return policy, policy.stats
 
 
 def action_values(solution: PomdpSolution, belief: np.ndarray) -> np.ndarray:
