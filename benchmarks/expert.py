@@ -9,7 +9,8 @@ rolled out; not timed); the same for the one-pass rollout expert and for QMDP (i
 with the 238-step cut). Claims: median <= 0.5 s, p99 <= 5 s, 100 % success, gap reported.
 
 Then the generic point-based solver (issue 13), per model -- Tiger and Hallway from
-``shared/pomdp`` beside the repository, and the navigation POMDP exported from the first
+``shared/pomdp`` beside the repository, the classic problems bundled in ``tests/data/pomdp``
+(``--classic``; Hallway2, Tiger-Grid, MIT, Pentagon, ...), and the navigation POMDP exported from the first
 ``--nav-worlds`` test500 worlds (full and subset b0): lower / upper bound at b0 after 1, 10 and
 60 (navigation: 30) s of CPU, ours and the landed solver's (``baseline_pointbased.py``) in the
 same run, SARSOP's when a ``pomdpsol`` binary is on PATH (else "skipped"); for navigation also
@@ -163,9 +164,18 @@ def _sarsop(path: Path, seconds: float) -> dict | None:
     return {"lower": rows[-1][3], "upper": rows[-1][4], "cpu_s": rows[-1][0], "wall_s": wall} if rows else None
 
 
-def pomdp_models(nav_worlds: int) -> list[tuple[str, object, Path | None]]:
-    """(name, PomdpModel, file for SARSOP) for Tiger, Hallway and the navigation POMDP exported from
-    the first ``nav_worlds`` test500 worlds with full and subset b0 (what ``export-pomdp`` writes)."""
+CLASSIC = Path(__file__).resolve().parents[1] / "tests" / "data" / "pomdp"
+# The classic problems of the point-based literature bundled in tests/data/pomdp (see its README).
+CLASSIC_NAMES = ("4x3.95", "4x4.95", "cheese.95", "network", "shuttle.95", "tiger-grid", "hallway2", "aloha.10",
+                 "mit", "pentagon")
+
+
+def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES) -> list[tuple[str, object, Path | None]]:
+    """(name, PomdpModel, plain-text file for SARSOP) for Tiger and Hallway from ``shared/pomdp``
+    beside the repository, the bundled classic problems ``classic_names``, and the navigation
+    POMDP exported from the first ``nav_worlds`` test500 worlds with full and subset b0 (what
+    ``export-pomdp`` writes)."""
+    import gzip
     import tempfile
 
     from dan.expert.pomdp_io import read_pomdp, write_pomdp
@@ -173,11 +183,18 @@ def pomdp_models(nav_worlds: int) -> list[tuple[str, object, Path | None]]:
     from dan.sim import NavPOMDP
 
     out = []
+    tmp = Path(tempfile.mkdtemp(prefix="dan-bench-"))
     shared = _shared_pomdp()
     for name in ("Tiger", "Hallway"):
         if shared is not None:
             out.append((name, read_pomdp(shared / f"{name}.pomdp"), shared / f"{name}.pomdp"))
-    tmp = Path(tempfile.mkdtemp(prefix="dan-bench-"))
+    for name in classic_names:
+        path = CLASSIC / f"{name}.pomdp"
+        if not path.exists():
+            gz = CLASSIC / f"{name}.pomdp.gz"
+            path = tmp / f"{name}.pomdp"                 # pomdpsol reads plain text
+            path.write_bytes(gzip.decompress(gz.read_bytes()))
+        out.append((name, read_pomdp(path), path))
     for i in range(nav_worlds):
         for kind in ("full", "subset"):
             ep = probe_episode("test500", i, kind)
@@ -189,7 +206,8 @@ def pomdp_models(nav_worlds: int) -> list[tuple[str, object, Path | None]]:
     return out
 
 
-def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = True) -> dict:
+def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = True,
+            classic_names=CLASSIC_NAMES) -> dict:
     """Per model: lower/upper bound at b0 after 1, 10 and ``seconds`` of single-threaded CPU, ours
     (one solve, read from its trace) and the landed solver's (one solve per mark); SARSOP's when
     ``pomdpsol`` is on PATH. Navigation models: ``nav_seconds``, the expert's value beside, the
@@ -201,7 +219,7 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
 
     old_solve = _baseline_cpu() if old else None
     out = {}
-    for name, m, path in pomdp_models(nav_worlds):
+    for name, m, path in pomdp_models(nav_worlds, classic_names):
         nav = name.startswith("nav")
         limit = nav_seconds if nav else seconds
         marks = [x for x in (1.0, 10.0, limit) if x <= limit]
@@ -210,7 +228,7 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
         sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=limit, epsilon=1e-3, clock="cpu")
         rec["ours"] = {"at": [sol.bounds_at(x) for x in marks], "final": [sol.lower_bound, sol.upper_bound],
                        "cpu_s": sol.cpu_time, "wall_s": sol.solve_time, "trials": sol.trials, "nodes": sol.nodes,
-                       "alphas": len(sol.alphas)}
+                       "alphas": len(sol.alphas), "setup": sol.setup}
         if old_solve is not None:
             rec["old"] = {"at": []}
             for x in marks:
@@ -295,6 +313,8 @@ def main() -> None:
     ap.add_argument("--nav-worlds", type=int, default=3, help="test500 worlds whose exported POMDP (full, subset) is solved")
     ap.add_argument("--nav-time", type=float, default=30.0, help="CPU seconds per navigation model")
     ap.add_argument("--no-old", action="store_true", help="skip the landed solver (the baseline)")
+    ap.add_argument("--classic", nargs="*", default=list(CLASSIC_NAMES),
+                    help="bundled classic problems (tests/data/pomdp) to solve; none: only Tiger, Hallway")
     ap.add_argument("--b1-worlds", type=int, default=3, help="test500 worlds for the B1/C1 path on true models")
     ap.add_argument("--out", type=Path, default=Path("bench_expert.json"))
     args = ap.parse_args()
@@ -308,7 +328,7 @@ def main() -> None:
                   f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
                   for k, v in vars(args).items() if v is not False),
               "summary": {k: {w: summary(r, w) for w in ("search", "rollout", "qmdp")} for k, r in recs.items()},
-              "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old)
+              "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old, args.classic)
               if args.pomdp_time > 0 else {},
               "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds else {},
               "envs": recs}

@@ -96,6 +96,16 @@ class _Grow:
         self.n += 1
         return self.n - 1
 
+    def extend(self, rows) -> None:
+        rows = np.asarray(rows, self.a.dtype)
+        need = self.n + len(rows)
+        if need > len(self.a):
+            new = np.full((max(need, 2 * len(self.a)),) + self.a.shape[1:], self.fill, self.a.dtype)
+            new[:self.n] = self.a[:self.n]
+            self.a = new
+        self.a[self.n:need] = rows
+        self.n = need
+
     @property
     def v(self) -> np.ndarray:
         return self.a[:self.n]
@@ -170,6 +180,8 @@ class _Solver:
         self.nodes: list[_Node] = []
         self.index: dict[bytes, int] = {}
         self.backups = 0
+        self.sweep_order: list[int] = []
+        self.sweep_pos = 0
 
     # --- initial bounds ----------------------------------------------------------------
     # Each operator H below (fixed-action, MDP and FIB backups) is monotone, a γ-contraction and
@@ -280,12 +292,33 @@ class _Solver:
         CB = np.zeros((len(uao), len(Uc)))
         CB[row, col] = mass / P[row]
         starts = np.concatenate(([0], np.flatnonzero(np.diff(ao)) + 1, [len(ao)]))
+        # Children looked up (merged) or created in one batch: their keys from one rounding, the
+        # per-node arrays extended once (most children of a node are new and never visited).
+        rounded = np.round(CB, 10)
+        Rb = CB @ self.R[Uc]
+        base = CB @ self.corner[Uc]
         kids = np.empty(len(uao), np.int64)
+        new = []
         for i in range(len(uao)):
             sl = slice(starts[i], starts[i + 1])
-            kids[i] = self.node(st[sl], CB[i, col[sl]], nd.depth + 1)
+            idx = st[sl]
+            key = idx.tobytes() + rounded[i, col[sl]].tobytes()
+            nid = self.index.get(key)
+            if nid is None:
+                nid = len(self.nodes)
+                self.index[key] = nid
+                self.nodes.append(_Node(nid, idx, CB[i, col[sl]], Rb[i], nd.depth + 1))
+                new.append(i)
+            kids[i] = nid
+        k = len(new)
+        if k:
+            self.nL.extend(np.full(k, -np.inf))
+            self.nU.extend(base[new])
+            for g in (self.nLk, self.nlv, self.nuv):
+                g.extend(np.zeros(k, np.int64))
+            self.npt.extend(np.full(k, -1))
         nd.kids, nd.ka, nd.ko, nd.kP, nd.CB, nd.Uc = kids, uao // O, uao % O, P, CB, Uc
-        nd.cbase = CB @ self.corner[Uc]
+        nd.cbase = base
 
     # --- incremental bounds ---------------------------------------------------------------
     def refresh(self, ids: np.ndarray, B: np.ndarray, Uc: np.ndarray, base: np.ndarray, upper: bool = True) -> None:
@@ -469,14 +502,21 @@ class _Solver:
                 return
             self.backup(nid)
 
-    def sweep(self, limit: float, clock) -> None:
-        """PBVI-style lower-bound backups of every expanded node, deepest first (until the clock
-        says stop)."""
-        order = sorted((nd for nd in self.nodes if nd.kids is not None), key=lambda nd: -nd.depth)
-        for nd in order:
+    def sweep(self, limit: float, clock) -> bool:
+        """PBVI-style lower-bound backups of every expanded node, deepest first, until the clock
+        reaches ``limit``; a sweep cut short resumes where it stopped (so shallow nodes get their
+        turn). True when a whole pass is done."""
+        if not self.sweep_order:
+            self.sweep_order = [nd.id for nd in sorted((nd for nd in self.nodes if nd.kids is not None),
+                                                        key=lambda nd: -nd.depth)]
+            self.sweep_pos = 0
+        while self.sweep_pos < len(self.sweep_order):
             if clock() >= limit:
-                return
-            self.backup(nd.id, upper=False)
+                return False
+            self.backup(self.sweep_order[self.sweep_pos], upper=False)
+            self.sweep_pos += 1
+        self.sweep_order = []
+        return True
 
     def policy(self, b0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The returned policy: the α-vectors best at some node or at b0, closed under continuation."""
@@ -535,16 +575,25 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
 
     record()
     setup = dict(sv.setup, wall_s=trace[0][0], cpu_s=trace[0][1])
-    trials = 0
+    trials, trial_time = 0, 0.0
     while now() < time_limit and (max_trials is None or trials < max_trials) and len(sv.nodes) < max_nodes:
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
         # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta).
+        t0 = now()
         sv.trial(root, max(epsilon, zeta * (sv.nU.a[root] - sv.nL.a[root])), max_depth,
                  time_limit if max_trials is None else np.inf, now)
+        trial_time += now() - t0
         trials += 1
         if trials % sweep_every == 0:
-            sv.sweep(time_limit if max_trials is None else np.inf, now)
+            # (ours) Sweeps get at most the time the trials since the last one took, so on a
+            # large tree they never starve the trials (a cut sweep resumes next time).
+            if max_trials is None:
+                sv.sweep(min(time_limit, now() + trial_time), now)
+            else:
+                while not sv.sweep(np.inf, now):
+                    pass
+            trial_time = 0.0
         if trace[-1][0] + 0.05 <= time.perf_counter() - w0:
             record()
     sv.refresh_self(root)

@@ -20,6 +20,7 @@ is renormalised to sum to 1; a row further off, or with a negative entry, is ref
 
 from __future__ import annotations
 
+import gzip
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -188,16 +189,23 @@ def _renormalise(arr: np.ndarray, what: str, tk: _Tokens) -> np.ndarray:
 
 
 def read_pomdp(path: str | Path) -> PomdpModel:
-    """Parse a Cassandra ``.pomdp`` file; DanError naming the problem if it is malformed, too
+    """Parse a Cassandra ``.pomdp`` file, or a gzip-compressed one (name ending ``.gz``, as the
+    classic problem sets are distributed); DanError naming the problem if it is malformed, too
     large (see the module's limits) or not UTF-8 text."""
     path = Path(path)
     try:
         size = path.stat().st_size
         if size > MAX_FILE_BYTES:
             raise DanError(f"{path} is {size} bytes, over the .pomdp reader's limit of {MAX_FILE_BYTES}")
-        data = path.read_bytes()
+        if path.suffix == ".gz":
+            with gzip.open(path, "rb") as f:
+                data = f.read(MAX_FILE_BYTES + 1)      # never more than the limit, whatever it inflates to
+        else:
+            data = path.read_bytes()
     except OSError as e:
-        raise DanError(f"cannot read {path}: {e.strerror}") from None
+        raise DanError(f"cannot read {path}: {e.strerror or e}") from None
+    except EOFError:
+        raise DanError(f"cannot read {path}: truncated gzip data") from None
     if len(data) > MAX_FILE_BYTES:            # it grew since stat
         raise DanError(f"{path} is over the .pomdp reader's limit of {MAX_FILE_BYTES} bytes")
     try:
