@@ -475,8 +475,8 @@ class _Solver:
     # --- search ------------------------------------------------------------------------
     def trial(self, root: int, eps: float, max_depth: int, limit: float = np.inf, clock=lambda: 0.0) -> None:
         """One HSVI2 trial from the root: upper-bound-greedy action, the observation of largest
-        weighted excess gap over eps * γ^-t; both bounds backed up on the way back. A trial that
-        would re-enter a node on its own path stops there (merged beliefs make cycles). At the
+        weighted excess gap over eps * γ^-t, among the successors not already on its path (merged
+        beliefs make cycles); both bounds backed up on the way back. At the
         clock's ``limit`` it stops descending and backing up (what was backed up stays valid)."""
         path, on_path = [], set()
         nid, t = root, 0
@@ -493,6 +493,10 @@ class _Solver:
             sel = np.flatnonzero(nd.ka == int(np.argmax(qu)))
             kids = nd.kids[sel]
             excess = nd.kP[sel] * (self.nU.a[kids] - self.nL.a[kids] - eps * self.g ** (-(t + 1)))
+            # (ours) Never the way back onto the path (a self-loop or cycle of merged beliefs):
+            # those nodes are backed up on the way back anyway, and always re-entering them
+            # starved their other successors (e.g. aloha.10 stalled at its blind bound).
+            excess[np.isin(kids, path)] = -np.inf
             j = int(np.argmax(excess))
             if excess[j] <= 0:
                 break
@@ -529,7 +533,8 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9,
-                max_nodes: int = 300_000, setup_share: float = 0.5) -> PomdpSolution:
+                max_nodes: int = 300_000, setup_share: float = 0.5,
+                sweep_seconds: float = 0.5) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
@@ -537,7 +542,8 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     trials (a budget that makes the result independent of machine speed), or once the belief
     tree holds ``max_nodes`` nodes (memory: a node keeps its sparse belief, an expanded one its
     successors'; dense beliefs of noisy learned models cost up to ~S x 16 bytes each). Every
-    ``sweep_every`` trials a PBVI sweep backs up all nodes.
+    ``sweep_every`` trials (and, under a time limit, every ``sweep_seconds`` of trials) a PBVI
+    sweep backs up all nodes.
 
     The time limit bounds the whole call, checks and setup included: the initial bounds
     (blind-policy α-vectors, the MDP and FIB upper bounds) stop after ``setup_share`` of it
@@ -585,9 +591,10 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                  time_limit if max_trials is None else np.inf, now)
         trial_time += now() - t0
         trials += 1
-        if trials % sweep_every == 0:
+        if trials % sweep_every == 0 or (max_trials is None and trial_time >= sweep_seconds):
             # (ours) Sweeps get at most the time the trials since the last one took, so on a
-            # large tree they never starve the trials (a cut sweep resumes next time).
+            # large tree they never starve the trials (a cut sweep resumes next time); under a
+            # time limit they also come every ``sweep_seconds`` of trials (long trials, γ ~ 1).
             if max_trials is None:
                 sv.sweep(min(time_limit, now() + trial_time), now)
             else:

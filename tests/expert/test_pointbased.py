@@ -4,6 +4,8 @@ purity, the navigation POMDP exported from test500 worlds, and bad input."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,8 @@ from dan.expert.learned import BeliefPolicy
 from dan.expert.pointbased import solve_pomdp
 from dan.expert.pomdp_io import PomdpModel, read_pomdp
 from test_pomdp_io import SHARED, needs_shared, tiger as _tiger
+
+CLASSIC = Path(__file__).resolve().parents[1] / "data" / "pomdp"     # bundled: see its README
 
 
 def _exact_two_state(m: PomdpModel, iters: int = 400) -> float:
@@ -100,9 +104,9 @@ def test_lower_bound_is_the_value_of_the_returned_policy_tiger():
 def test_hallway_passes_the_mark_and_its_policy_is_worth_its_bound():
     m = read_pomdp(SHARED / "Hallway.pomdp")
     sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40)
-    # The mark (benchmarks/expert.py, 2026-12-16, shared 2-core VM): 40 trials give [0.7493, 1.2249]
-    # in 1.5 s of CPU; the landed solver had 0.543 / 1.241 after 10 s, SARSOP 0.99 / 1.21 at 60 s.
-    assert sol.lower_bound >= 0.74 and sol.upper_bound <= 1.226, (sol.lower_bound, sol.upper_bound)
+    # The mark (2026-12-16, shared 2-core VM): 40 trials give [0.7657, 1.2246] in 2.5 s of CPU;
+    # the landed solver had 0.769 / 1.238 after 10 s (benchmarks/expert.py), SARSOP 0.99 / 1.21 at 60 s.
+    assert sol.lower_bound >= 0.76 and sol.upper_bound <= 1.225, (sol.lower_bound, sol.upper_bound)
     r = simulate(m, sol, episodes=600, horizon=110, seed=1)
     se = r.std() / np.sqrt(len(r))
     assert r.mean() >= sol.lower_bound - 3 * se - 0.95 ** 110 * 20, (r.mean(), se, sol.lower_bound)
@@ -248,3 +252,36 @@ def test_the_time_limit_bounds_the_setup_and_the_bounds_stay_valid():
     assert cut.upper_bound >= full.upper_bound - 1e-9
     long = solve_pomdp(T, Z, R, 0.999, b0, time_limit=1.5, clock="cpu")
     assert cut.lower_bound <= long.upper_bound + 1e-9 and long.lower_bound <= cut.upper_bound + 1e-9
+
+
+@pytest.mark.parametrize("name,shape", [
+    ("4x3.95.pomdp", (11, 4, 6)), ("4x4.95.pomdp", (16, 4, 2)), ("cheese.95.pomdp", (11, 4, 7)),
+    ("network.pomdp", (7, 4, 2)), ("shuttle.95.pomdp", (8, 3, 5)), ("tiger-grid.pomdp.gz", (36, 5, 17)),
+    ("hallway2.pomdp.gz", (92, 5, 17)), ("aloha.10.pomdp.gz", (30, 9, 3)), ("mit.pomdp.gz", (204, 4, 28)),
+    ("pentagon.pomdp.gz", (212, 4, 28))])
+def test_the_bundled_classic_problems_read(name, shape):
+    m = read_pomdp(CLASSIC / name)
+    assert (m.T.shape[1], m.T.shape[0], m.Z.shape[2]) == shape
+
+
+@pytest.mark.parametrize("name", ["4x4.95.pomdp", "cheese.95.pomdp", "shuttle.95.pomdp"])
+def test_small_classic_problems_are_solved_to_the_gap_and_worth_it(name):
+    """Solved to ε = 1e-3 at b0 (measured: 184 / 93 / 53 trials, < 0.5 s of CPU), and the
+    policy's simulated return lies inside the closed bracket."""
+    m = read_pomdp(CLASSIC / name)
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=300, epsilon=1e-3)
+    assert sol.upper_bound - sol.lower_bound <= 1e-3
+    r = simulate(m, sol, episodes=1500, horizon=150, seed=4)
+    se = r.std() / np.sqrt(len(r))
+    assert sol.lower_bound - 4 * se <= r.mean() <= sol.upper_bound + 4 * se, (r.mean(), se, sol.lower_bound)
+
+
+def test_tiger_grid_passes_the_mark_and_its_policy_is_worth_its_bound():
+    m = read_pomdp(CLASSIC / "tiger-grid.pomdp.gz")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40)
+    # The mark (2026-12-16, shared 2-core VM): 40 trials give [1.6107, 2.5686] in 3.8 s of CPU; the
+    # landed solver had 0.710 / 2.573 after 10 s (benchmarks/expert.py).
+    assert sol.lower_bound >= 1.60 and sol.upper_bound <= 2.569, (sol.lower_bound, sol.upper_bound)
+    r = simulate(m, sol, episodes=600, horizon=110, seed=5)
+    se = r.std() / np.sqrt(len(r))
+    assert r.mean() >= sol.lower_bound - 3 * se - 0.95 ** 110 * 1.0 / (1 - 0.95), (r.mean(), se, sol.lower_bound)
