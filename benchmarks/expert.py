@@ -305,6 +305,61 @@ def b1_true_models(n_worlds: int, seconds: float) -> dict:
     return out
 
 
+def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",)) -> dict:
+    """Issue 13 deliver 3 on learned models: the B1 row's planner path (``DAN.reset`` ->
+    ``sarsop.solve_kernels_world`` on the run's learned T, Z, R, ``seconds`` of CPU per world,
+    conversion and setup included) on the first ``n_worlds`` test500 worlds, its policy rolled
+    out with its own filter from every start of b0 in the true world; beside it the same path on
+    the true models (``solve_world``, same limit) and the expert's success."""
+    import dataclasses
+
+    import torch
+
+    from dan.eval.runs import RunInfo, load_policy, open_run
+    from dan.expert.learned import rollout, solve_world
+    from dan.sim import NavPOMDP, probe_episode
+    from dan.training.policy import EpisodeContext, normalise_belief
+
+    info = open_run(run, "B")
+    if info.spec.planner != "sarsop":
+        raise SystemExit(f"{run} is a run of {info.spec.id}, not a SARSOP row")
+    net = load_policy(RunInfo(info.path, info.record, dataclasses.replace(info.spec, sarsop_seconds=seconds)))
+    out = {}
+    for i in range(n_worlds):
+        for kind in kinds:
+            ep = probe_episode("test500", i, kind)
+            world, mask = ep.world, ep.belief
+            p = NavPOMDP.from_world(world)
+            members = np.flatnonzero(mask)
+            ctx = EpisodeContext(map=torch.from_numpy(world.occupied)[None], goal=torch.tensor([world.goal]),
+                                 init_belief=normalise_belief(torch.from_numpy(mask).view(1, 4, 19, 19)), task="B")
+            c0 = time.process_time()
+            with torch.no_grad():
+                pol = net.reset(ctx).sarsop[0]
+            learned_cpu = time.process_time() - c0
+            runs = [rollout(pol, p, int(s)) for s in members]
+            true = solve_world(p.transition_dense(), p.observation_dense(), p.reward_dense(), mask.astype(float),
+                               time_limit=seconds)
+            truns = [rollout(true, p, int(s)) for s in members]
+            cache = ExpertCache(world)
+            ex_ok = np.mean([expert_trajectory(world, "BC", mask, int(s), cache=cache).success for s in members])
+            r = out[f"{i} {kind}"] = {
+                "b0": len(members), "learned": {**pol.stats, "reset_cpu_s": learned_cpu,
+                                                "success": float(np.mean([x.success for x in runs])),
+                                                "collisions": int(sum(x.collisions for x in runs)),
+                                                "mean_steps": float(np.mean([x.steps for x in runs]))},
+                "true": {**true.stats, "success": float(np.mean([x.success for x in truns])),
+                         "collisions": int(sum(x.collisions for x in truns)),
+                         "mean_steps": float(np.mean([x.steps for x in truns]))},
+                "expert_success": float(ex_ok)}
+            lr, tr = r["learned"], r["true"]
+            print(f"| B1, test500/{i} {kind} ({len(members)} starts) | learned: {lr['used_s']:.1f} s of {seconds:g}, "
+                  f"[{lr['lower_bound']:.2f}, {lr['upper_bound']:.2f}], success {100 * lr['success']:.0f} %, "
+                  f"{lr['collisions']} collisions | true: {tr['used_s']:.1f} s, [{tr['lower_bound']:.2f}, "
+                  f"{tr['upper_bound']:.2f}], success {100 * tr['success']:.0f} % | expert {100 * ex_ok:.0f} % |", flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--envs", type=int, default=50)
@@ -316,6 +371,9 @@ def main() -> None:
     ap.add_argument("--classic", nargs="*", default=list(CLASSIC_NAMES),
                     help="bundled classic problems (tests/data/pomdp) to solve; none: only Tiger, Hallway")
     ap.add_argument("--b1-worlds", type=int, default=3, help="test500 worlds for the B1/C1 path on true models")
+    ap.add_argument("--b1-run", type=Path, default=None,
+                    help="a trained B1 run (danctl train --regime independent --arch B1): its learned models")
+    ap.add_argument("--b1-seconds", type=float, default=20.0, help="CPU seconds per world for the B1 path")
     ap.add_argument("--out", type=Path, default=Path("bench_expert.json"))
     args = ap.parse_args()
     recs = {k: [one_env(i, k) for i in tqdm(range(args.envs), desc=f"test500 {k}")] for k in args.kinds} if args.envs else {}
@@ -330,7 +388,8 @@ def main() -> None:
               "summary": {k: {w: summary(r, w) for w in ("search", "rollout", "qmdp")} for k, r in recs.items()},
               "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old, args.classic)
               if args.pomdp_time > 0 else {},
-              "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds else {},
+              "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds and not args.b1_run else {},
+              "b1_learned": b1_learned(args.b1_run, args.b1_worlds, args.b1_seconds) if args.b1_run else {},
               "envs": recs}
     args.out.write_text(json.dumps(result, indent=1, default=float))
     if not recs:

@@ -219,6 +219,8 @@ class DAN(_Stepwise, nn.Module):
             R = self.models["reward"](map_u, goal_u).cpu().numpy()          # (U, A, 4, n, n)
             Z = feats["z"].exp().permute(0, 4, 1, 2, 3).cpu().numpy()      # (U, 8, 4, n, n)
             K = feats["kernels"].cpu().numpy()                             # (U, A, 4, n, n, 4, 3, 3)
+            # The goal is terminal, as the domain defines it and as VI treats it (_plan).
+            term = goal_channel(goal_u, map_u.shape[-1]).bool().unsqueeze(1).expand(-1, 4, -1, -1).cpu().numpy()
             solved: dict[tuple, object] = {}
             out = []
             for i in range(b0.shape[0]):
@@ -229,7 +231,8 @@ class DAN(_Stepwise, nn.Module):
                     # Observe-first (the robot sees o_0 before acting, as the experts do); the policy's
                     # α-vectors are read at this DAN's own belief (step), so it stays a value.
                     solved[key], _ = sarsop.solve_kernels_world(K[u], Z[u], R[u], b,
-                                                                time_limit=self.spec.sarsop_seconds)
+                                                                time_limit=self.spec.sarsop_seconds,
+                                                                terminal=term[u])
                 out.append(solved[key])
         return tuple(out)
 

@@ -124,7 +124,7 @@ def solve_kernels(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, t
 
 def solve_kernels_world(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
                         gamma: float = GAMMA, prune: float = 1e-4, top_k: tuple[int | None, int | None] = (6, 4),
-                        **solver_options) -> tuple[BeliefPolicy, dict]:
+                        terminal: np.ndarray | None = None, **solver_options) -> tuple[BeliefPolicy, dict]:
     """The B1/C1 path of ``dan.expert.learned`` on one environment's model tensors: the
     observe-first model (the robot sees o_0 before its first action, as the experts do), the
     solve from b0, and a :class:`BeliefPolicy` that filters with its own model (``reset(o0)``,
@@ -133,12 +133,24 @@ def solve_kernels_world(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndar
 
     ``time_limit`` (process CPU seconds unless ``clock="wall"``) bounds the whole call, the
     conversion of the tensors included; the stats (also ``policy.stats``) record the limit and
-    the time used (``used_s``; ``convert_s``, ``setup_s`` of it)."""
+    the time used (``used_s``; ``convert_s``, ``setup_s`` of it).
+
+    ``terminal`` (4, n, n) or (S,) bool marks the goal's states: they become absorbing with reward
+    0, as in the domain (``dan.sim``) and in VI. A learned model never sees a step from the goal
+    (episodes end there), so without this its T and R there are arbitrary, and the solver finds
+    policies that collect the goal's reward again and again."""
     if not time_limit > 0:
         raise DanError(f"SARSOP time limit must be positive, got {time_limit}")
     tick = time.perf_counter if solver_options.get("clock") == "wall" else time.process_time
     t0 = tick()
     T, Zd, Rd = kernels_to_dense(K, prune, top_k[0]), observation_to_dense(Z, prune, top_k[1]), reward_to_dense(R)
+    if terminal is not None:
+        term = np.flatnonzero(np.asarray(terminal, bool).ravel())
+        if np.asarray(terminal).size != Rd.shape[0]:
+            raise DanError(f"terminal must mark {Rd.shape[0]} states, got {np.asarray(terminal).shape}")
+        T[:, term, :] = 0.0
+        T[:, term, term] = 1.0
+        Rd[term] = 0.0
     policy = solve_world(T, Zd, Rd, b0, time_limit, gamma, spent=tick() - t0, **solver_options)
     return policy, policy.stats
 

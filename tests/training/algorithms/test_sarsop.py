@@ -7,7 +7,7 @@ import pytest
 from dan.errors import DanError
 from dan.expert import belief_update
 from dan.sim import GAMMA, NavPOMDP
-from dan.sim.kernels import true_kernels, true_reward_map
+from dan.sim.kernels import terminal_map, true_kernels, true_reward_map
 from dan.expert.learned import rollout
 from dan.training.algorithms.sarsop import (action_values, kernels_to_dense, observation_to_dense, reward_to_dense,
                                             solve_kernels, solve_kernels_world, solve_learned)
@@ -105,3 +105,24 @@ def test_bad_input_is_one_line(small):
         solve_learned(p.transition_dense(np.float64), Zm, p.reward, p.start_states / p.start_states.sum(), 0)
     with pytest.raises(DanError, match="kernels must be"):
         kernels_to_dense(np.zeros((4, 4, 9, 9, 36)))
+
+
+def test_the_goal_is_terminal_for_a_learned_model(small):
+    """A learned model has never seen a step from the goal (episodes end there): here its T
+    leaves the goal and its R pays the goal's reward again. Marked terminal (as DAN._solve_sarsop
+    does), the goal is absorbing with reward 0 again and the bounds are the true model's; not
+    marked, the solver farms the goal and promises far more than the world gives."""
+    p, Zm = small
+    b0 = p.start_states / p.start_states.sum()
+    K, R = true_kernels(p), true_reward_map(p)
+    goal = terminal_map(p)
+    bad_K, bad_R = K.copy(), R.copy()
+    bad_K[:, goal] = 1 / 36                                  # from the goal anywhere around it
+    bad_R[:, goal] = 20.0
+    truth, _ = solve_kernels_world(K, Zm, R, b0, time_limit=3.0)
+    fixed, stats = solve_kernels_world(bad_K, Zm, bad_R, b0, time_limit=3.0, terminal=goal)
+    farmed, _ = solve_kernels_world(bad_K, Zm, bad_R, b0, time_limit=3.0)
+    assert fixed.lower_bound == pytest.approx(truth.lower_bound, abs=0.05)
+    assert farmed.lower_bound > truth.upper_bound + 20       # measured: 63 vs 17 after 3 s
+    with pytest.raises(DanError, match="terminal must mark"):
+        solve_kernels_world(K, Zm, R, b0, time_limit=1.0, terminal=np.zeros(5, bool))
