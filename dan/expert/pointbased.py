@@ -363,7 +363,10 @@ class _Solver:
         top = np.searchsorted(Uc, self.pmax.a[pid])
         r_ub = B[:, top] / self.pmaxv.a[pid][None, :]                    # (n, k)
         t_lb = base[:, None] + coef[None, :] * r_ub
-        inv = np.where(pos, 1.0 / np.where(pos, sub, 1.0), np.inf)       # (k, u)
+        # 1 / p(s) on the support; p(s) floored at 1e-300 so the reciprocal never overflows (an inf
+        # there would make 0 x inf = NaN, which fmin skips, and overstate the ratio; the floor can
+        # only understate it, which keeps the bound valid).
+        inv = np.where(pos, 1.0 / np.maximum(np.where(pos, sub, 1.0), 1e-300), np.inf)       # (k, u)
 
         def exact(rows, cols):
             with np.errstate(invalid="ignore"):
