@@ -39,13 +39,16 @@ def gen(
     solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = _D.solver.solver,
     gap: Annotated[float, typer.Option(help="search: stop when the bound gap at b0 is this fraction of |lower|")] = _D.solver.epsilon,
     d_bounds: Annotated[bool, typer.Option("--d-bounds/--no-d-bounds", help="Task D: also report bounds at b0 (slower)")] = _D.d_bounds,
+    executor: Annotated[str, typer.Option(help="local (a process pool) | ray (Ray tasks; pip install 'danctl[ray]')")] = _D.executor,
+    address: Annotated[str | None, typer.Option(help="ray: the cluster to join, auto | HOST:PORT (default: start a local one with --workers CPUs)")] = _D.address,
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""
     from dan.datasets import generate
 
     cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=output, workers=_workers(workers),
                     expert=expert, images=images, seed=seed, shard_envs=shard_envs,
-                    solver=replace(_D.solver, solver=solver, epsilon=gap), d_bounds=d_bounds)
+                    solver=replace(_D.solver, solver=solver, epsilon=gap), d_bounds=d_bounds,
+                    executor=executor, address=address)
     info = generate(cfg)
     splits = ", ".join(f"{k} {v['n_envs']}" for k, v in info["splits"].items())
     steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())

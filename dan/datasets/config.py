@@ -17,6 +17,8 @@ from dan.sim import MAX_STEPS, BeliefConfig
 from dan.worldgen import SPLIT_SIZES, WorldConfig
 
 EXPERTS = ("pomdp", "qmdp")
+EXECUTORS = ("local", "ray")
+RAY_INSTALL = "pip install 'danctl[ray]'"
 
 # Bounds on every numeric option, checked before anything is written (issue 9). Each says what
 # it protects: what the schema can store, or what one machine can do without failing mid-run.
@@ -53,6 +55,8 @@ class GenConfig:
     traj_per_env: int = 5                  # trajectories per env (each stored for A, BC and D)
     out: Path = Path("data/dan")           # dataset directory
     workers: int | Literal["auto"] = "auto"  # worker processes; auto = core count (not part of the identity)
+    executor: Literal["local", "ray"] = "local"  # where shards are built: a local process pool, or Ray tasks
+    address: str | None = None             # ray: the cluster to join (auto | HOST:PORT); None: a local one
     expert: Literal["pomdp", "qmdp"] = "pomdp"  # expert for Tasks B/C and D (Task A: exact MDP)
     images: bool = True                    # render Task C/D images (--no-images skips them)
     seed: int = 0                          # root seed of train/val worlds and beliefs (test500 is fixed)
@@ -86,6 +90,15 @@ class GenConfig:
                            f"(envs + val + test) x traj-per-env")
         if self.expert not in EXPERTS:
             raise DanError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
+        if self.executor not in EXECUTORS:
+            raise DanError(f"unknown executor {self.executor!r}; choose one of {', '.join(EXECUTORS)}")
+        if self.address is not None and self.executor != "ray":
+            raise DanError("--address names a Ray cluster; it needs --executor ray")
+        if self.executor == "ray":
+            try:
+                import ray  # noqa: F401  (an optional extra)
+            except ImportError:
+                raise DanError(f"--executor ray needs Ray, an optional extra: {RAY_INSTALL}") from None
         if self.workers != "auto":
             _int_in("workers", self.workers, 1, WORKERS_PER_CORE * (os.cpu_count() or 1),
                     f"{WORKERS_PER_CORE} per core of this machine")
@@ -114,7 +127,7 @@ class GenConfig:
     def identity(self) -> dict:
         """The fields that determine the dataset's bytes (not where or how fast it is built)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "workers"):
+        for k in ("out", "workers", "executor", "address"):
             d.pop(k)
         d["val"] = self.n_val
         return d

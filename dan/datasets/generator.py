@@ -280,6 +280,10 @@ def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> tuple[dict[tuple[str,
 
 
 def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
+    if cfg.executor == "ray":
+        from dan.datasets.ray_exec import run_shards
+        run_shards(cfg, root, todo, on_env, on_done)
+        return
     identity = cfg.identity()
     workers = min(cfg.n_workers(), max(1, len(todo)))
     ctx = get_context("spawn")  # fork would copy GL and thread state; spawn is safe everywhere
@@ -347,10 +351,10 @@ def _generate_locked(cfg: GenConfig, root: Path) -> dict:
     bar = tqdm(total=total_envs, initial=resumed, unit="env", desc=f"gen {root.name}", dynamic_ncols=True)
     stats = []
 
-    def on_env(n_frames: int) -> None:
+    def on_env(n_frames: int, n_envs: int = 1) -> None:
         nonlocal frames
         frames += n_frames
-        bar.update(1)
+        bar.update(n_envs)
         bar.set_postfix(frames_per_s=f"{frames / max(1e-9, time.perf_counter() - t0):.0f}",
                         shards=f"{len(done)}/{len(plan)}", refresh=False)
 

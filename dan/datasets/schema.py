@@ -53,7 +53,7 @@ ENVS_INDEX_PATH = "index/envs.parquet"
 SHARD_DIR = "shards/{split}"
 SHARD_PATH = "shards/{split}/shard-{index:05d}.zarr"
 DONE_PATH = "shards/{split}/shard-{index:05d}.done.json"
-TMP_PREFIX = ".tmp-"          # in-progress shards: shards/{split}/.tmp-shard-xxxxx-<pid>.zarr
+TMP_PREFIX = ".tmp-"          # in-progress shards: shards/{split}/.tmp-shard-xxxxx-<host>-<pid>.zarr
 
 # The stored groups are the task table's trajectory kinds (dan.sim.tasks; re-exported here
 # because they name the groups of the on-disk layout).

@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -166,7 +167,8 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
     """
     root = Path(root)
     final = root / shard_path(split, index)
-    tmp = final.with_name(f"{TMP_PREFIX}{final.stem}-{os.getpid()}.zarr")
+    # Host and pid: on a cluster (Ray) two attempts at one shard may run on two nodes at once.
+    tmp = final.with_name(f"{TMP_PREFIX}{final.stem}-{socket.gethostname()}-{os.getpid()}.zarr")
     n = int(attrs["grid"])
     loop = _zarr_loop()
     if loop.get_exception_handler() is None:
