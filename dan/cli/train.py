@@ -50,6 +50,8 @@ def train(ctx: typer.Context,
                                                                "point (default: as --envs)")] = _D.search_envs,
           search_grid: Annotated[str | None, typer.Option(help="unstructured rows: N:L:D comma lists, e.g. "
                                                                "3,4,5:128,256,512:512,1024,2048 (SPEC's)")] = _D.search_grid,
+          ddp: Annotated[bool, typer.Option("--ddp", help="data parallel over the processes torchrun starts (automatic "
+                                                        "under torchrun with more than one)")] = _D.ddp,
           ) -> None:
     """Train an architecture (--regime e2e|independent --arch ID --data DIR), or list them (--list)."""
     if list_:
@@ -68,8 +70,10 @@ def train(ctx: typer.Context,
                       max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update,
                       group_envs=group_envs, epoch_batches=epoch_batches, threads=threads, progress=progress,
                       reuse=tuple(reuse or ()), search_epochs=search_epochs, search_envs=search_envs,
-                      search_grid=search_grid)
+                      search_grid=search_grid, ddp=ddp)
     s = run(cfg)
+    if s.get("rank", 0) != 0:  # under torchrun: one summary line, rank 0's
+        return
     if s["already_complete"]:
         typer.echo(f"{s['out']}: the run is already complete ({s['epochs']} epochs)")
         return

@@ -53,6 +53,7 @@ class TrainConfig:
     threads: int | None = 1                # torch intra-op threads (ours 1: more oversubscribe a shared CPU; None: torch's)
     deterministic: bool = False            # torch deterministic kernels (CPU is deterministic already)
     progress: bool = True                  # tqdm bars per epoch (off in tests and background runs' logs)
+    ddp: bool = False                      # data parallel over torchrun's processes (on by itself when torchrun starts > 1)
     # --- e2e optimisation (SPEC §5) -------------------------------------------------------
     batch_size: int | None = None          # trajectories per batch; None: 100 (unstructured 64)
     lr: float | None = None                # RMSProp lr; None: 1e-3, Task D 5e-4 (unstructured 5e-4)
@@ -197,7 +198,7 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     # fingerprint. search_*: the unstructured search's scale enters as the identity's "search"
     # (train.prepare); other rows ignore these fields, and runs started before they existed resume.
     for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "reuse", "search_epochs",
-              "search_envs", "search_grid"):
+              "search_envs", "search_grid", "ddp"):
         d.pop(k)
     return json.loads(json.dumps(d))
 

@@ -34,6 +34,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from dan.datasets.loaders import TrajectorySegments, segments
+from dan.training.distributed import LOCAL, Dist
 from dan.training.harness import BatchStream, Phase, Run
 from dan.training.independent import early_stopping, n_envs
 from dan.training.policy import EpisodeContext, observations, shift_actions
@@ -53,39 +54,65 @@ def imitation(values: Tensor, seg: dict, weight_unexpected: float | None) -> tup
     return (nll * w).sum(), mask.sum(), correct
 
 
-def train_batch(net, batch: dict, stage, opt, params, cfg, task: str) -> tuple[float, int, int, int]:
+def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist = LOCAL,
+                call=None) -> tuple[float, int, int, int]:
     """One batch of trajectories under the configured update schedule; returns (loss sum, real
-    steps, correct argmaxes, optimizer updates). Batches stay on the CPU: the DAN moves what it reads."""
-    batch = longest_first(batch)
+    steps, correct argmaxes, optimizer updates), this rank's share. Batches stay on the CPU: the
+    DAN moves what it reads. Under DDP (``dist``, ``call = dist.wrap(net)``) this rank trains on
+    its share of the batch and each loss is normalised by the real steps of all ranks."""
+    call = call or (lambda fn: fn(net))
+    batch = longest_first(dist.shard(batch))
     ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
-    prev_all = shift_actions(batch["action"])
     w = cfg.unexpected_weight
-    state = net.reset(ctx)
+    segs = list(segments(batch))
+    n_all = dist.sum([float(seg["mask"].sum()) for seg in segs])  # real steps per segment, all ranks
     tot, steps, correct, updates = 0.0, 0, 0, 0
-    pending: list[Tensor] = []
-    for seg in segments(batch):
-        # Rows are longest first: the trajectories still running are a prefix, and only they
-        # are computed (a batch's mean length is about a third of its longest).
-        alive = int((batch["length"] > seg["t0"]).sum())
-        seg, state = _rows(seg, alive), state.head(alive)
-        prev_all = prev_all[:alive]
-        L = seg["mask"].shape[1]
-        if not seg["first"]:
-            state = state.detach(recurrent_only=True) if cfg.update == "trajectory" else net.refresh(state.detach())
-        obs = observations(seg, task, stage.observation)
-        values, state = net.rollout(state, obs, prev_all[:, seg["t0"]:seg["t0"] + L])
-        loss_sum, n, ok = imitation(values, seg, w)
-        tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
-        if cfg.update == "segment":
-            if int(n) == 0:
-                continue
-            _update(opt, params, loss_sum / n, cfg.clip_norm)
-            updates += 1
+
+    def rollout(net_, i: int, state):
+        """Segment ``i`` from ``state`` (None: the batch's reset): (loss sum, real steps, correct, state)."""
+        seg = segs[i]
+        # Rows are longest first: the trajectories still running are a prefix, and only they are
+        # computed (a batch's mean length is about a third of its longest). At least one row: a
+        # DDP rank whose share has ended still takes part in the step (its mask adds nothing).
+        alive = max(1, int((batch["length"] > seg["t0"]).sum()))
+        seg, prev = _rows(seg, alive), shift_actions(batch["action"])[:alive]
+        if state is None:
+            state = net_.reset(ctx).head(alive)
+        elif cfg.update == "trajectory":
+            state = state.head(alive).detach(recurrent_only=True)
         else:
-            pending.append(loss_sum)
-    if cfg.update == "trajectory":
-        _update(opt, params, torch.stack(pending).sum() / max(steps, 1), cfg.clip_norm)
-        updates += 1
+            state = net_.refresh(state.head(alive).detach())
+        L = seg["mask"].shape[1]
+        values, state = net_.rollout(state, observations(seg, task, stage.observation),
+                                     prev[:, seg["t0"]:seg["t0"] + L])
+        loss_sum, n, ok = imitation(values, seg, w)
+        return loss_sum, int(n), int(ok), state
+
+    if cfg.update == "trajectory":  # one forward over every segment, one update
+        def whole(net_):
+            nonlocal tot, steps, correct
+            state, losses = None, []
+            for i in range(len(segs)):
+                loss_sum, n, ok, state = rollout(net_, i, state)
+                tot, steps, correct = tot + loss_sum.item(), steps + n, correct + ok
+                losses.append(loss_sum)
+            return torch.stack(losses).sum()
+        _update(opt, params, call(whole) * dist.world / max(sum(n_all), 1), cfg.clip_norm)
+        return tot, steps, correct, 1
+    state = None
+    for i in range(len(segs)):
+        got = {}
+
+        def one(net_, i=i):
+            nonlocal state
+            loss_sum, got["n"], got["ok"], state = rollout(net_, i, state)
+            return loss_sum
+        # Padding on every rank: no update, so no DDP forward either (DDP expects its backward).
+        loss_sum = one(net) if n_all[i] == 0 else call(one)
+        tot, steps, correct = tot + loss_sum.item(), steps + got["n"], correct + got["ok"]
+        if n_all[i] > 0:
+            _update(opt, params, loss_sum * dist.world / n_all[i], cfg.clip_norm)
+            updates += 1
     return tot, steps, correct, updates
 
 
@@ -115,25 +142,27 @@ def _update(opt, params, loss: Tensor, clip: float) -> None:
 
 
 @torch.no_grad()
-def evaluate(net, batches, stage, cfg, task: str) -> dict[str, float]:
+def evaluate(net, batches, stage, cfg, task: str, dist: Dist = LOCAL) -> dict[str, float]:
     """Validation: each trajectory from its first step to its end; nothing is updated, so the
-    segments (those of training) change nothing but which rows are still computed."""
+    segments (those of training) change nothing but which rows are still computed. Under DDP
+    each rank rolls out its share; the sums are over all ranks, the same on every rank."""
     net.eval()
     w = cfg.unexpected_weight
     tot, steps, correct = 0.0, 0, 0
     for batch in batches:
-        batch = longest_first(batch)
+        batch = longest_first(dist.shard(batch))
         ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
         state = net.reset(ctx)
         prev_all = shift_actions(batch["action"])
         for seg in segments(batch):  # segments only to drop ended trajectories, as in training
-            alive = int((batch["length"] > seg["t0"]).sum())
+            alive = max(1, int((batch["length"] > seg["t0"]).sum()))  # >= 1: a DDP share may have ended
             seg, state, prev_all = _rows(seg, alive), state.head(alive), prev_all[:alive]
             L = seg["mask"].shape[1]
             values, state = net.rollout(state, observations(seg, task, stage.observation),
                                         prev_all[:, seg["t0"]:seg["t0"] + L])
             loss_sum, n, ok = imitation(values, seg, w)
             tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+    tot, steps, correct = dist.sum([tot, steps, correct])
     return {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}
 
 
@@ -143,8 +172,9 @@ def stage_parameters(net, stage) -> list[torch.nn.Parameter]:
     return [p for m in mods.values() for p in m.parameters() if p.requires_grad]
 
 
-def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: int = 0) -> int:
-    """Every curriculum stage of ``spec`` to its own early stop; returns the next phase index."""
+def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: int = 0, dist: Dist = LOCAL) -> int:
+    """Every curriculum stage of ``spec`` to its own early stop; returns the next phase index.
+    ``dist``: under torchrun, this rank's place (each trains on its share of every batch)."""
     task = spec.task
     index = first_phase
     for stage in spec.curriculum:
@@ -160,18 +190,21 @@ def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: in
         # Without images the validation set is small: decode it once per stage.
         val = list(val_ds) if stage.observation != "image" else val_ds
         ph = run.begin(Phase(index, stage.name, opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), d.lr))
+        call = dist.wrap(net)  # per stage: DDP registers the parameters that require gradients now
         while run.epochs_left(ph):
             t0 = time.perf_counter()
             net.train()
             tot, steps, correct = 0.0, 0, 0
             bar = tqdm(ph.stream.take(cfg.epoch_batches), total=cfg.epoch_batches or None, leave=False,
-                       desc=f"{spec.id} {stage.name} epoch {ph.stopping.epoch + 1}", disable=not cfg.progress)
+                       desc=f"{spec.id} {stage.name} epoch {ph.stopping.epoch + 1}",
+                       disable=not (cfg.progress and dist.main))
             for batch in bar:
-                t, n, c, u = train_batch(net, batch, stage, opt, params, cfg, task)
+                t, n, c, u = train_batch(net, batch, stage, opt, params, cfg, task, dist, call)
                 tot, steps, correct = tot + t, steps + n, correct + c
                 run.steps += u
                 bar.set_postfix(loss=f"{tot / max(steps, 1):.4f}")
-            val_m = evaluate(net, val, stage, cfg, task)
+            val_m = evaluate(net, val, stage, cfg, task, dist)
+            tot, steps, correct = dist.sum([tot, steps, correct])
             run.end_epoch(ph, {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}, val_m,
                           time.perf_counter() - t0)
         index += 1

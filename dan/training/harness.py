@@ -100,8 +100,9 @@ class Run:
     """A run's rows, best model and checkpoints over its phases. ``net``: the whole module."""
 
     def __init__(self, rundir: RunDir, arch: str, net: torch.nn.Module, max_epochs: int | None,
-                 np_rng: np.random.Generator | None = None):
+                 np_rng: np.random.Generator | None = None, writer: bool = True):
         self.rd, self.arch, self.net, self.max_epochs, self.np_rng = rundir, arch, net, max_epochs, np_rng
+        self.writer = writer        # False on DDP ranks other than 0: they keep the same state, write nothing
         self.rows: list[dict[str, Any]] = []
         self.steps = 0              # optimizer updates so far (all phases)
         self.wall = 0.0             # training wall seconds before this process (resumes add up)
@@ -120,7 +121,8 @@ class Run:
         self.extra = dict(ck.get("extra", {}))
         self._ckpt = ck
         set_rng_state(ck["rng"], self.np_rng)  # the next phase (if this one was done) starts from here
-        self.rd.write_metrics(self.rows)  # drop rows written after the checkpoint (none: rows live in it)
+        if self.writer:
+            self.rd.write_metrics(self.rows)  # drop rows written after the checkpoint (none: rows live in it)
 
     def phase_finished(self, index: int) -> bool:
         ck = self._ckpt
@@ -163,7 +165,7 @@ class Run:
         self.rows.append(row)
         self.rd.info(" ".join(f"{k}={_short(v)}" for k, v in row.items()))
         self.rd.scalars(row, self.steps)
-        if event == "improved":
+        if event == "improved" and self.writer:
             save_checkpoint(self.rd.path / BEST, {"model": phase.best_state, "stage": phase.name,
                                                   "epoch": es.epoch}, self.arch, kind="best")
         done = not self.epochs_left(phase)
@@ -182,6 +184,8 @@ class Run:
                      f"{phase.stopping.best_epoch}")
 
     def _save(self, phase: Phase, done: bool) -> None:
+        if not self.writer:
+            return
         payload = {"model": self.net.state_dict(), "phase": phase.index, "phase_name": phase.name,
                    "phase_done": done, "optimizer": phase.optimizer.state_dict(),
                    "early_stop": phase.stopping.state_dict(), "stream": phase.stream.state_dict(),
@@ -193,6 +197,8 @@ class Run:
     def complete(self) -> None:
         """The run is over: best.pt = the final composed model (the best of each phase)."""
         self.extra["complete"] = True
+        if not self.writer:
+            return
         ck = load_checkpoint(self.rd.path / LAST, arch=self.arch, kind="last")
         ck["extra"] = self.extra
         save_checkpoint(self.rd.path / LAST, {k: v for k, v in ck.items()

@@ -22,6 +22,7 @@ from dan.errors import DanError
 from dan.rng import seed_everything
 from dan.sim import task_spec
 from dan.training.config import TrainConfig, config_identity, derived, resolve_device
+from dan.training.distributed import LOCAL, Dist
 from dan.training.harness import Run
 from dan.training.rundir import LAST, RunDir, dataset_fingerprint, package_version
 
@@ -59,10 +60,21 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     want = admitted_regime(spec)
     if cfg.regime != want:
         raise DanError(f"architecture {spec.id} ({spec.architecture}) trains with --regime {want}, not {cfg.regime}")
+    from dan.training import distributed
+    ddp = cfg.ddp or distributed.torchrun_env()
+    if ddp and cfg.regime != "e2e":
+        raise DanError("data-parallel training (torchrun, --ddp) is for --regime e2e; the independent regime's "
+                       "models are small: train them in one process")
     if spec.unstructured is not None and cfg.search_epochs > 0:
+        if ddp:
+            raise DanError(f"{spec.id}: the unstructured search runs in one process; run it without torchrun/--ddp")
         from dan.training.search import train_with_search
         return train_with_search(cfg, spec)
-    return execute(prepare(cfg, spec))
+    dist = distributed.setup(cfg.ddp, resolve_device(cfg.device))  # one process unless torchrun started several
+    try:
+        return execute(prepare(cfg, spec, dist=dist))
+    finally:
+        distributed.teardown(dist)
 
 
 @dataclass
@@ -79,13 +91,14 @@ class Prepared:
     fingerprint: str
     record: dict[str, Any]
     rd: RunDir
+    dist: Dist = LOCAL          # this process's place in a torchrun job (one process by default)
 
 
-def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None) -> Prepared:
+def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None, dist: Dist = LOCAL) -> Prepared:
     """Every refusal of a run (architecture, dataset, reused runs, --out) and its network; writes nothing.
     ``search``: the unstructured search's identity (its run directory starts before any checkpoint)."""
     d = derived(cfg, spec.id, spec.task, unstructured=spec.unstructured is not None)
-    device = resolve_device(cfg.device)
+    device = dist.device if dist.world > 1 else resolve_device(cfg.device)
 
     from dan.training import reuse
     from dan.training.controllers import controller_phase
@@ -112,6 +125,7 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None) -> Pre
         identity["search"] = search
     # refuses a foreign --out before anything is written
     rd = RunDir(d.out, identity, resume=cfg.resume, checkpoint_required=search is None)
+    dist.barrier()  # every rank has checked --out before rank 0 writes into it
 
     splits = reader.info["splits"]
     record = {
@@ -127,12 +141,13 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None) -> Pre
                   "epoch_batches": cfg.epoch_batches, "batch_size": d.batch_size},
         "device": str(device), "torch": torch.__version__, "package_version": package_version(),
         "host": platform.node(), "threads": torch.get_num_threads(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "world_size": dist.world,
         "phases": [name for name, _ in alone] + ([ctrl_phase] if ctrl_phase else [])
                   + ([st.name for st in spec.curriculum] if spec.joint else []),
     }
     if reused:
         record["reused"] = [r.record() for r in reused]
-    return Prepared(cfg, spec, d, device, net, alone, needs_vision, fingerprint, record, rd)
+    return Prepared(cfg, spec, d, device, net, alone, needs_vision, fingerprint, record, rd, dist)
 
 
 def execute(p: Prepared, started: bool = False) -> dict[str, Any]:
@@ -140,27 +155,35 @@ def execute(p: Prepared, started: bool = False) -> dict[str, Any]:
     from dan.training.controllers import train_controller
     from dan.training.independent import pretrained_vision, train_independent
 
-    cfg, spec, net, rd, device, d = p.cfg, p.spec, p.net, p.rd, p.device, p.d
-    if not started:
+    cfg, spec, net, rd, device, d, dist = p.cfg, p.spec, p.net, p.rd, p.device, p.d, p.dist
+    if not started and dist.main:  # rank 0 alone writes the run directory (the others keep the same state)
         rd.start(p.record)
-    rd.info(f"{'resume' if cfg.resume else 'start'} {spec.id} --regime {cfg.regime} on {cfg.data} ({device})")
-    run = Run(rd, spec.id, net, cfg.max_epochs)
+    dist.barrier()
+    rd.info(f"{'resume' if cfg.resume else 'start'} {spec.id} --regime {cfg.regime} on {cfg.data} ({device}"
+            f"{f', {dist.world} DDP processes' if dist.world > 1 else ''})")
+    run = Run(rd, spec.id, net, cfg.max_epochs, writer=dist.main)
+    ranks = {"rank": dist.rank, "world_size": dist.world}
     try:
         if cfg.resume and (rd.path / LAST).is_file():
             run.load()
             if run.was_complete:
                 rd.info("nothing to do: the run is complete")
-                return _summary(run, d, already=True)
-        if p.needs_vision:
+                return _summary(run, d, already=True) | ranks
+        if p.needs_vision:  # under DDP rank 0 trains the shared CNN (if not done) while the others wait, then load it
+            if not dist.main:
+                dist.barrier()
             cnn = pretrained_vision(cfg, net, device, p.fingerprint, log=rd.info)
+            if dist.main:
+                dist.barrier()
             net.load_pretrained_vision(cnn)
         nxt = train_independent(cfg, spec, net, run, device)
         nxt = train_controller(cfg, spec, net, run, device, d, first_phase=nxt)
         if spec.joint:
             from dan.training.e2e import train_e2e
-            train_e2e(cfg, spec, net, run, device, d, first_phase=nxt)
+            train_e2e(cfg, spec, net, run, device, d, first_phase=nxt, dist=dist)
         run.complete()
-        return _summary(run, d)
+        dist.barrier()  # rank 0's best.pt and last.pt are on disk before any rank returns
+        return _summary(run, d) | ranks
     finally:
         rd.close()
 

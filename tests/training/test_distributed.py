@@ -1,0 +1,103 @@
+"""Data-parallel e2e training under torchrun (2 CPU processes, gloo) equals one process at the
+same global batch, within float tolerance; the batch split, the refusals."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from dan.errors import DanError
+from dan.training.checkpoint import load_checkpoint
+from dan.training.config import TrainConfig
+from dan.training.distributed import Dist
+from dan.training.rundir import read_metrics
+from dan.training.train import train
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _args(data, out, update: str, epoch_batches: int) -> list[str]:
+    return ["train", "--arch", "B4", "--data", str(data), "-o", str(out), "--update", update,
+            "--epoch-batches", str(epoch_batches), "--max-epochs", "1", "--no-progress", "--seed", "3"]
+
+
+def _run(args: list[str], nproc: int) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("WORLD_SIZE", None)
+    launch = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}"] if nproc > 1 else []
+    return subprocess.run([sys.executable, *launch, "-m", "dan.cli.main", *args], env=env, capture_output=True,
+                          text=True, timeout=900)
+
+
+def _weights(out: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(out / "last.pt", arch="B4")["model"]
+
+
+def _rows(out: Path) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "epoch_s")} for r in read_metrics(out)]
+
+
+def _compare(one: Path, two: Path, r2: subprocess.CompletedProcess) -> None:
+    a, b, start = _weights(one), _weights(two), _start_weights()
+    assert max((a[k] - start[k]).abs().max().item() for k in a) > 1e-2, "training moved the weights"
+    diff = max((a[k] - b[k]).abs().max().item() for k in a)
+    assert diff < 1e-4, f"2 processes differ from 1 by {diff:.2e}"
+    ra, rb = _rows(one), _rows(two)
+    assert [(r["stage"], r["epoch"], r["step"], r["event"], r["lr"]) for r in ra] == \
+           [(r["stage"], r["epoch"], r["step"], r["event"], r["lr"]) for r in rb]
+    for x, y in zip(ra, rb):
+        assert abs(float(x["val/loss"]) - float(y["val/loss"])) < 1e-5
+    assert len(r2.stdout.strip().splitlines()) == 1, "one summary line (rank 0's)"
+    assert len((two / "train.log").read_text().splitlines()) == len((one / "train.log").read_text().splitlines())
+
+
+def _start_weights() -> dict[str, torch.Tensor]:
+    from dan.rng import seed_everything
+    from dan.training.dan import build
+
+    seed_everything(3)
+    return build("B4", seed=3).state_dict()
+
+
+@pytest.mark.parametrize("update,epoch_batches", [("trajectory", 2), pytest.param("segment", 1, marks=pytest.mark.slow)])
+def test_two_process_torchrun_equals_one_process(toy_noimg_dataset, tmp_path, update, epoch_batches):
+    """B4's two curriculum stages, one epoch each, the global batch all 30 trajectories (15 a rank)."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    r1 = _run(_args(toy_noimg_dataset, one, update, epoch_batches), 1)
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    r2 = _run(_args(toy_noimg_dataset, two, update, epoch_batches), 2)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert '"world_size": 2' in (two / "config.json").read_text()
+    _compare(one, two, r2)
+
+
+def _batch(B: int) -> dict:
+    return {"mask": torch.ones(B, 8, dtype=torch.bool), "action": torch.arange(B * 8).view(B, 8),
+            "map": torch.zeros(B, 19, 19), "segment_len": torch.tensor(4)}
+
+
+def test_shard_takes_contiguous_shares_and_masks_an_empty_one():
+    b = _batch(5)
+    shares = [Dist(rank=r, world=2).shard(b) for r in range(2)]
+    assert [s["action"][:, 0].tolist() for s in shares] == [[0, 8, 16], [24, 32]]
+    assert all(int(s["segment_len"]) == 4 for s in shares)
+    small = [Dist(rank=r, world=3).shard(_batch(2)) for r in range(3)]
+    assert [int(s["mask"].sum()) for s in small] == [8, 8, 0]  # rank 2: a copy with no real steps
+    assert small[2]["action"].shape == (1, 8)
+    assert Dist().shard(b) is b
+
+
+def test_ddp_refusals_are_one_line(toy_noimg_dataset, tmp_path, monkeypatch):
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(k, raising=False)
+    cfg = dict(arch="B4", regime="e2e", data=toy_noimg_dataset, out=tmp_path / "run", max_epochs=1, progress=False)
+    with pytest.raises(DanError, match=r"--ddp: start the processes with torchrun \(torchrun --nproc-per-node N"):
+        train(TrainConfig(**cfg, ddp=True))
+    with pytest.raises(DanError, match="data-parallel training .* is for --regime e2e"):
+        train(TrainConfig(**{**cfg, "arch": "B3", "regime": "independent"}, ddp=True))
+    assert not (tmp_path / "run").exists()
