@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up a bare machine: system GL libraries for off-screen MuJoCo, a virtual environment,
-# and the package with its test extras. Safe to rerun: each step is skipped when done.
+# and the package with its test and ray extras. Safe to rerun: each step is skipped when done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -52,9 +52,10 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
          "pip's progress follows)" >&2
     # torch is pinned to 2.13.0 in pyproject.toml: the CPU wheel, not a multi-GB CUDA build.
     # Not -q: a silent install of torch, mujoco and the rest looked hung for minutes.
+    # The ray extra too, so the tests of `danctl gen --executor ray` run (in CI as well).
     run_with_heartbeat "installing (pip is silent while it unpacks packages)" \
-        .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on -e ".[test]" >&2 || true
-    .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium" \
+        .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on -e ".[test,ray]" >&2 || true
+    .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium, ray" \
         || { echo "setup: installation failed" >&2; exit 1; }
     echo "$want" > "$stamp"
 fi

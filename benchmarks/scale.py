@@ -1,0 +1,143 @@
+"""Scaling out (issue 15): `danctl gen` with the Ray executor vs the process pool, and DDP
+training at 1 vs 2 processes, each pair in one run.
+
+    python benchmarks/scale.py [--envs 12] [--shard-envs 3] [--workers 2] [--repeats 2]
+                               [--train-batches 2] [--nproc 1 2] [--out bench_scale.json]
+
+Claims: frames/s of gen with ``--executor ray`` (a local Ray cluster with ``--workers`` CPUs)
+within 10 % of the process pool with the same workers, on the same config; the Ray run is timed
+twice: cold (starting its cluster, as `danctl gen --executor ray` does) and warm (a cluster
+already up, as on a real cluster joined with ``--address``). Runs alternate pool, ray-warm,
+ray-cold ``--repeats`` times; the bytes of every run are checked equal. Then DDP: `danctl train
+--arch B4 --update trajectory` on the generated dataset, ``--train-batches`` batches of 100
+trajectories per epoch, one epoch per curriculum stage, by torchrun at each ``--nproc``; samples
+(trajectories) per second of training is taken from the run's own ``epoch_s`` (training and
+validation of the epoch, no start-up).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dan.datasets import GenConfig, generate  # noqa: E402
+from dan.datasets.schema import INFO_PATH  # noqa: E402
+
+
+def _shards(root: Path) -> dict[str, str]:
+    return {s["path"]: s["sha256"] for s in json.loads((root / INFO_PATH).read_text())["shards"]}
+
+
+def _gen(root: Path, args, executor: str) -> dict:
+    cfg = GenConfig(envs=args.envs, val=args.val, test=1, shard_envs=args.shard_envs, workers=args.workers,
+                    out=root, executor=executor)
+    t0 = time.perf_counter()
+    info = generate(cfg)
+    wall = time.perf_counter() - t0
+    frames = info["stats"]["frames_built_last_run"]
+    return {"wall_s": wall, "frames": frames, "frames_per_s": frames / wall, "shards": _shards(root)}
+
+
+def bench_gen(args, tmp: Path) -> tuple[dict, Path]:
+    import ray
+
+    runs: dict[str, list[dict]] = {"pool": [], "ray_warm": [], "ray_cold": []}
+    keep = None
+    for rep in range(args.repeats):
+        for kind in runs:
+            root = tmp / f"gen-{kind}-{rep}"
+            if kind == "ray_warm":
+                ray.init(num_cpus=args.workers, object_store_memory=256 * 2**20, include_dashboard=False,
+                         log_to_driver=False)
+            try:
+                r = _gen(root, args, "local" if kind == "pool" else "ray")
+            finally:
+                if kind == "ray_warm":
+                    ray.shutdown()
+            runs[kind].append(r)
+            print(f"gen {kind:8s} rep {rep}: {r['frames']} frames in {r['wall_s']:.1f} s = "
+                  f"{r['frames_per_s']:.1f} frames/s", flush=True)
+            if keep is None:
+                keep = root
+            else:
+                shutil.rmtree(root)
+    ref = runs["pool"][0]["shards"]
+    assert all(r["shards"] == ref for rs in runs.values() for r in rs), "every run wrote the same bytes"
+    out = {}
+    for kind, rs in runs.items():
+        frames, wall = sum(r["frames"] for r in rs), sum(r["wall_s"] for r in rs)
+        out[kind] = {"frames_per_s": frames / wall, "wall_s": [round(r["wall_s"], 2) for r in rs]}
+    for kind in ("ray_warm", "ray_cold"):
+        out[kind]["overhead_vs_pool"] = out["pool"]["frames_per_s"] / out[kind]["frames_per_s"] - 1
+    return out, keep
+
+
+def bench_ddp(args, data: Path, tmp: Path) -> dict:
+    out = {}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for n in args.nproc:
+        run = tmp / f"ddp-{n}"
+        launch = ["-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={n}"] if n > 1 else []
+        cmd = [sys.executable, *launch, "-m", "dan.cli.main", "train", "--arch", "B4", "--data", str(data), "-o",
+               str(run), "--update", "trajectory", "--epoch-batches", str(args.train_batches), "--max-epochs", "1",
+               "--no-progress"]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        with open(run / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        cfg = json.loads((run / "config.json").read_text())
+        n_traj = cfg["scale"]["train_envs"] * cfg["scale"]["traj_per_env"]
+        per_epoch = args.train_batches * min(cfg["scale"]["batch_size"], n_traj)
+        epoch_s = sum(float(r["epoch_s"]) for r in rows)
+        out[n] = {"samples_per_s": per_epoch * len(rows) / epoch_s, "epoch_s": epoch_s, "wall_s": wall,
+                  "epochs": len(rows)}
+        print(f"ddp {n} process(es): {out[n]['samples_per_s']:.1f} trajectories/s "
+              f"({len(rows)} epochs of {per_epoch} in {epoch_s:.1f} s; {wall:.1f} s wall with start-up)", flush=True)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--envs", type=int, default=12)
+    p.add_argument("--val", type=int, default=1)
+    p.add_argument("--shard-envs", type=int, default=3)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--train-batches", type=int, default=2)
+    p.add_argument("--nproc", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--skip-ddp", action="store_true")
+    p.add_argument("--out", type=Path)
+    args = p.parse_args()
+    res = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+           "load_before": os.getloadavg()}
+    with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
+        gen, data = bench_gen(args, Path(d))
+        res["gen"] = gen
+        print(f"gen frames/s: pool {gen['pool']['frames_per_s']:.1f}, ray warm {gen['ray_warm']['frames_per_s']:.1f} "
+              f"(overhead {100 * gen['ray_warm']['overhead_vs_pool']:+.1f} %), ray cold "
+              f"{gen['ray_cold']['frames_per_s']:.1f} ({100 * gen['ray_cold']['overhead_vs_pool']:+.1f} %)")
+        if not args.skip_ddp:
+            res["ddp"] = bench_ddp(args, data, Path(d))
+            base = res["ddp"][args.nproc[0]]["samples_per_s"]
+            for n in args.nproc[1:]:
+                print(f"ddp {n} vs {args.nproc[0]} process(es): {res['ddp'][n]['samples_per_s'] / base:.2f}x")
+    res["load_after"] = os.getloadavg()
+    print(f"load average before {res['load_before'][0]:.1f}, after {res['load_after'][0]:.1f}")
+    if args.out:
+        args.out.write_text(json.dumps(res, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()
