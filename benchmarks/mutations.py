@@ -236,6 +236,21 @@ MUTATIONS: list[Mutation] = [
       "nb = nb * ((pomdp.bits_walls == bits_all)",
       "the videos' exact Bayes belief is the expert's set-belief (all-obstacle bits)",
       ("tests/eval/test_evaluate.py::test_exact_belief_of_videos_is_the_experts_set_belief",)),
+
+    # --- issue 15: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
+    M(15, "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
+      "a Ray worker killed mid-shard is retried and the result is still identical",
+      ("tests/datasets/test_ray_exec.py::test_a_ray_worker_killed_mid_shard_is_retried_and_the_result_is_identical",)),
+    M(15, "ray-dead-attempt-temp-left", "dan/datasets/ray_exec.py", "        remove_temps(root, cfg.split_sizes())\n",
+      "", "the dead attempt's temp shard is removed when the run ends",
+      ("tests/datasets/test_ray_exec.py::test_a_ray_worker_killed_mid_shard_is_retried_and_the_result_is_identical",)),
+    M(15, "ddp-loss-over-own-steps", "dan/training/e2e.py", "call(whole) * dist.world / max(sum(n_all), 1)",
+      "call(whole) * dist.world / max(steps, 1)",
+      "DDP: the loss is divided by the real steps of all ranks (weights equal one process's)",
+      ("tests/training/test_distributed.py::test_two_process_torchrun_equals_one_process",)),
+    M(15, "ddp-no-gradient-sync", "dan/training/distributed.py", "        return lambda fn: ddp(fn)\n",
+      "        return lambda fn: fn(net)\n", "DDP: gradients are averaged over the ranks",
+      ("tests/training/test_distributed.py::test_two_process_torchrun_equals_one_process",)),
 ]
 
 

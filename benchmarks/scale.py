@@ -8,7 +8,8 @@ Claims: frames/s of gen with ``--executor ray`` (a local Ray cluster with ``--wo
 within 10 % of the process pool with the same workers, on the same config; the Ray run is timed
 twice: cold (starting its cluster, as `danctl gen --executor ray` does) and warm (a cluster
 already up, as on a real cluster joined with ``--address``). Runs alternate pool, ray-warm,
-ray-cold ``--repeats`` times; the bytes of every run are checked equal. Then DDP: `danctl train
+ray-cold ``--repeats`` times; the bytes of every run are checked equal; an idle local cluster's
+own CPU use (its daemons) is measured once. Then DDP: `danctl train
 --arch B4 --update trajectory` on the generated dataset, ``--train-batches`` batches of 100
 trajectories per epoch, one epoch per curriculum stage, by torchrun at each ``--nproc``; samples
 (trajectories) per second of training is taken from the run's own ``epoch_s`` (training and
@@ -49,17 +50,44 @@ def _gen(root: Path, args, executor: str) -> dict:
     return {"wall_s": wall, "frames": frames, "frames_per_s": frames / wall, "shards": _shards(root)}
 
 
+def _tree_cpu_s() -> float:
+    """CPU seconds so far of this process and its live descendants (a local Ray cluster's daemons
+    and workers are ours: ray.init starts them as children)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    procs = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                st = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            procs[int(d)] = (int(st[1]), (int(st[11]) + int(st[12])) / tick)
+    todo, total = [os.getpid()], 0.0
+    while todo:
+        p = todo.pop()
+        total += procs.get(p, (0, 0.0))[1]
+        todo += [c for c, (pp, _) in procs.items() if pp == p]
+    return total
+
+
 def bench_gen(args, tmp: Path) -> tuple[dict, Path]:
     import ray
 
     runs: dict[str, list[dict]] = {"pool": [], "ray_warm": [], "ray_cold": []}
     keep = None
+    idle = None
     for rep in range(args.repeats):
         for kind in runs:
             root = tmp / f"gen-{kind}-{rep}"
             if kind == "ray_warm":
                 ray.init(num_cpus=args.workers, object_store_memory=256 * 2**20, include_dashboard=False,
                          log_to_driver=False)
+                if idle is None:  # what an idle cluster's daemons cost (once, after it settled)
+                    time.sleep(5)
+                    c0, t0 = _tree_cpu_s(), time.perf_counter()
+                    time.sleep(10)
+                    idle = (_tree_cpu_s() - c0) / (time.perf_counter() - t0)
+                    print(f"idle local Ray cluster: {idle:.3f} CPU s per s", flush=True)
             try:
                 r = _gen(root, args, "local" if kind == "pool" else "ray")
             finally:
@@ -80,6 +108,9 @@ def bench_gen(args, tmp: Path) -> tuple[dict, Path]:
         out[kind] = {"frames_per_s": frames / wall, "wall_s": [round(r["wall_s"], 2) for r in rs]}
     for kind in ("ray_warm", "ray_cold"):
         out[kind]["overhead_vs_pool"] = out["pool"]["frames_per_s"] / out[kind]["frames_per_s"] - 1
+        ratios = sorted(p["wall_s"] / r["wall_s"] for p, r in zip(runs["pool"], runs[kind]))
+        out[kind]["median_rep_overhead"] = 1 / ratios[len(ratios) // 2] - 1  # per repetition, pool vs this
+    out["ray_idle_cpu_s_per_s"] = idle
     return out, keep
 
 
@@ -114,7 +145,7 @@ def main() -> None:
     p.add_argument("--val", type=int, default=1)
     p.add_argument("--shard-envs", type=int, default=3)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--train-batches", type=int, default=2)
     p.add_argument("--nproc", type=int, nargs="+", default=[1, 2])
     p.add_argument("--skip-ddp", action="store_true")
@@ -125,9 +156,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         gen, data = bench_gen(args, Path(d))
         res["gen"] = gen
-        print(f"gen frames/s: pool {gen['pool']['frames_per_s']:.1f}, ray warm {gen['ray_warm']['frames_per_s']:.1f} "
-              f"(overhead {100 * gen['ray_warm']['overhead_vs_pool']:+.1f} %), ray cold "
-              f"{gen['ray_cold']['frames_per_s']:.1f} ({100 * gen['ray_cold']['overhead_vs_pool']:+.1f} %)")
+        print(f"gen frames/s over all repetitions: pool {gen['pool']['frames_per_s']:.1f}, ray warm "
+              f"{gen['ray_warm']['frames_per_s']:.1f} (overhead {100 * gen['ray_warm']['overhead_vs_pool']:+.1f} %, "
+              f"median repetition {100 * gen['ray_warm']['median_rep_overhead']:+.1f} %), ray cold "
+              f"{gen['ray_cold']['frames_per_s']:.1f} ({100 * gen['ray_cold']['overhead_vs_pool']:+.1f} %, median "
+              f"{100 * gen['ray_cold']['median_rep_overhead']:+.1f} %)")
         if not args.skip_ddp:
             res["ddp"] = bench_ddp(args, data, Path(d))
             base = res["ddp"][args.nproc[0]]["samples_per_s"]
