@@ -132,8 +132,12 @@ def bench_ddp(args, data: Path, tmp: Path) -> dict:
         n_traj = cfg["scale"]["train_envs"] * cfg["scale"]["traj_per_env"]
         per_epoch = args.train_batches * min(cfg["scale"]["batch_size"], n_traj)
         epoch_s = sum(float(r["epoch_s"]) for r in rows)
+        import torch
+        w = torch.load(run / "last.pt", weights_only=True)["model"]
+        first = out[args.nproc[0]]["weights"] if out else w
         out[n] = {"samples_per_s": per_epoch * len(rows) / epoch_s, "epoch_s": epoch_s, "wall_s": wall,
-                  "epochs": len(rows)}
+                  "epochs": len(rows), "weights": w,
+                  "max_weight_diff": max((w[k] - first[k]).abs().max().item() for k in w)}
         print(f"ddp {n} process(es): {out[n]['samples_per_s']:.1f} trajectories/s "
               f"({len(rows)} epochs of {per_epoch} in {epoch_s:.1f} s; {wall:.1f} s wall with start-up)", flush=True)
     return out
@@ -165,7 +169,10 @@ def main() -> None:
             res["ddp"] = bench_ddp(args, data, Path(d))
             base = res["ddp"][args.nproc[0]]["samples_per_s"]
             for n in args.nproc[1:]:
-                print(f"ddp {n} vs {args.nproc[0]} process(es): {res['ddp'][n]['samples_per_s'] / base:.2f}x")
+                print(f"ddp {n} vs {args.nproc[0]} process(es): {res['ddp'][n]['samples_per_s'] / base:.2f}x, "
+                      f"weights differ by at most {res['ddp'][n]['max_weight_diff']:.2e}")
+    for v in res.get("ddp", {}).values():
+        v.pop("weights")
     res["load_after"] = os.getloadavg()
     print(f"load average before {res['load_before'][0]:.1f}, after {res['load_after'][0]:.1f}")
     if args.out:
