@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from dan.datasets.loaders import TrajectorySegments, segments
 from dan.errors import DanError
+from dan.training.e2e import _rows, _update, imitation, longest_first
 from dan.training.harness import BatchStream, Phase, Run
 from dan.training.policy import EpisodeContext, observations, shift_actions
 
@@ -68,7 +69,6 @@ def controller_values(net, state, seg: dict, prev: Tensor, fully_observed: bool)
 
 def controller_batch(net, batch: dict, fully_observed: bool, opt, params, cfg) -> tuple[float, int, int, int]:
     """One batch of whole trajectories: (loss sum, real steps, correct argmaxes, updates)."""
-    from dan.training.e2e import _rows, imitation, longest_first
 
     batch = longest_first(batch)  # as the e2e loop: only the trajectories still running are computed
     with torch.no_grad():
@@ -97,17 +97,8 @@ def controller_batch(net, batch: dict, fully_observed: bool, opt, params, cfg) -
     return tot, steps, correct, updates
 
 
-def _update(opt, params, loss: Tensor, clip: float) -> None:
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(params, clip)
-    opt.step()
-
-
 @torch.no_grad()
 def evaluate_controller(net, batches, fully_observed: bool, cfg) -> dict[str, float]:
-    from dan.training.e2e import imitation
-
     net.eval()
     tot, steps, correct = 0.0, 0, 0
     for batch in batches:
