@@ -39,7 +39,7 @@ def gen(
     solver: Annotated[str, typer.Option(help="B/C expert's solve at b0: search (bounded AO*) | rollout (faster)")] = _D.solver.solver,
     gap: Annotated[float, typer.Option(help="search: stop when the bound gap at b0 is this fraction of |lower|")] = _D.solver.epsilon,
     d_bounds: Annotated[bool, typer.Option("--d-bounds/--no-d-bounds", help="Task D: also report bounds at b0 (slower)")] = _D.d_bounds,
-    executor: Annotated[str, typer.Option(help="local (a process pool) | ray (Ray tasks; pip install 'danctl[ray]')")] = _D.executor,
+    executor: Annotated[str, typer.Option(help="local (a process pool) | ray (Ray tasks; pip install 'danctl\\[ray]')")] = _D.executor,
     address: Annotated[str | None, typer.Option(help="ray: the cluster to join, auto | HOST:PORT (default: start a local one with --workers CPUs)")] = _D.address,
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""

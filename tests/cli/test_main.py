@@ -109,3 +109,14 @@ def test_parser_errors_are_one_line(danctl, tmp_path, args, needle):
     code, out, err = danctl(*args)
     assert code == 2 and needle in one_error_line(err), err
     assert out == ""
+
+
+def test_no_help_text_loses_brackets_to_rich_markup():
+    # typer renders help through rich, which swallows an unescaped "[word]" as a style tag
+    # ("pip install 'danctl[ray]'" printed as "pip install 'danctl'").
+    import re
+    for path, cmd in _commands():
+        for p in cmd.params:
+            text = getattr(p, "help", None) or ""
+            assert not re.search(r"(?<!\\)\[[a-z/ ]+\]", text), (path, p.name, text)
+    assert "'danctl[ray]'" in run("gen", "--help").stdout
