@@ -183,7 +183,9 @@ def schedule_race(arch: str, data: Path, minutes: float, batch: int, every_s: fl
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="dataset without images (A, B rows)")
-    ap.add_argument("--image-data", type=Path, help="dataset with images (C, D rows), optional")
+    ap.add_argument("--image-data", type=Path, help="dataset with images: also time the image rows' epoch (optional)")
+    ap.add_argument("--image-rows", default="C5,D10", help="image rows to time with --image-data (comma-separated)")
+    ap.add_argument("--image-batch", type=int, default=100, help="batch of the image rows (the trainer's: 100)")
     ap.add_argument("--batches", type=int, default=5, help="timed batches per configuration")
     ap.add_argument("--minutes", type=float, default=3.0, help="wall minutes per schedule in the race (0: skip)")
     ap.add_argument("--segment-batch", type=int, default=20,
@@ -191,7 +193,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--workers", type=int, default=0, help="loader worker processes")
     ap.add_argument("--race-rows", default="B4,A4", help="rows of the schedule race (comma-separated)")
-    ap.add_argument("--skip-rates", action="store_true", help="only the schedule race (and --trained)")
+    ap.add_argument("--skip-rates", action="store_true", help="only the schedule race (and --trained, --image-data)")
     ap.add_argument("--trained", action="append", default=[], metavar="ROW=RUN_DIR",
                     help="also time denormals kept vs flushed with a trained run's best.pt (repeatable); "
                          "fresh weights are timed for each row named")
@@ -222,12 +224,23 @@ def main() -> None:
             print(f"{arch} independent {r['model']}: {r['tuples_per_s']:7.0f} tuples/s ({r['s_per_batch']:.3f} s/batch "
                   f"of 256); loader alone {r['loader_tuples_per_s']:.0f} tuples/s = {100 * r['loader_share']:.1f} %",
                   flush=True)
-    if a.image_data is not None and not a.skip_rates:
-        for arch, st in (("C5", 2), ("D10", 2)):
-            r = e2e_rate(arch, a.image_data, max(2, a.batches // 2), "trajectory", st, 20, a.workers)
+    if a.image_data is not None:
+        # Image rows cannot train at full scale on this CPU: their epoch's cost, measured at the
+        # trainer's batch (100 trajectories of 20 whole envs) on the stage that reads images.
+        res["image_epoch"] = {}
+        for arch in a.image_rows.split(","):
+            st = next(i for i, s in enumerate(build(arch, seed=0).spec.curriculum) if s.observation == "image")
+            r = e2e_rate(arch, a.image_data, a.batches, "trajectory", st, a.image_batch, a.workers)
             res["rates"].append(r)
-            print(f"{arch} e2e trajectory stage {r['stage']}: {r['traj_per_s']:.2f} traj/s ({r['s_per_batch']:.1f} s "
-                  f"per batch of 20); loader {100 * r['loader_share']:.1f} % of the step", flush=True)
+            vs, vt = val_seconds(arch, a.image_data, st, a.image_batch)
+            cpu_batch = a.image_batch / r["traj_per_cpu_s"]
+            epoch_wall = 100 * r["s_per_batch"] + vs * 1000 / vt
+            res["image_epoch"][arch] = {"cpu_s_per_batch": cpu_batch, "wall_s_per_batch": r["s_per_batch"],
+                                        "val_wall_s_per_1000_traj": vs * 1000 / vt, "epoch_wall_s": epoch_wall}
+            print(f"{arch} e2e stage {r['stage']} (images): {cpu_batch:.2f} CPU s / {r['s_per_batch']:.2f} wall s per "
+                  f"batch of {a.image_batch}; loader {100 * r['loader_share']:.1f} % of the step; one epoch (100 batches "
+                  f"+ val on 1,000 trajectories) ~ {epoch_wall / 60:.1f} wall min at this load, "
+                  f"{100 * cpu_batch / 60:.1f} CPU min of training", flush=True)
     # One epoch = 100 training batches + validation on 200 val envs (1,000 trajectories).
     res["epoch"] = {}
     for arch, st, _ in rows:
