@@ -273,6 +273,17 @@ MUTATIONS: list[Mutation] = [
       "the videos' exact Bayes belief is the expert's set-belief (all-obstacle bits)",
       ("tests/eval/test_evaluate.py::test_exact_belief_is_the_experts_belief_at_every_step_of_the_stored_test500_episodes",)),
 
+    # --- issue 13: the generic point-based solver (dan.expert.pointbased) --------------------------
+    M(13, "pointbased-blind-shift-down-only", "dan/expert/pointbased.py",
+      "        return v + float(d.min()) / (1 - g)\n",
+      "        return v + min(float(d.min()), 0.0) / (1 - g)\n",
+      "the blind α-vectors are shifted by MacQueen's bound up as well as down (aloha.10 starts at 518.4)",
+      ("tests/expert/test_pointbased.py::test_blind_alpha_vectors_are_the_blind_policies_values",)),
+    M(13, "pointbased-graph-no-exact-evaluation", "dan/expert/pointbased.py",
+      "max_iter: int = 100_000, exact_size: int = 800) -> bool:",
+      "max_iter: int = 100_000, exact_size: int = 0) -> bool:",
+      "small controllers are evaluated exactly (a linear solve), which closes cycles at γ ~ 1",
+      ("tests/expert/test_pointbased.py::test_policy_graph_evaluation_lifts_a_long_horizon_bound_and_keeps_it_achievable",)),
     # --- issue 15: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
     M(15, "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
       "a Ray worker killed mid-shard is retried and the result is still identical",

@@ -208,8 +208,11 @@ class _Solver:
 
     def _blind(self, a: int, stop: Callable[[], bool], tol: float) -> np.ndarray:
         """A valid α-vector for always taking a: the blind policy's value iterated from below, then
-        shifted down by MacQueen's bound so that α <= R_a + γ T_a α holds exactly (what makes the
-        greedy policy of an α set worth its bound)."""
+        shifted by MacQueen's lower bound, w = v + min(d) / (1-γ) with d = H_a v - v, up or down:
+        H_a w - w = d - min(d) >= 0, so α <= R_a + γ T_a α holds exactly (what makes the greedy
+        policy of an α set worth its bound). The shift up matters at γ ~ 1: the loop stops once d's
+        span is small, which can be long before the iterate's level is (aloha.10: 126.7 at b0
+        unshifted, 518.4 shifted, the blind policy's value)."""
         g, r = self.g, self.R[:, a]
         v = np.full(self.S, r.min() / (1 - g))
         for _ in range(100_000):
@@ -219,7 +222,7 @@ class _Solver:
             if (d.max() - d.min()) * g / (1 - g) < tol or stop():
                 break
         d = r + g * self._tv(a, v) - v
-        return v + min(float(d.min()), 0.0) / (1 - g)
+        return v + float(d.min()) / (1 - g)
 
     def _mdp_backup(self, V: np.ndarray) -> np.ndarray:
         tv = np.bincount(self.t_row, weights=self.t_p * V[self.t_col], minlength=self.A * self.S)
@@ -504,7 +507,7 @@ class _Solver:
         return self._tzd
 
     def evaluate_graph(self, root: int, limit: float, clock, max_size: int | None = None, tol: float = 1e-9,
-                       max_iter: int = 100_000) -> bool:
+                       max_iter: int = 100_000, exact_size: int = 800) -> bool:
         """Policy-graph evaluation (the evaluation step of Hansen's policy iteration, as PBPI does
         it on point-based α-vectors): the α-vectors form a finite-state controller (each has an
         action and, per observation, the α it continues with). Their pointers always go to older
@@ -512,7 +515,8 @@ class _Solver:
         tail costs a lot. Here each α backed up at a node is re-pointed to the α that is best
         *now* at that node's successors (which may close cycles), the controller reachable from
         the root's best α (at most ``max_size`` of them; pointers leaving it stay fixed) is
-        evaluated by value iteration until the clock's ``limit``, and its value, certified by
+        evaluated (exactly, by a linear solve, when it has at most ``exact_size`` unknowns; else by
+        value iteration until the clock's ``limit``), and its value, certified by
         MacQueen's lower bound (so that each vector w satisfies w <= R + γ T Z w_next, what keeps
         the greedy policy worth its bound), is appended as new α-vectors. True if it helped at
         the root."""
@@ -567,13 +571,33 @@ class _Solver:
                 out[rows] = self.R[:, a] + self.g * np.add.reduceat(v[ref[rows][:, o], c] * w, starts, axis=1)
             return out
 
+        if clock() >= limit:
+            return False
+        it = 0
+        if K * S <= exact_size:
+            # Exact policy evaluation (Hansen's): solve V = R + γ (T∘Z) V_next for the members,
+            # the outside vectors fixed. Value iteration cannot replace it at γ ~ 1: components
+            # the controller's value lies below (states its beliefs never hold) fall by only
+            # (1-γ) per iteration, and MacQueen's shift by their fall costs the whole gain.
+            n = K * S
+            M = np.zeros((n, n))
+            rhs = self.R[:, act].T.copy()
+            for a, rows in groups:
+                lo, hi = self.a_lo[a], self.a_hi[a]
+                r, c, o, w = self.e_row[lo:hi] - a * S, self.e_col[lo:hi], self.e_obs[lo:hi], self.e_w[lo:hi]
+                j = ref[rows][:, o]                                    # (k_a, entries)
+                inner = j < K
+                kk = np.broadcast_to(rows[:, None], j.shape)
+                rr, cc = np.broadcast_to(r, j.shape), np.broadcast_to(c, j.shape)
+                ww = np.broadcast_to(w, j.shape)
+                np.add.at(M, (kk[inner] * S + rr[inner], j[inner] * S + cc[inner]), self.g * ww[inner])
+                np.add.at(rhs, (kk[~inner], rr[~inner]), self.g * ww[~inner] * V[j[~inner], cc[~inner]])
+            V[:K] = np.linalg.solve(np.eye(n) - M, rhs.ravel()).reshape(K, S)
+            it = 1
         # Value iteration on the controller from its current vectors (warm: the vectors of an
         # earlier evaluation are the next one's start), until the clock's limit or converged.
         hv = H(V)
-        it = 0
-        if clock() >= limit:
-            return False
-        while clock() < limit and it < max_iter:
+        while K * S > exact_size and clock() < limit and it < max_iter:
             d = hv - V[:K]
             V[:K] = hv
             hv = H(V)

@@ -308,16 +308,31 @@ def _greedy_backup_gap(m: PomdpModel, sol, n: int = 300, seed: int = 0) -> float
 
 
 def test_policy_graph_evaluation_lifts_a_long_horizon_bound_and_keeps_it_achievable():
-    # aloha.10 (γ = 0.999): the backed-up α-vectors form a finite plan that ends in a blind
-    # policy; evaluating the re-pointed controller (with cycles) lifts the bound at b0. The
-    # rounds are on by default here (1 / (1 - γ) = 1000 > max_depth).
-    m = read_pomdp(CLASSIC / "aloha.10.pomdp.gz")
+    # Two states that swap every step, no observation, reward 1 for naming the current state,
+    # γ = 0.999: the optimum alternates forever (1000), every blind policy earns half (~500), and
+    # a finite plan from trials ends in a blind tail. Evaluating the re-pointed controller (a
+    # 2-cycle) exactly closes the gap; value iteration certified by MacQueen's shift did not.
+    T = np.zeros((2, 2, 2))
+    T[:, 0, 1] = T[:, 1, 0] = 1
+    m = PomdpModel(T=T, Z=np.ones((2, 2, 1)), R=np.eye(2), gamma=0.999, b0=np.array([1.0, 0.0]))
     kw = dict(time_limit=1e9, max_trials=8, max_depth=40, sweep_every=4, graph_iterations=300)
     on = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, **kw)
     off = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, graph=False, **kw)
-    # The mark (2026-12-16, shared 2-core VM, 0.6 s of CPU): [383.3, 546.7]; without it 248.0.
-    assert on.lower_bound >= 380 and off.lower_bound < 260, (on.lower_bound, off.lower_bound)
-    assert on.lower_bound <= on.upper_bound <= off.upper_bound + 1e-6
+    # Measured (2026-12-17): [1000.000, 1000.000] with the rounds, 510.2 without.
+    assert on.lower_bound >= 999.99 and off.lower_bound < 520, (on.lower_bound, off.lower_bound)
+    assert on.lower_bound <= on.upper_bound + 1e-9 and on.upper_bound <= off.upper_bound + 1e-6
     # The returned set is self-consistent for its greedy policy (so it is worth the bound): a
     # simulation cannot check that at γ = 0.999 in CI time, the Bellman inequality can.
     assert _greedy_backup_gap(m, on) <= 1e-9 * abs(on.lower_bound), _greedy_backup_gap(m, on)
+
+
+def test_blind_alpha_vectors_are_the_blind_policies_values():
+    # aloha.10 (γ = 0.999): before any trial the lower bound at b0 is the best blind policy's
+    # value (solved exactly here); the blind loop stops once H_a v - v has a small span, far
+    # below that level (126.7 at b0), and MacQueen's shift, up as well as down, lifts it.
+    m = read_pomdp(CLASSIC / "aloha.10.pomdp.gz")
+    S = len(m.b0)
+    exact = max(float(m.b0 @ np.linalg.solve(np.eye(S) - m.gamma * m.T[a], m.R[:, a])) for a in range(len(m.T)))
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=0)
+    assert exact - 1e-3 <= sol.lower_bound <= exact + 1e-6, (sol.lower_bound, exact)
+    assert _greedy_backup_gap(m, sol) <= 1e-9 * abs(sol.lower_bound), _greedy_backup_gap(m, sol)
