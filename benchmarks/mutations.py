@@ -284,6 +284,10 @@ MUTATIONS: list[Mutation] = [
       "max_iter: int = 100_000, exact_size: int = 0) -> bool:",
       "small controllers are evaluated exactly (a linear solve), which closes cycles at γ ~ 1",
       ("tests/expert/test_pointbased.py::test_policy_graph_evaluation_lifts_a_long_horizon_bound_and_keeps_it_achievable",)),
+    M(13, "pointbased-trials-deep-at-gamma-near-one", "dan/expert/pointbased.py",
+      "zeta = max(zeta, gamma ** trial_horizon)", "zeta = zeta",
+      "trials end within ~30 steps at γ ~ 1 (precision target max(0.9, γ^30) x the gap at b0)",
+      ("tests/expert/test_pointbased.py::test_trials_stay_short_at_a_discount_near_one",)),
     # --- issue 15: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
     M(15, "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
       "a Ray worker killed mid-shard is retried and the result is still identical",

@@ -8,8 +8,10 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
 - **Sampling near the optimally reachable belief space** (HSVI2 trials, as SARSOP samples):
   trials descend from b0 taking the action greedy in the upper bound and the observation with
   the largest weighted excess gap over ε γ^-t, and back both bounds up on the way back. (ours)
-  Adaptive precision: each trial's ε is ``zeta`` (0.9) x the current gap at b0, so trials are
-  as deep as the gap needs; a trial that would re-enter a node on its own path stops there.
+  Adaptive precision: each trial's ε is ζ x the current gap at b0, so trials are as deep as
+  the gap needs, ζ = max(``zeta`` (0.9), γ^``trial_horizon`` (30)): a node as uncertain as b0
+  ends a trial within ~30 steps even at γ ~ 1 (ζ = 0.9 alone means ~105 at γ = 0.999);
+  a trial that would re-enter a node on its own path stops there.
 - **Lower bound**: α-vectors, started from the blind policies' values, improved by
   point-based backups at the nodes (one α per backup, for the action that the node's cached
   successor values say is best); every few trials a **PBVI-style sweep** backs up every node
@@ -693,7 +695,7 @@ class _Solver:
 def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: np.ndarray,
                 time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
-                max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9,
+                max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9, trial_horizon: int = 30,
                 max_nodes: int = 300_000, setup_share: float = 0.5,
                 sweep_seconds: float = 0.5, graph: bool | None = None, graph_iterations: int = 50) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
@@ -751,10 +753,13 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     setup = dict(sv.setup, wall_s=trace[0][0], cpu_s=trace[0][1])
     trials, trial_time = 0, 0.0
     graph_skip = graph_wait = 0
+    # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta); at
+    # γ ~ 1 by less, so that it ends within ~trial_horizon steps where the gap stays as wide
+    # as at b0 (aloha.10 at 5 s of CPU: 535.2 / 545.4 with ζ = 0.97, 534.6 / 545.9 with 0.9).
+    zeta = max(zeta, gamma ** trial_horizon)
     while now() < time_limit and (max_trials is None or trials < max_trials) and len(sv.nodes) < max_nodes:
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
-        # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta).
         t0 = now()
         sv.trial(root, max(epsilon, zeta * (sv.nU.a[root] - sv.nL.a[root])), max_depth,
                  time_limit if max_trials is None else np.inf, now)

@@ -336,3 +336,15 @@ def test_blind_alpha_vectors_are_the_blind_policies_values():
     sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=0)
     assert exact - 1e-3 <= sol.lower_bound <= exact + 1e-6, (sol.lower_bound, exact)
     assert _greedy_backup_gap(m, sol) <= 1e-9 * abs(sol.lower_bound), _greedy_backup_gap(m, sol)
+
+
+def test_trials_stay_short_at_a_discount_near_one():
+    # aloha.10 (γ = 0.999): a trial's precision target is max(0.9, γ^30) x the gap at b0, so
+    # trials end within ~30 steps where the gap stays as wide as at b0; with 0.9 alone they
+    # ran ~105 steps or to max_depth (fewer, costlier trials: 534.6 / 545.9 vs 535.2 / 545.4
+    # at 5 s of CPU).
+    m = read_pomdp(CLASSIC / "aloha.10.pomdp.gz")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=24, graph=False)
+    # Measured (2026-12-17): 708 backups (1889 with ζ = 0.9), [534.39, 545.98].
+    assert sol.backups <= 24 * 40, sol.backups
+    assert 534.0 <= sol.lower_bound <= sol.upper_bound <= 546.2, (sol.lower_bound, sol.upper_bound)
