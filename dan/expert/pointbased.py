@@ -12,7 +12,8 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
   the gap needs, ζ = max(``zeta`` (0.9), γ^``trial_horizon`` (30)): a node as uncertain as b0
   ends a trial within ~30 steps even at γ ~ 1 (ζ = 0.9 alone means ~105 at γ = 0.999);
   a trial that would re-enter a node on its own path stops there.
-- **Lower bound**: α-vectors, started from the blind policies' values, improved by
+- **Lower bound**: α-vectors, started from the blind policies' values (iterated, then shifted to
+  their level by MacQueen's bound, up or down), improved by
   point-based backups at the nodes (one α per backup, for the action that the node's cached
   successor values say is best); every few trials a **PBVI-style sweep** backs up every node
   of the tree, deepest first, which carries rewards back over long horizons (γ = 0.99).
@@ -25,10 +26,11 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
   is where the speed comes from).
 - **Policy-graph evaluation** (the evaluation step of Hansen's policy iteration, used by
   point-based policy iteration, PBPI): α-vectors point to older ones only, so the lower bound is
-  a finite plan ending in a blind policy, which costs a lot when γ ~ 1 (aloha.10, γ = 0.999).
-  Each round re-points the root's controller to the α's best now at its beliefs' successors
-  (cycles allowed), evaluates it by value iteration (MacQueen-certified), backs up its beliefs
-  and evaluates again; rounds share the trials' time and back off while they gain little.
+  a finite plan ending in a blind policy, which costs a lot when γ ~ 1 and the blind policies
+  are poor. Each round re-points the root's controller to the α's best now at its beliefs'
+  successors (cycles allowed), evaluates it (exactly by a linear solve when small, else by
+  MacQueen-certified value iteration), backs up its beliefs and evaluates again; rounds share
+  the trials' time and back off while they gain little.
 - **α-vector pruning at collected beliefs** (as the solve goes and at the end): only the
   α-vectors that are best at some node of the tree are kept, with every α they continue with
   (so the kept set stays closed and its greedy policy is worth at least its bound).
@@ -713,6 +715,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     with what they have (valid, looser bounds; ``solution.setup`` says how far they got), and a
     trial or sweep in progress at the limit finishes its current backup only. ``sweeps`` and
     ``sweep_points`` are accepted for compatibility with the landed solver and no longer used.
+    Each trial aims to shrink the gap at b0 by a factor ζ = max(``zeta``, γ^``trial_horizon``).
     ``graph`` turns the policy-graph rounds on (each after a sweep; ``graph_iterations`` value
     iterations per evaluation under ``max_trials``, else the time the trials took); by default
     (None) they run where the horizon 1 / (1 - γ) exceeds ``max_depth``, which the trials' finite
