@@ -41,6 +41,7 @@ def gen(
     d_bounds: Annotated[bool, typer.Option("--d-bounds/--no-d-bounds", help="Task D: also report bounds at b0 (slower)")] = _D.d_bounds,
     executor: Annotated[str, typer.Option(help="local (a process pool) | ray (Ray tasks; pip install 'danctl\\[ray]')")] = _D.executor,
     address: Annotated[str | None, typer.Option(help="ray: the cluster to join, auto | HOST:PORT (default: start a local one with --workers CPUs)")] = _D.address,
+    ray_timeout: Annotated[float, typer.Option(help="ray: seconds to start the local cluster or reach --address's (a busy machine starts one slowly)")] = _D.ray_timeout,
 ) -> None:
     """Generate train/val/test500: worlds, expert trajectories (Tasks A, B/C, D), images."""
     from dan.datasets import generate
@@ -48,7 +49,7 @@ def gen(
     cfg = GenConfig(envs=envs, val=val, test=test, traj_per_env=traj_per_env, out=output, workers=_workers(workers),
                     expert=expert, images=images, seed=seed, shard_envs=shard_envs,
                     solver=replace(_D.solver, solver=solver, epsilon=gap), d_bounds=d_bounds,
-                    executor=executor, address=address)
+                    executor=executor, address=address, ray_timeout=ray_timeout)
     info = generate(cfg)
     splits = ", ".join(f"{k} {v['n_envs']}" for k, v in info["splits"].items())
     steps = sum(sum(v["n_steps"].values()) for v in info["splits"].values())

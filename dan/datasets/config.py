@@ -32,6 +32,7 @@ MAX_STEPS_BOUND = 10_000      # a trajectory's step limit (the paper's 238)
 MAX_SEED = 2**63 - 1          # seeds are stored as int64 (envs/seed, index seed_root)
 WORKERS_PER_CORE = 4          # more processes than this only contend (each holds a renderer, ~1 GiB)
 MAX_GAP = 1.0                 # --gap is a fraction of |lower bound|
+MAX_RAY_TIMEOUT = 3600        # --ray-timeout: an hour to start or reach a cluster is a hang, not a busy machine
 
 
 def _int_in(name: str, v, lo: int, hi: int, why: str = "") -> None:
@@ -57,6 +58,7 @@ class GenConfig:
     workers: int | Literal["auto"] = "auto"  # worker processes; auto = core count (not part of the identity)
     executor: Literal["local", "ray"] = "local"  # where shards are built: a local process pool, or Ray tasks
     address: str | None = None             # ray: the cluster to join (auto | HOST:PORT); None: a local one
+    ray_timeout: float = 300.0             # ray: seconds to start the local cluster or reach --address's (Ray's own: 30)
     expert: Literal["pomdp", "qmdp"] = "pomdp"  # expert for Tasks B/C and D (Task A: exact MDP)
     images: bool = True                    # render Task C/D images (--no-images skips them)
     seed: int = 0                          # root seed of train/val worlds and beliefs (test500 is fixed)
@@ -94,6 +96,9 @@ class GenConfig:
             raise DanError(f"unknown executor {self.executor!r}; choose one of {', '.join(EXECUTORS)}")
         if self.address is not None and self.executor != "ray":
             raise DanError("--address names a Ray cluster; it needs --executor ray")
+        rt = self.ray_timeout
+        if not (isinstance(rt, (int, float)) and not isinstance(rt, bool) and 0 < rt <= MAX_RAY_TIMEOUT):
+            raise DanError(f"--ray-timeout must be in (0, {MAX_RAY_TIMEOUT}] seconds, got {rt!r}")
         if self.executor == "ray":
             try:
                 import ray  # noqa: F401  (an optional extra)
@@ -127,7 +132,7 @@ class GenConfig:
     def identity(self) -> dict:
         """The fields that determine the dataset's bytes (not where or how fast it is built)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "workers", "executor", "address"):
+        for k in ("out", "workers", "executor", "address", "ray_timeout"):
             d.pop(k)
         d["val"] = self.n_val
         return d

@@ -280,10 +280,10 @@ def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> tuple[dict[tuple[str,
     return done, damaged
 
 
-def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
+def _run(cfg: GenConfig, root: Path, todo, on_env, on_done, where=None) -> None:
     if cfg.executor == "ray":
         from dan.datasets.ray_exec import run_shards
-        run_shards(cfg, root, todo, on_env, on_done)
+        run_shards(cfg, root, todo, on_env, on_done, where)
         return
     identity = cfg.identity()
     workers = min(cfg.n_workers(), max(1, len(todo)))
@@ -319,6 +319,14 @@ def _run(cfg: GenConfig, root: Path, todo, on_env, on_done) -> None:
 def generate(cfg: GenConfig) -> dict:
     """Build (or resume) the dataset of ``cfg`` under ``cfg.out``; returns the manifest."""
     cfg.validate()
+    if cfg.executor == "ray":  # the cluster first: one that cannot be started or reached writes nothing
+        from dan.datasets.ray_exec import cluster
+        with cluster(cfg) as where:
+            return _generate(cfg, where)
+    return _generate(cfg)
+
+
+def _generate(cfg: GenConfig, where=None) -> dict:
     root = prepare_dir(cfg)
     lock = open(root / LOCK_PATH, "w")
     try:
@@ -326,7 +334,7 @@ def generate(cfg: GenConfig) -> dict:
     except BlockingIOError:
         raise DanError(f"another `danctl gen` is writing {root}; wait for it to finish") from None
     try:
-        return _generate_locked(cfg, root)
+        return _generate_locked(cfg, root, where)
     except KeyboardInterrupt:
         raise DanError(f"interrupted; finished shards are kept, rerun the same command to resume {root}") from None
     except OSError as e:
@@ -337,7 +345,7 @@ def generate(cfg: GenConfig) -> dict:
         lock.close()
 
 
-def _generate_locked(cfg: GenConfig, root: Path) -> dict:
+def _generate_locked(cfg: GenConfig, root: Path, where=None) -> dict:
     t0 = time.perf_counter()
     plan = shard_plan(cfg)
     _no_live_workers(root)  # before touching temp shards: none may still be written into
@@ -364,7 +372,7 @@ def _generate_locked(cfg: GenConfig, root: Path) -> dict:
         stats.append(marker.get("stats", {}))
 
     try:
-        _run(cfg, root, todo, on_env, on_done)
+        _run(cfg, root, todo, on_env, on_done, where)
     finally:
         bar.close()
     markers = [done[(s, i)] for s, i, _, _ in plan]

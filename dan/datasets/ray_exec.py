@@ -23,7 +23,12 @@ from __future__ import annotations
 
 import fcntl
 import os
-from collections.abc import Callable
+import signal
+import socket
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from dan.datasets.config import RAY_INSTALL, GenConfig
@@ -37,6 +42,9 @@ MAX_RETRIES = 3                   # reruns of a shard whose worker died (Ray's o
 # priority. At 15 a loaded machine starved our tasks (publishing a shard: 21 s instead of 2 s).
 WORKER_NICENESS = "0"
 LOCAL_OBJECT_STORE = 256 * 2**20  # a local cluster's object store: tasks return only small done markers
+PROBE_S = 10.0                    # --address: a TCP connect to its GCS port, before Ray's own (slow) attempts
+JOIN_ATTEMPT_S = 40               # one of Ray's GCS connect attempts to an address that does not answer (measured)
+REGISTER_MIN_S = 60               # Ray's default worker_register_timeout_seconds: never lowered
 
 
 class DriverGone(RuntimeError):
@@ -81,20 +89,144 @@ def _ray():
     return ray
 
 
-def _connect(ray, cfg: GenConfig) -> bool:
-    """Join ``cfg.address``'s cluster or start a local one (unless Ray is up); True if we started it."""
-    if ray.is_initialized():
-        return False
+@dataclass(frozen=True)
+class Cluster:
+    """The Ray cluster of one gen: ``started`` — a local one we started (and stop at the end);
+    ``inherits_env`` — its workers inherit :func:`task_env` from our environment, so tasks need no
+    runtime_env (whose workers Ray would start apart from the ones it prestarts, after its runtime
+    env agent is up: +17-25 s to the first task under load, README)."""
+
+    started: bool
+    inherits_env: bool
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())[:200] or type(e).__name__
+
+
+@contextmanager
+def cluster(cfg: GenConfig) -> Iterator[Cluster]:
+    """Join ``cfg.address``'s cluster, or start a local one (unless Ray is up in this process),
+    for the duration of the block; one line (DanError) if that fails within ``cfg.ray_timeout``.
+    The gen enters it before it writes anything, so a cluster it cannot reach leaves no trace."""
+    ray = _ray()
+    if ray.is_initialized():  # the caller's (a test's, a notebook's) cluster: used as it is
+        yield Cluster(started=False, inherits_env=False)
+        return
+    if cfg.address is not None:
+        _join(ray, cfg.address, cfg.ray_timeout)
+        info = Cluster(started=False, inherits_env=False)
+    else:
+        _start_local(ray, cfg)
+        info = Cluster(started=True, inherits_env=True)
     try:
-        if cfg.address is not None:
-            ray.init(address=cfg.address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=cfg.n_workers(), object_store_memory=LOCAL_OBJECT_STORE, include_dashboard=False,
-                     log_to_driver=False)
-    except ConnectionError as e:
-        raise DanError(f"--address {cfg.address}: cannot reach a Ray cluster ({' '.join(str(e).split())[:200]}); "
-                       f"start one with `ray start --head` or check the address") from None
-    return True
+        yield info
+    finally:
+        ray.shutdown()
+
+
+def _join(ray, address: str, timeout: float) -> None:
+    """Connect to a running cluster. Ray itself tries a dead address for minutes (20 attempts of
+    ~40 s each: 14 min measured for a refused port), so its GCS port is probed first (TCP, at most
+    10 s) and Ray's attempts (RAY_gcs_server_port_wait_time_s) are bounded by ``timeout``."""
+    from ray._private.services import canonicalize_bootstrap_address_or_die  # resolves auto / RAY_ADDRESS
+
+    hint = "start one with `ray start --head` or check the address"
+    try:
+        host, _, port = canonicalize_bootstrap_address_or_die(address).rpartition(":")
+        socket.create_connection((host.strip("[]"), int(port)), timeout=min(timeout, PROBE_S)).close()
+    except (ConnectionError, ValueError, OSError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else _one_line(e)
+        raise DanError(f"--address {address}: no Ray cluster answers there ({why}); {hint}") from None
+    env = {"RAY_gcs_server_port_wait_time_s": str(max(1, int(timeout // JOIN_ATTEMPT_S)))}
+    try:
+        with _environ(env):
+            ray.init(address=address, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as e:  # a GCS that does not answer, a version mismatch
+        ray.shutdown()
+        raise DanError(f"--address {address}: cannot join its Ray cluster ({_one_line(e)}); {hint}") from None
+
+
+def _start_local(ray, cfg: GenConfig) -> None:
+    """Start a local cluster of ``cfg.n_workers()`` CPUs within ``cfg.ray_timeout`` seconds.
+
+    Ray waits 30 s for its GCS to publish its port (RAY_gcs_server_port_wait_time_s: set to what
+    is left of the timeout) and a fixed 30 s for its raylet to register (``raylet_start_wait_time_s``
+    in ray/_private/node.py, not configurable in Ray 2.61), and a worker 60 s to register
+    (``worker_register_timeout_seconds``: set to the timeout). On a busy machine the raylet can
+    miss its 30 s: the attempt's processes are stopped and the start retried until the timeout."""
+    deadline = time.monotonic() + cfg.ray_timeout
+    # Set while the cluster starts: its daemons, and the workers they start, inherit them.
+    env = task_env()
+    system = {"worker_register_timeout_seconds": max(REGISTER_MIN_S, int(cfg.ray_timeout))}
+    attempt = 0
+    while True:
+        attempt += 1
+        left = deadline - time.monotonic()
+        before = _children()
+        try:
+            with _environ({**env, "RAY_gcs_server_port_wait_time_s": str(max(0, int(left)))}):
+                ray.init(num_cpus=cfg.n_workers(), object_store_memory=LOCAL_OBJECT_STORE,
+                         include_dashboard=False, log_to_driver=False, _system_config=system)
+            return
+        except Exception as e:  # noqa: BLE001  (Ray raises bare Exception for its start-up timeout)
+            ray.shutdown()
+            _stop(_children() - before)  # a failed start leaves its daemons running
+            timed_out = isinstance(e, TimeoutError) or "timed out" in str(e).lower()
+            if not timed_out:
+                raise DanError(f"cannot start a local Ray cluster ({_one_line(e)}); "
+                               f"use the process pool (--executor local)") from None
+            if time.monotonic() >= deadline:
+                raise DanError(f"a local Ray cluster did not start within --ray-timeout {cfg.ray_timeout:g} s "
+                               f"({attempt} attempt{'s' if attempt > 1 else ''}; Ray: {_one_line(e)}); the machine "
+                               f"is busy: raise --ray-timeout, or use the process pool (--executor local)") from None
+
+
+@contextmanager
+def _environ(env: dict[str, str]) -> Iterator[None]:
+    """``env`` set in os.environ for the block (what was there is restored; an explicit value wins)."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update({k: v for k, v in env.items() if old[k] is None})
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _children() -> set[int]:
+    """Pids of this process's descendants (Ray's daemons are children of its driver)."""
+    tick_parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                tick_parent[int(d)] = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, todo = set(), [os.getpid()]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in tick_parent.items() if pp == p]
+        out.update(kids)
+        todo += kids
+    return out
+
+
+def _stop(pids: set[int]) -> None:
+    """SIGKILL the given processes (those a failed start left behind) and reap them."""
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    for pid in pids:
+        try:
+            os.waitpid(pid, 0)
+        except ChildProcessError:  # not our direct child (a grandchild): init reaps it
+            pass
 
 
 def task_env() -> dict[str, str]:
@@ -118,14 +250,15 @@ def remove_temps(root: Path, splits) -> None:
 
 
 def run_shards(cfg: GenConfig, root: Path, todo, on_env: Callable[[int, int], None],
-               on_done: Callable[[dict], None]) -> None:
-    """Build the shards of ``todo`` as Ray tasks; ``on_env(frames, envs)`` per finished shard."""
+               on_done: Callable[[dict], None], where: Cluster) -> None:
+    """Build the shards of ``todo`` as Ray tasks on ``where`` (entered with :func:`cluster`);
+    ``on_env(frames, envs)`` per finished shard."""
     ray = _ray()
-    started = _connect(ray, cfg)
-    # The env vars are set when Ray starts the worker process, before its core worker applies the niceness;
-    # a runtime_env of the task (not of ray.init) also holds on a cluster that was already initialized.
-    task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False,
-                      runtime_env={"env_vars": task_env()})(build_shard_task)
+    # The env vars are set when Ray starts the worker process, before its core worker applies the niceness:
+    # inherited on a cluster we started, else a runtime_env of the task (not of ray.init, which a cluster
+    # already initialized by the caller would not get).
+    opts = {} if where.inherits_env else {"runtime_env": {"env_vars": task_env()}}
+    task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False, **opts)(build_shard_task)
     identity = cfg.identity()
     refs: dict = {}
     try:
@@ -157,6 +290,3 @@ def run_shards(cfg: GenConfig, root: Path, todo, on_env: Callable[[int, int], No
             except Exception:  # already finished or gone: nothing to stop
                 pass
         raise
-    finally:
-        if started:
-            ray.shutdown()

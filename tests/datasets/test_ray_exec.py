@@ -49,6 +49,57 @@ def _temps(root: Path) -> list[Path]:
     return sorted(root.glob("shards/*/.tmp-*"))
 
 
+# The next two run before any test that takes the module's cluster (`ray_cluster`): the gen
+# starts or joins one itself only when Ray is not up in this process.
+
+def test_an_unreachable_address_is_one_line_and_writes_nothing(tmp_path, danctl):
+    """Nothing listens there: one line at once (Ray alone retried a refused port for 14 min), and
+    the cluster is reached before the output directory is created."""
+    from tests.conftest import one_error_line
+
+    t0 = time.monotonic()
+    code, _, err = danctl("gen", "--envs", "1", "--no-images", "--executor", "ray", "--address", "127.0.0.1:1",
+                          "-o", tmp_path / "ds")
+    assert code == 2 and time.monotonic() - t0 < 60
+    line = one_error_line(err)
+    assert line.startswith("danctl: error: --address 127.0.0.1:1: no Ray cluster answers there (Connection refused)")
+    assert not (tmp_path / "ds").exists() and not ray.is_initialized()
+
+
+def test_a_local_cluster_that_does_not_start_in_time_is_one_line_and_leaves_nothing(tmp_path, danctl):
+    """--ray-timeout 0.01: Ray's wait for its GCS gets 0 s and fails; the start is not retried past
+    the timeout, the attempt's daemons are stopped, the output directory is not created."""
+    from dan.datasets.ray_exec import _children
+    from tests.conftest import one_error_line
+
+    before = _children()
+    code, _, err = danctl("gen", "--envs", "1", "--no-images", "--executor", "ray", "--ray-timeout", "0.01",
+                          "-o", tmp_path / "ds")
+    assert code == 2
+    line = one_error_line(err)
+    assert line.startswith("danctl: error: a local Ray cluster did not start within --ray-timeout 0.01 s (1 attempt; "
+                           "Ray: "), line
+    assert line.endswith("the machine is busy: raise --ray-timeout, or use the process pool (--executor local)")
+    assert not (tmp_path / "ds").exists() and not ray.is_initialized()
+    assert not _children() - before, "the failed start's Ray daemons are stopped"
+
+
+def test_the_gens_own_local_cluster_builds_the_pool_bytes_and_is_stopped(pool_noimg, tmp_path):
+    """`--executor ray` alone: the gen starts a local cluster whose workers inherit the tasks'
+    environment (no runtime_env, so Ray's prestarted workers run the shards), then stops it."""
+    from dan.datasets.ray_exec import _children
+
+    before = _children()
+    info = _gen(tmp_path / "ray", images=False, executor="ray", workers=2)
+    assert _shards(tmp_path / "ray") == _shards(pool_noimg) and _same_index(tmp_path / "ray", pool_noimg)
+    assert info["stats"]["worker_nice_max"] == os.nice(0)
+    assert not ray.is_initialized()
+    deadline = time.time() + 30
+    while _children() - before and time.time() < deadline:
+        time.sleep(0.2)
+    assert not _children() - before, "the gen's local cluster is stopped"
+
+
 @pytest.fixture(scope="module")
 def ray_cluster():
     for attempt in range(3):  # Ray gives its node 30 s to start: a busy machine can miss that
