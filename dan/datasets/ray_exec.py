@@ -153,12 +153,12 @@ def _start_local(ray, cfg: GenConfig) -> None:
     Ray waits 30 s for its GCS to publish its port (RAY_gcs_server_port_wait_time_s: set to what
     is left of the timeout) and a fixed 30 s for its raylet to register (``raylet_start_wait_time_s``
     in ray/_private/node.py, not configurable in Ray 2.61), and a worker 60 s to register
-    (``worker_register_timeout_seconds``: set to the timeout). On a busy machine the raylet can
-    miss its 30 s: the attempt's processes are stopped and the start retried until the timeout."""
+    (``RAY_worker_register_timeout_seconds``: set to the timeout). On a busy machine the raylet can
+    miss its 30 s: the attempt's processes are stopped and the start retried until the timeout.
+    Each variable is set only where the environment has none (an explicit one wins)."""
     deadline = time.monotonic() + cfg.ray_timeout
     # Set while the cluster starts: its daemons, and the workers they start, inherit them.
-    env = task_env()
-    system = {"worker_register_timeout_seconds": max(REGISTER_MIN_S, int(cfg.ray_timeout))}
+    env = {**task_env(), "RAY_worker_register_timeout_seconds": str(max(REGISTER_MIN_S, int(cfg.ray_timeout)))}
     attempt = 0
     while True:
         attempt += 1
@@ -167,7 +167,7 @@ def _start_local(ray, cfg: GenConfig) -> None:
         try:
             with _environ({**env, "RAY_gcs_server_port_wait_time_s": str(max(0, int(left)))}):
                 ray.init(num_cpus=cfg.n_workers(), object_store_memory=LOCAL_OBJECT_STORE,
-                         include_dashboard=False, log_to_driver=False, _system_config=system)
+                         include_dashboard=False, log_to_driver=False)
             return
         except Exception as e:  # noqa: BLE001  (Ray raises bare Exception for its start-up timeout)
             ray.shutdown()
