@@ -60,6 +60,8 @@ GEN_CASES = [
     (["--expert", "sarsop"], "unknown expert", False),
     (["--workers", "many"], "--workers must be", False),
     (["--solver", "sarsop"], "unknown solver", False),
+    (["--ray-timeout", "0"], "--ray-timeout must be in (0, 3600] seconds", False),
+    (["--ray-timeout", "nan"], "--ray-timeout must be in (0, 3600] seconds", False),
 ]
 
 
