@@ -288,6 +288,11 @@ MUTATIONS: list[Mutation] = [
       "zeta = max(zeta, gamma ** trial_horizon)", "zeta = zeta",
       "trials end within ~30 steps at γ ~ 1 (precision target max(0.9, γ^30) x the gap at b0)",
       ("tests/expert/test_pointbased.py::test_trials_stay_short_at_a_discount_near_one",)),
+    M(13, "pointbased-trials-uncapped", "dan/expert/pointbased.py",
+      "time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 40,",
+      "time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,",
+      "trials are capped at 40 steps by default",
+      ("tests/expert/test_pointbased.py::test_trials_are_capped_at_max_depth",)),
     # --- issue 15: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
     M(15, "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
       "a Ray worker killed mid-shard is retried and the result is still identical",

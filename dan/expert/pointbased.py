@@ -695,7 +695,7 @@ class _Solver:
 
 
 def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: np.ndarray,
-                time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 200,
+                time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 40,
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9, trial_horizon: int = 30,
                 max_nodes: int = 300_000, setup_share: float = 0.5,
@@ -718,9 +718,12 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     Each trial aims to shrink the gap at b0 by a factor ζ = max(``zeta``, γ^``trial_horizon``).
     ``graph`` turns the policy-graph rounds on (each after a sweep; ``graph_iterations`` value
     iterations per evaluation under ``max_trials``, else the time the trials took); by default
-    (None) they run where the horizon 1 / (1 - γ) exceeds ``max_depth``, which the trials' finite
-    plans cannot cover (aloha.10, γ = 0.999); elsewhere they cost more trials than they gained
-    (MIT, Pentagon at γ = 0.99: 0.804 / 0.667 with them at 10 s of CPU, 0.832 / 0.689 without)."""
+    (None) they run where the horizon 1 / (1 - γ) exceeds 200 steps (aloha.10, γ = 0.999);
+    elsewhere they cost more trials than they gained (MIT, Pentagon at γ = 0.99: 0.804 / 0.667
+    with them at 10 s of CPU, 0.832 / 0.689 without, trials then up to 200 deep).
+    ``max_depth`` (40; ours) caps a trial: at γ = 0.99 trials ran ~50-90 steps deep on MIT and
+    Pentagon, expanding ~100 successors a step, and the sweeps carry values back over the tree
+    anyway (10 s of CPU: MIT 0.847, Pentagon 0.747 with the cap, 0.811, 0.669 without)."""
     w0, c0 = time.perf_counter(), time.process_time()
     now = (lambda: time.perf_counter() - w0) if clock == "wall" else (lambda: time.process_time() - c0)
     if clock not in ("wall", "cpu"):
@@ -740,7 +743,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     if gamma >= 1:
         raise DanError("the point-based solver needs a discount below 1")
     if graph is None:
-        graph = 1.0 / (1.0 - gamma) > max_depth
+        graph = 1.0 / (1.0 - gamma) > 200
     setup_end = setup_share * time_limit
     sv = _Solver(T, Z, R, gamma, stop=lambda: now() >= setup_end)
     idx = np.flatnonzero(b0 > 0)

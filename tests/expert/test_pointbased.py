@@ -348,3 +348,13 @@ def test_trials_stay_short_at_a_discount_near_one():
     # Measured (2026-12-17): 708 backups (1889 with ζ = 0.9), [534.39, 545.98].
     assert sol.backups <= 24 * 40, sol.backups
     assert 534.0 <= sol.lower_bound <= sol.upper_bound <= 546.2, (sol.lower_bound, sol.upper_bound)
+
+
+def test_trials_are_capped_at_max_depth():
+    # MIT (γ = 0.99): trials ran ~50-90 steps deep, each step expanding ~100 successors; capped
+    # at 40 (the default) the same 4 trials make fewer backups for the same bound at b0.
+    m = read_pomdp(CLASSIC / "mit.pomdp.gz")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=4, graph=False)
+    # Measured (2026-12-17): 143 backups, [0.4858, 0.8852]; 195 with max_depth = 200.
+    assert sol.backups <= 4 * 40, sol.backups
+    assert sol.lower_bound >= 0.48 and sol.upper_bound <= 0.8853, (sol.lower_bound, sol.upper_bound)
