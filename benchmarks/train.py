@@ -9,6 +9,11 @@ wall time at 10,000 environments is 100 such steps plus one validation pass over
 
     python benchmarks/train.py --data DIR [--image-data DIR] [--batches 5] [--minutes 3] [--out f.json]
     python benchmarks/train.py --data DIR --skip-rates --minutes 0 --trained B4=runs/B4 --trained A4=runs/A4
+    python benchmarks/train.py --data DIR --skip-rates --minutes 0 --trained B4=runs/B4 --baseline-rev main~3
+
+``--baseline-rev REV`` times (instead of denormals kept vs flushed) a trained row's training step (CPU s per batch, whole-env
+batches, denormals flushed, the process settings of the trainer) with the package as it is at
+git revision REV against the working tree, in alternating child processes, and prints the ratio.
 """
 
 from __future__ import annotations
@@ -137,6 +142,67 @@ def denormal_rate(arch: str, data: Path, n: int, weights: Path | None, repeats: 
             "cpu_s_per_batch_kept": per[False], "cpu_s_per_batch_flushed": per[True], "ratio": per[False] / per[True]}
 
 
+def step_cpu(arch: str, data: Path, n: int, weights: Path | None, batch: int | None) -> dict:
+    """CPU seconds per training step of the row's last stage without images, as the trainer runs
+    it: its process settings (whatever this checkout's ``train`` applies), denormals flushed,
+    batches of whole environments, one update per batch (lr 0: every step sees the same weights),
+    after one warm-up step. Runs in a child process of :func:`baseline_ratio`, so it uses only
+    names every compared revision has."""
+    import resource
+
+    import dan.training.train as trainer
+    from dan.training.checkpoint import load_checkpoint
+    getattr(trainer, "keep_freed_memory", lambda: False)()
+    net = build(arch, seed=0)
+    if weights is not None:
+        net.load_state_dict(load_checkpoint(weights, arch=arch, model=net, kind="best")["model"])
+    spec = net.spec
+    stage = [st for st in spec.curriculum if st.observation != "image"][-1]
+    cfg = TrainConfig(arch=arch, data=data, progress=False)
+    d = derived(cfg, arch, spec.task)
+    params = stage_parameters(net, stage)
+    opt = torch.optim.SGD(params, lr=0.0)
+    it = iter(TrajectorySegments(data, "train", spec.task, batch_size=batch or d.batch_size, segment_len=d.bptt,
+                                 seed=1, group_envs=True))
+    batches = [next(it) for _ in range(n + 1)]
+    with denormals_flushed(True):
+        train_batch(net, batches[0], stage, opt, params, cfg, spec.task)  # warm-up
+        f0, c0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.process_time()
+        for b in batches[1:]:
+            train_batch(net, b, stage, opt, params, cfg, spec.task)
+        cpu = (time.process_time() - c0) / n
+    return {"cpu_s_per_batch": cpu, "page_faults_per_batch": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / n}
+
+
+def baseline_ratio(arch: str, data: Path, n: int, weights: Path | None, rev: str, rounds: int,
+                   batch: int | None) -> dict:
+    """:func:`step_cpu` of the package at git revision ``rev`` (``git archive`` into a temporary
+    directory) and of the working tree, alternating ``rounds`` times (the order flips each round,
+    so slow phases of a shared machine hit both); medians and their ratio."""
+    import statistics
+    import subprocess
+    import sys
+    import tempfile
+    repo = Path(__file__).resolve().parents[1]
+    out: dict[str, list[dict]] = {"baseline": [], "ours": []}
+    with tempfile.TemporaryDirectory(prefix="dan-baseline-") as tmp:
+        arc = subprocess.run(["git", "-C", str(repo), "archive", rev, "dan"], check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=arc, check=True)
+        trees = {"baseline": tmp, "ours": str(repo)}
+        for r in range(rounds):
+            for side in (("baseline", "ours") if r % 2 == 0 else ("ours", "baseline")):
+                cmd = [sys.executable, __file__, "--data", str(data), "--step-child", arch, "--batches", str(n)]
+                cmd += ["--step-weights", str(weights)] if weights is not None else []
+                cmd += ["--step-batch", str(batch)] if batch else []
+                env = dict(os.environ, PYTHONPATH=trees[side])
+                res = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env)
+                out[side].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    med = {k: statistics.median(x["cpu_s_per_batch"] for x in v) for k, v in out.items()}
+    return {"arch": arch, "weights": str(weights) if weights else "fresh", "baseline_rev": rev, "batches": n,
+            "rounds": rounds, "batch": batch, "runs": out, "cpu_s_per_batch_baseline": med["baseline"],
+            "cpu_s_per_batch_ours": med["ours"], "ratio": med["baseline"] / med["ours"]}
+
+
 RACE = (("segment", False), ("segment", True), ("trajectory", True))  # (update, whole envs per batch)
 
 
@@ -197,9 +263,19 @@ def main() -> None:
     ap.add_argument("--trained", action="append", default=[], metavar="ROW=RUN_DIR",
                     help="also time denormals kept vs flushed with a trained run's best.pt (repeatable); "
                          "fresh weights are timed for each row named")
+    ap.add_argument("--baseline-rev", metavar="REV",
+                    help="with --trained: also time each trained row's step at git revision REV vs the working tree")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating child runs per side for --baseline-rev")
+    ap.add_argument("--step-batch", type=int, help="trajectories per batch for --baseline-rev (default the row's; "
+                                                   "50 = one of two DDP ranks' share)")
+    ap.add_argument("--step-child", help=argparse.SUPPRESS)
+    ap.add_argument("--step-weights", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help="write the figures as JSON")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.step_child:  # a child of baseline_ratio: one side's figure as a JSON line
+        print(json.dumps(step_cpu(a.step_child, a.data, a.batches, a.step_weights, a.step_batch)))
+        return
     torch.set_flush_denormal(True)  # as the trainer runs (TrainConfig.flush_denormal); --trained compares both
     res: dict = {"threads": a.threads, "workers": a.workers, "cpus": os.cpu_count(), "load_avg": os.getloadavg(),
                  "data": str(a.data), "rates": []}
@@ -266,11 +342,18 @@ def main() -> None:
     res["denormals"] = []
     for item in a.trained:
         arch, _, run = item.partition("=")
-        for w in (None, Path(run) / "best.pt"):
+        for w in () if a.baseline_rev else (None, Path(run) / "best.pt"):
             r = denormal_rate(arch, a.data, a.batches, w)
             res["denormals"].append(r)
             print(f"{arch} ({r['weights']}): {r['cpu_s_per_batch_kept']:.3f} CPU s per batch with denormals, "
                   f"{r['cpu_s_per_batch_flushed']:.3f} flushed to zero: {r['ratio']:.2f}x", flush=True)
+        if a.baseline_rev:
+            r = baseline_ratio(arch, a.data, a.batches, Path(run) / "best.pt", a.baseline_rev, a.rounds, a.step_batch)
+            res.setdefault("baseline", []).append(r)
+            print(f"{arch} (trained, flushed, whole envs, batch {a.step_batch or 'default'}): "
+                  f"{r['cpu_s_per_batch_baseline']:.3f} CPU s per batch at {a.baseline_rev}, "
+                  f"{r['cpu_s_per_batch_ours']:.3f} here: {r['ratio']:.2f}x (medians of {a.rounds} alternating runs "
+                  f"each)", flush=True)
     if a.out:
         a.out.write_text(json.dumps(res, indent=1, default=float))
 

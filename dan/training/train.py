@@ -9,6 +9,7 @@ the run complete. The unstructured baselines first search N x L x D (:mod:`dan.t
 
 from __future__ import annotations
 
+import ctypes
 import platform
 import time
 from collections.abc import Iterator
@@ -68,9 +69,26 @@ def denormals_flushed(on: bool) -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
+def keep_freed_memory() -> bool:
+    """Ask the C library's allocator (glibc malloc) to keep freed memory for reuse: no trimming
+    of the heap back to the OS, and blocks up to 32 MiB (glibc's largest threshold) from the heap
+    instead of fresh mmaps. A training step allocates and frees about the same memory every batch;
+    handing it back and page-faulting it in again cost ~10 % of a trained B4 step (measured,
+    benchmarks/train.py --baseline-rev). Results are unchanged; the process keeps its peak
+    memory. Returns False where the allocator is not glibc's (nothing is changed there)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3            # glibc's malloc.h
+    return bool(mallopt(M_TRIM_THRESHOLD, 1 << 30)) and bool(mallopt(M_MMAP_THRESHOLD, 32 << 20))
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Train (or resume) one run; returns a summary (run directory, epochs, best validation loss)."""
     cfg.validate()
+    keep_freed_memory()
     with denormals_flushed(cfg.flush_denormal):
         return _train(cfg)
 

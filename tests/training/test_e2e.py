@@ -163,3 +163,57 @@ def test_training_flushes_denormals_and_restores_the_process_default():
     assert float(tiny * 1.0) > 0.0
     with denormals_flushed(False):
         assert float(tiny * 1.0) > 0.0
+
+
+@pytest.mark.parametrize("arch", ["B4", "A4", "B4+LSTM"])
+def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_training_batch(toy_noimg_dataset,
+                                                                                           arch, monkeypatch):
+    """One training batch (whole envs, several segments, trajectories ending at different steps)
+    through the hand-written rollout and VI backward equals the same batch through the plain
+    references (the step loop of the filter, autograd through every VI sweep): loss and every
+    parameter's gradient. "B4+LSTM" is B4 with the LSTM controller inside DAN(...) (as D9, D10
+    have it; Task D's loader needs images, which this dataset lacks)."""
+    from dan.datasets.loaders import TrajectorySegments
+    from dan.training import algorithms as alg
+    from dan.training.algorithms import planner
+    from dan.training.archs import ArchSpec
+    from dan.training.dan import build
+    from dan.training.e2e import stage_parameters, train_batch
+
+    spec = (ArchSpec(arch, "B", filter="hf", planner="vi", control="lstm", joint=frozenset("FPC"))
+            if arch == "B4+LSTM" else arch)
+
+    def run(reference: bool):
+        torch.manual_seed(0)
+        net = build(spec, seed=0)
+        with torch.no_grad():                      # away from the uniform start: distinct actions, peaked kernels
+            for p in net.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        stage = [st for st in net.spec.curriculum if st.observation != "image"][-1]
+        params = stage_parameters(net, stage)
+        batch = next(iter(TrajectorySegments(toy_noimg_dataset, "train", net.spec.task, batch_size=15,
+                                             segment_len=4, seed=5, group_envs=True)))
+        assert len(set(batch["length"].tolist())) > 2 and int(batch["length"].max()) > 3 * 4
+        with monkeypatch.context() as m:
+            if reference:
+                fast_rollout = alg.hf_rollout
+                m.setattr(alg, "hf_rollout", lambda b0, K, Z, prev, first=False: fast_rollout(
+                    b0, (lambda a: K[a]) if torch.is_tensor(K) and K.dim() == 5 else K, Z, prev, first))
+                m.setattr(alg, "value_iteration", planner.value_iteration_reference)
+            opt = torch.optim.SGD(params, lr=0.0)
+            loss, steps, *_ = train_batch(net, batch, stage, opt, params, TrainConfig(arch="B4", clip_norm=1e9),
+                                          net.spec.task)
+        return loss, steps, [p.grad.clone() for p in params]
+
+    loss, steps, grads = run(False)
+    ref_loss, ref_steps, ref_grads = run(True)
+    assert steps == ref_steps and loss == pytest.approx(ref_loss, rel=1e-5)
+    assert len(grads) > 2
+    for g, r in zip(grads, ref_grads):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5 * float(r.abs().max()))
+
+
+@pytest.mark.skipif(__import__("platform").libc_ver()[0] != "glibc", reason="glibc's mallopt only")
+def test_the_trainer_keeps_freed_memory_with_glibc():
+    from dan.training.train import keep_freed_memory
+    assert keep_freed_memory() and keep_freed_memory()  # both settings accepted, and again

@@ -125,69 +125,89 @@ class _HomRollout(torch.autograd.Function):
     step in reverse: through the normalisation (gu = (gb - <gb, b>) / total), the correction and
     the prediction (the adjoint of the transposed convolution is the convolution with the same
     weights); the likelihoods' gradient in one multiply for the segment; the kernels' gradient
-    as one weight-gradient op per action over all the (step, row) pairs that took it."""
+    as one weight-gradient op per action over all the (step, row) pairs that took it.
+
+    Few passes over memory (the filter is a large share of a B4 training step): beliefs live in
+    one time-major buffer whose slot 0 is ``b0`` (the inputs of the kernels' gradient are a
+    slice of it, no concatenation); a vanished belief (total below the dtype's smallest normal,
+    see :func:`_normalise`) is divided by +inf, which gives the same zero and the same zero
+    gradient as a ``where`` in one pass; no convolution is run whose result is unused (step 0
+    of rows that start here, the adjoint into a ``b0`` that needs no gradient)."""
 
     @staticmethod
     def forward(ctx, b0, K, Z_seq, a_seq, skip0):
         B, L = Z_seq.shape[:2]
         n = b0.shape[-1]
         Kt = K[a_seq.T].reshape(L, B * 4, 4, 3, 3)       # (L, B·4, 4, 3, 3): each row's kernel per step
-        beliefs, priors, totals = [], [], []
         tiny = torch.finfo(b0.dtype).tiny
-        b = b0
+        bel = b0.new_empty((L + 1, B, 4, n, n))          # bel[0] = b0, bel[t + 1] = the belief after step t
+        bel[0] = b0
+        dens = b0.new_empty((L, B, 1, 1, 1))              # the normalisers; +inf where the belief vanished
+        priors = []
+        skip_all, skip_any = bool(skip0.all()), bool(skip0.any())
         for t in range(L):
-            prior = F.conv_transpose2d(b.reshape(1, B * 4, n, n), Kt[t], padding=1, groups=B).view(B, 4, n, n)
-            if t == 0:
-                prior = torch.where(skip0.view(B, 1, 1, 1), b0, prior)
+            if t == 0 and skip_all:
+                prior = b0
+            else:
+                prior = F.conv_transpose2d(bel[t].view(1, B * 4, n, n), Kt[t], padding=1, groups=B).view(B, 4, n, n)
+                if t == 0 and skip_any:
+                    prior = torch.where(skip0.view(B, 1, 1, 1), b0, prior)
             u = prior * Z_seq[:, t]
-            total = u.sum((1, 2, 3), keepdim=True)     # raw: backward tells vanished beliefs from it
-            b = torch.where(total >= tiny, u / total.clamp_min(tiny), torch.zeros_like(u))   # as _normalise
-            beliefs.append(b)
+            total = u.sum((1, 2, 3), keepdim=True)
+            dens[t] = total
+            dens[t].masked_fill_(~(total >= tiny), torch.inf)
+            torch.div(u, dens[t], out=bel[t + 1])      # = _normalise(u): u / total, or 0 once vanished
             priors.append(prior)
-            totals.append(total)
-        out = torch.stack(beliefs, 1)
-        ctx.save_for_backward(b0, K, Z_seq, a_seq, skip0, Kt, out, torch.stack(priors, 1), torch.stack(totals, 1))
-        return out
+        ctx.priors = priors
+        ctx.flags = (skip_all, skip_any)
+        ctx.save_for_backward(K, Z_seq, a_seq, skip0, Kt, bel, dens)
+        return bel[1:].transpose(0, 1)
 
     @staticmethod
     def backward(ctx, gout):
-        b0, K, Z_seq, a_seq, skip0, Kt, out, priors, totals = ctx.saved_tensors
+        K, Z_seq, a_seq, skip0, Kt, bel, dens = ctx.saved_tensors
+        skip_all, skip_any = ctx.flags
         B, L = Z_seq.shape[:2]
-        n = b0.shape[-1]
-        keep = skip0.view(B, 1, 1, 1)
-        tiny = torch.finfo(b0.dtype).tiny
-        gb = torch.zeros_like(b0)
-        gus, gps = [None] * L, [None] * L
+        n = bel.shape[-1]
+        need_b0, need_K, need_Z = ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]
+        g_Z = torch.empty_like(Z_seq) if need_Z else None
+        gps = bel.new_empty((L, B, 4, n, n))
+        gb = None
         for t in reversed(range(L)):
-            gb = gb + gout[:, t]
-            b = out[:, t]
-            total = totals[:, t]
-            # A vanished belief (zero, see _normalise) passes no gradient.
-            gu = torch.where(total >= tiny, (gb - (gb * b).sum((1, 2, 3), keepdim=True)) / total.clamp_min(tiny),
-                             torch.zeros_like(gb))
-            gp = gu * Z_seq[:, t]
-            gus[t], gps[t] = gu, gp
-            gb = F.conv2d(gp.reshape(1, B * 4, n, n), Kt[t], padding=1, groups=B).view(B, 4, n, n)
-            if t == 0:
-                gb = torch.where(keep, gp, gb)
-        g_b0 = gb if ctx.needs_input_grad[0] else None
-        g_Z = torch.stack(gus, 1) * priors if ctx.needs_input_grad[2] else None
+            if gb is None:
+                gb = gout[:, t]
+            else:
+                gb.add_(gout[:, t])                     # gb is this backward's own tensor
+            # Through the normalisation; a vanished belief (dens = inf, b = 0) passes no gradient.
+            gu = torch.sub(gb, (gb * bel[t + 1]).sum((1, 2, 3), keepdim=True)).div_(dens[t])
+            if need_Z:
+                torch.mul(gu, ctx.priors[t], out=g_Z[:, t])
+            gp = torch.mul(gu, Z_seq[:, t], out=gps[t])
+            if t > 0:
+                gb = F.conv2d(gp.view(1, B * 4, n, n), Kt[t], padding=1, groups=B).view(B, 4, n, n)
+            elif need_b0:
+                if skip_all:
+                    gb = gp
+                else:
+                    gb = F.conv2d(gp.view(1, B * 4, n, n), Kt[0], padding=1, groups=B).view(B, 4, n, n)
+                    if skip_any:
+                        gb = torch.where(skip0.view(B, 1, 1, 1), gp, gb)
         g_K = None
-        if ctx.needs_input_grad[1]:
-            # Pairs (step t, row b) that predicted with action a: input b_{t-1}, output gradient gp_t.
-            prev = torch.cat([b0.unsqueeze(1), out[:, :-1]], 1).reshape(B * L, 4, n, n)
-            gp = torch.stack(gps, 1).reshape(B * L, 4, n, n)
-            acts = a_seq.reshape(B * L)
-            used = torch.ones(B, L, dtype=torch.bool, device=b0.device)
-            used[:, 0] = ~skip0
-            used = used.reshape(B * L)
+        if need_K:
+            # Pairs (step t, row b) that predicted with action a: input bel[t] (b_{t-1}), output gradient gp_t.
+            prev = bel[:L].reshape(L * B, 4, n, n)
+            gp = gps.reshape(L * B, 4, n, n)
+            acts = a_seq.T.reshape(L * B)
+            used = torch.ones(L, B, dtype=torch.bool, device=bel.device)
+            used[0] = ~skip0
+            used = used.reshape(L * B)
             g_K = torch.zeros_like(K)
             for a in range(K.shape[0]):
                 idx = torch.nonzero(used & (acts == a)).squeeze(1)
                 if len(idx):
                     # d/dW of conv_transpose2d(x, W)[θ'] = Σ x[θ] W[θ, θ']: correlate gp with x.
                     g_K[a] = torch.nn.grad.conv2d_weight(gp[idx], (4, 4, 3, 3), prev[idx], padding=1)
-        return g_b0, g_K, g_Z, None, None
+        return gb if need_b0 else None, g_K, g_Z, None, None
 
 
 __all__ = ["predict", "correct", "hf_step", "readout_bel", "readout_ml", "hf_rollout"]

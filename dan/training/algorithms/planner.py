@@ -24,6 +24,7 @@ parameters: callers compute it once per distinct map, not once per trajectory or
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -130,7 +131,11 @@ class _ValueIteration(torch.autograd.Function):
     of the argmax for max, p·(1 + (Q - V)/τ) for the Boltzmann backup). Backward:
     gE_h = γ·live·gQ_{h+1}, gV_h = live·Tᵀ gE_h, gQ_h = D_h·gV_h, gR = Σ_h gQ_h, and the kernels'
     gradient Σ_h V_h ⊗ gE_h in one op (homogeneous: one conv weight-gradient over all sweeps;
-    heterogeneous: one accumulation per sweep into the per-cell kernels' layout)."""
+    heterogeneous: one accumulation per sweep into the per-cell kernels' layout).
+
+    V_h, D_h and gE_h live in a few chunked buffers (:class:`_Sweeps`; the weight gradient reads
+    them as they are, no concatenation) and every sweep works in place where it can: the sweeps
+    are a large share of a B4 training step, most of it passes over memory."""
 
     @staticmethod
     def forward(ctx, R, K, live, H, gamma, backup, temperature):
@@ -140,19 +145,21 @@ class _ValueIteration(torch.autograd.Function):
         Kx = _hom_weight(K) if hom else K.permute(0, 5, 6, 7, 1, 2, 3, 4).reshape(B, 36, A * 4, n * n).contiguous()
         glive = gamma * live.unsqueeze(1)
         keep = any(ctx.needs_input_grad[:2])          # nothing to save when no gradient is wanted
-        Q, Vs, Ds, V_old = R, [], [], None
+        per = _Sweeps.per_chunk(R, (B, A, 4, n, n))
+        Vs, Ds = _Sweeps(R, (B, 4, n, n), per), _Sweeps(R, (B, A, 4, n, n), per)
+        Q, V_old = R, None
         for _ in range((H if H is not None else VI_MAX_SWEEPS) - 1):
-            V, D = _backup_and_derivative(Q, backup, temperature, keep)
-            V = V * live
+            V, D = _backup_and_derivative(Q, backup, temperature, keep, *((Vs.next(), Ds.next()) if keep else ()))
+            V.mul_(live)
             if H is None:
                 if V_old is not None and (V - V_old).abs().max() < VI_TOL:
+                    if keep:
+                        Vs.drop_last()
+                        Ds.drop_last()
                     break
-                V_old = V
-            if keep:
-                Vs.append(V)
-                Ds.append(D)
+                V_old = V                            # a kept V has its own slot, never rewritten
             E = F.conv2d(V, Kx, padding=1) if hom else _het_apply(Kx, _shifts(V))
-            Q = R + glive * E.view(B, A, 4, n, n)
+            Q = E.view(B, A, 4, n, n).mul_(glive).add_(R)      # R + γ·live·E
         ctx.hom, ctx.shape, ctx.Vs, ctx.Ds = hom, (B, A, n), Vs, Ds
         ctx.save_for_backward(Kx, glive, live)
         return Q
@@ -162,37 +169,83 @@ class _ValueIteration(torch.autograd.Function):
         Kx, glive, live = ctx.saved_tensors
         B, A, n = ctx.shape
         need_K = ctx.needs_input_grad[1]
+        Vs, Ds = ctx.Vs, ctx.Ds
+        S = len(Vs)
         g = gQ.contiguous()                      # the output's gradient may arrive as any strided view
         gR = g.clone()
-        gEs = [None] * len(ctx.Vs)
+        gbuf = torch.empty_like(gR)              # gQ_h of the sweep at hand (read before it is rewritten)
+        gEs = _Sweeps(g, (B, A, 4, n, n), Vs.per, total=S) if need_K and ctx.hom else None
         gKx = torch.zeros_like(Kx) if need_K and not ctx.hom else None
         # Heterogeneous: the kernels once more in cell-major layout (B·n·n, A·4, 36), so each sweep's
         # adjoint Σ_c K[b, k, c, s] gE[b, c, s] is one batched matrix product (4x faster than 36
         # multiply-sums over the neighbour-major layout, measured at B = 20, n = 19).
         Kc = None if ctx.hom else Kx.permute(0, 3, 2, 1).reshape(B * n * n, A * 4, 36)
-        for h in reversed(range(len(ctx.Vs))):
-            gE = glive * g                                                    # (B, A, 4, n, n)
+        for h in reversed(range(S)):
+            gE = torch.mul(g, glive, out=gEs[h]) if gEs is not None else glive * g
             if ctx.hom:
-                gEs[h] = gE
                 gV = F.conv_transpose2d(gE.view(B, A * 4, n, n), Kx, padding=1)
             else:
                 gE = gE.view(B, 1, A * 4, n * n)
                 if need_K:
-                    gKx.addcmul_(_shifts(ctx.Vs[h]).unsqueeze(2), gE)
+                    gKx.addcmul_(_shifts(Vs[h]).unsqueeze(2), gE)
                 gU = torch.bmm(gE[:, 0].transpose(1, 2).reshape(B * n * n, 1, A * 4), Kc)   # (B·n·n, 1, 36)
                 gU = gU.view(B, n * n, 36).transpose(1, 2)                                   # (B, 36, n·n)
                 gV = F.fold(gU, (n, n), 3, padding=1)
-            g = ctx.Ds[h] * (gV * live).unsqueeze(1)
+            g = torch.mul(Ds[h], gV.mul_(live).unsqueeze(1), out=gbuf)
             gR += g
         gK = None
         if need_K:
             if ctx.hom:
-                gW = torch.nn.grad.conv2d_weight(torch.cat(ctx.Vs), Kx.shape, torch.cat(gEs).view(-1, A * 4, n, n),
-                                                 padding=1) if ctx.Vs else torch.zeros_like(Kx)
+                gW = torch.zeros_like(Kx)
+                for Vc, gEc in zip(Vs.filled(), gEs.filled()):       # the same sweeps in each chunk
+                    gW += torch.nn.grad.conv2d_weight(Vc.reshape(-1, 4, n, n), Kx.shape,
+                                                      gEc.reshape(-1, A * 4, n, n), padding=1)
                 gK = gW.view(A, 4, 4, 3, 3)
             else:
                 gK = gKx.view(B, 4, 3, 3, A, 4, n, n).permute(0, 4, 5, 6, 7, 1, 2, 3)
         return gR if ctx.needs_input_grad[0] else None, gK, None, None, None, None, None
+
+
+class _Sweeps:
+    """Per-sweep tensors of one shape, in chunks of ``per`` sweeps allocated as the sweeps come
+    (or ``total`` at once). A chunk stays under ``CHUNK_BYTES``: glibc serves larger blocks by
+    mmap, fresh (page-faulted) memory on every call, where smaller ones are reused."""
+
+    CHUNK_BYTES = 8 << 20
+
+    def __init__(self, like: Tensor, shape: tuple[int, ...], per: int, total: int | None = None):
+        self.like, self.shape, self.per, self.n, self.chunks = like, shape, per, 0, []
+        if total is not None:
+            while self.n < total:
+                self.next()
+
+    @staticmethod
+    def per_chunk(like: Tensor, shape: tuple[int, ...]) -> int:
+        return max(1, _Sweeps.CHUNK_BYTES // (math.prod(shape) * like.element_size()))
+
+    def next(self) -> Tensor:
+        i, j = divmod(self.n, self.per)
+        if j == 0:
+            self.chunks.append(self.like.new_empty((self.per, *self.shape)))
+        self.n += 1
+        return self.chunks[i][j]
+
+    def drop_last(self) -> None:
+        self.n -= 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, h: int) -> Tensor:
+        i, j = divmod(h, self.per)
+        return self.chunks[i][j]
+
+    def filled(self):
+        """Each chunk's used part, (k, *shape), in sweep order."""
+        for i, c in enumerate(self.chunks):
+            k = min(self.per, self.n - i * self.per)
+            if k > 0:
+                yield c[:k]
 
 
 def _het_apply(Kx: Tensor, U: Tensor) -> Tensor:
@@ -204,13 +257,25 @@ def _het_apply(Kx: Tensor, U: Tensor) -> Tensor:
     return E
 
 
-def _backup_and_derivative(Q: Tensor, backup: Backup, temperature: float, derivative: bool):
+def _backup_and_derivative(Q: Tensor, backup: Backup, temperature: float, derivative: bool,
+                            V_out: Tensor | None = None, D_out: Tensor | None = None):
+    """V (B, 4, n, n) and, if ``derivative``, D = dV/dQ (B, A, 4, n, n), written into ``V_out`` /
+    ``D_out`` when given (the same values: the same operations in the same order, in place)."""
     if backup == "max":
         V, idx = Q.max(1)
-        return V, torch.zeros_like(Q).scatter_(1, idx.unsqueeze(1), 1.0) if derivative else None
-    p = torch.softmax(Q / temperature, 1)
-    V = (p * Q).sum(1)
-    return V, p * (1 + (Q - V.unsqueeze(1)) / temperature) if derivative else None
+        if V_out is not None:
+            V = V_out.copy_(V)
+        if not derivative:
+            return V, None
+        D = D_out.zero_() if D_out is not None else torch.zeros_like(Q)
+        return V, D.scatter_(1, idx.unsqueeze(1), 1.0)
+    x = Q / temperature
+    p = torch.softmax(x, 1)
+    V = torch.sum(torch.mul(p, Q, out=x), 1, out=V_out) if V_out is not None else (p * Q).sum(1)
+    if not derivative:
+        return V, None
+    D = torch.sub(Q, V.unsqueeze(1), out=D_out) if D_out is not None else Q - V.unsqueeze(1)
+    return V, D.div_(temperature).add_(1).mul_(p)          # p·(1 + (Q - V)/τ)
 
 
 def qmdp(belief: Tensor, Q: Tensor) -> Tensor:

@@ -9,7 +9,7 @@ from dan.expert import ExpertCache, expert_trajectory, qmdp_action_values
 from dan.sim import MAX_STEPS
 from dan.sim.kernels import terminal_map
 from dan.training.algorithms.filter import hf_step
-from dan.training.algorithms.planner import (VI_MAX_SWEEPS, expected_next, qmdp, value_iteration,
+from dan.training.algorithms.planner import (VI_MAX_SWEEPS, _Sweeps, expected_next, qmdp, value_iteration,
                                              value_iteration_reference)
 
 N = 19
@@ -150,9 +150,14 @@ def _greedy_rollout(p, K, Q, starts, use_filter):
 
 @pytest.mark.parametrize("kind", ["hom", "het"])
 @pytest.mark.parametrize("backup", ["max", "softmax"])
-def test_fast_vi_equals_the_reference_values_and_gradients(kind, backup):
+@pytest.mark.parametrize("chunk", [None, 1, 3])
+def test_fast_vi_equals_the_reference_values_and_gradients(kind, backup, chunk, monkeypatch):
+    """Also with the per-sweep buffers split into chunks of 1 and of 3 sweeps (8 sweeps: a part-filled
+    last chunk), as larger grids and batches split them."""
     g = torch.Generator().manual_seed(4)
     B, n, H = 3, 7, 9
+    if chunk is not None:
+        monkeypatch.setattr(_Sweeps, "CHUNK_BYTES", chunk * B * 4 * 4 * n * n * 8)   # float64 D_h per sweep
     R = torch.randn(B, 4, 4, n, n, generator=g, dtype=torch.float64, requires_grad=True)
     shape = (4, 4, 36) if kind == "hom" else (B, 4, 4, n, n, 36)
     logits = torch.randn(shape, generator=g, dtype=torch.float64, requires_grad=True)
@@ -165,6 +170,26 @@ def test_fast_vi_equals_the_reference_values_and_gradients(kind, backup):
         # Through a permuted view, so the output's gradient arrives non-contiguous.
         loss = (Q.transpose(1, 2) * W).sum()
         out.append((Q, torch.autograd.grad(loss, (R, logits))))
+    (Qf, gf), (Qr, gr) = out
+    torch.testing.assert_close(Qf, Qr, rtol=1e-12, atol=1e-12)
+    for a, b in zip(gf, gr):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_fast_vi_to_convergence_equals_the_reference_with_chunked_buffers(monkeypatch):
+    """H=None stops at a sweep not known in advance (the last kept sweep is dropped when it
+    converges): the same values and gradients as the reference, buffers in chunks of 4 sweeps."""
+    g = torch.Generator().manual_seed(6)
+    B, n = 2, 5
+    monkeypatch.setattr(_Sweeps, "CHUNK_BYTES", 4 * B * 4 * 4 * n * n * 8)
+    R = torch.randn(B, 4, 4, n, n, generator=g, dtype=torch.float64, requires_grad=True)
+    logits = torch.randn(4, 4, 36, generator=g, dtype=torch.float64, requires_grad=True)
+    term = torch.rand(B, 4, n, n, generator=g) < 0.1
+    W = torch.randn(B, 4, 4, n, n, generator=g, dtype=torch.float64)
+    out = []
+    for f in (value_iteration, value_iteration_reference):
+        Q = f(R, logits.softmax(-1).view(4, 4, 4, 3, 3), term, None, gamma=0.7)
+        out.append((Q, torch.autograd.grad((Q * W).sum(), (R, logits))))
     (Qf, gf), (Qr, gr) = out
     torch.testing.assert_close(Qf, Qr, rtol=1e-12, atol=1e-12)
     for a, b in zip(gf, gr):
