@@ -283,7 +283,7 @@ class DAN(_Stepwise, nn.Module):
             values = q.gather(2, pc.state.view(-1, 1, 1).expand(-1, q.shape[1], 1)).squeeze(2)
         else:
             zk = "z_f" if pc.kind == "image" and "z_f" in m else "z"
-            Z = m[zk].likelihood(state.features[zk][state.env_index], pc.filt)
+            Z = m[zk].likelihood_rows(state.features[zk], state.env_index, pc.filt)
             first = prev_action < 0
             if bool(first.all()):
                 belief = alg.hf_step(belief, None, Z)
@@ -366,7 +366,7 @@ class DAN(_Stepwise, nn.Module):
             values = q.gather(2, pc.state.unsqueeze(1).expand(-1, q.shape[1], -1)).transpose(1, 2)
         else:
             zk = "z_f" if pc.kind == "image" and "z_f" in m else "z"
-            Z = m[zk].likelihood(state.features[zk][state.env_index], pc.filt)      # (B, L, 4, n, n)
+            Z = m[zk].likelihood_rows(state.features[zk], state.env_index, pc.filt)      # (B, L, 4, n, n)
             K = state.features["kernels_f" if "kernels_f" in state.features else "kernels"]
             kernels = K if K.dim() == 5 else (lambda a: K[state.env_index, a])
             beliefs = alg.hf_rollout(belief, kernels, Z, prev_actions, first=prev_actions[:, 0] < 0)

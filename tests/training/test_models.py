@@ -122,6 +122,39 @@ def test_observation_model_bits_is_a_categorical_and_hard_bits_pick_it():
     assert p.grad.abs().sum() > 0
 
 
+@pytest.mark.parametrize("soft", [False, True])
+def test_likelihood_of_rows_from_per_map_features_equals_the_gathered_contraction(soft):
+    """Rows point at distinct maps; hard bits take the gather (exact values), soft bits the
+    contraction: both equal likelihood(M[rows], obs) with the same gradient into the map net."""
+    torch.manual_seed(3)
+    Zm = ObservationModel("bits")
+    with torch.no_grad():
+        for p in Zm.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    m = _maps(3)
+    rows = torch.tensor([2, 0, 0, 1, 2, 2])
+    obs = torch.randint(0, 2, (6, 5, 3)).float()
+    if soft:
+        obs = obs.clamp(0.1, 0.8)
+    W = torch.randn(6, 5, 4, 19, 19)
+    out = []
+    for fast in (True, False):
+        Zm.zero_grad()
+        M = Zm.map_features(m)
+        Z = Zm.likelihood_rows(M, rows, obs) if fast else Zm.likelihood(M[rows], obs)
+        (Z * W).sum().backward()
+        out.append((Z.detach(), [p.grad.clone() for p in Zm.parameters()]))
+        if fast:
+            torch.testing.assert_close(Zm.likelihood_rows(M.detach(), rows, obs[:, 0]), Z.detach()[:, 0])  # one step
+    (Zf, gf), (Zr, gr) = out
+    if soft:
+        torch.testing.assert_close(Zf, Zr)
+    else:
+        assert torch.equal(Zf, Zr)               # one-hot q: Σ_o P(o|s) q(o) is P(o*|s) exactly
+    for a, b in zip(gf, gr):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6 * float(b.abs().max()))
+
+
 def test_observation_model_features_gives_positive_scores():
     Zf = ObservationModel("features", feature_dim=16)
     M = Zf.map_features(_maps(2))

@@ -77,6 +77,23 @@ class ObservationModel(nn.Module):
             Z = F.softplus(torch.einsum("bthwk,blk->blthw", M, o.to(M.dtype))) + LIKELIHOOD_FLOOR
         return Z if seq else Z.squeeze(1)
 
+    def likelihood_rows(self, M_maps: Tensor, rows: Tensor, obs: Tensor) -> Tensor:
+        """``likelihood(M_maps[rows], obs)``: map features per distinct map (U, 4, n, n, K) and each
+        row's map index ``rows`` (B,). Hard bits that need no gradient (the ground truth of Task B
+        and of the bit stages) make the observation distribution one-hot, so Σ_o P(o | s) q(o) is
+        exactly P(o* | s): then the likelihoods are gathered straight from the maps' P (one small
+        gather, no per-row copy of M, no contraction; the same values, the same gradients up to the
+        order of a sum). Anything else takes :meth:`likelihood`."""
+        if self.obs != "bits" or obs.requires_grad or not bool(((obs == 0) | (obs == 1)).all()):
+            return self.likelihood(M_maps[rows], obs)
+        seq = obs.dim() == 3
+        o = obs if seq else obs.unsqueeze(1)                                   # (B, L, 3)
+        packed = (o.long() * torch.tensor([4, 2, 1], device=o.device)).sum(-1)  # o = 4·fl + 2·f + fr
+        U, _, n, _, K = M_maps.shape
+        P = M_maps.exp().permute(0, 4, 1, 2, 3).reshape(U * K, 4, n, n)      # [u·8 + o] -> P(o | s)
+        Z = P[rows.view(-1, 1) * K + packed] + LIKELIHOOD_FLOOR               # (B, L, 4, n, n)
+        return Z if seq else Z.squeeze(1)
+
     def log_prob(self, M: Tensor, state: Tensor, obs_index: Tensor) -> Tensor:
         """(B,) log P(o | s) of packed observations at flat states (bits only): the
         independent regime's NLL is its negative mean."""
