@@ -312,7 +312,7 @@ MUTATIONS: list[Mutation] = [
       "", "the dead attempt's temp shard is removed when the run ends",
       ("tests/datasets/test_ray_exec.py::test_a_ray_worker_killed_mid_shard_is_retried_and_the_result_is_identical",)),
     M(15, "ray-failed-start-daemons-left", "dan/datasets/ray_exec.py",
-      "            _stop(_children() - before)  # a failed start leaves its daemons running\n", "",
+      "            _stop(child_pids() - before)  # a failed start leaves its daemons running\n", "",
       "a local Ray cluster that does not start in time is one line and leaves no daemons behind",
       ("tests/datasets/test_ray_exec.py::test_a_local_cluster_that_does_not_start_in_time_is_one_line_and_leaves_nothing",)),
     M(15, "ray-cluster-after-the-directory", "dan/datasets/generator.py",

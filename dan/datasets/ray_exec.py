@@ -163,7 +163,7 @@ def _start_local(ray, cfg: GenConfig) -> None:
     while True:
         attempt += 1
         left = deadline - time.monotonic()
-        before = _children()
+        before = child_pids()
         try:
             with _environ({**env, "RAY_gcs_server_port_wait_time_s": str(max(0, int(left)))}):
                 ray.init(num_cpus=cfg.n_workers(), object_store_memory=LOCAL_OBJECT_STORE,
@@ -171,7 +171,7 @@ def _start_local(ray, cfg: GenConfig) -> None:
             return
         except Exception as e:  # noqa: BLE001  (Ray raises bare Exception for its start-up timeout)
             ray.shutdown()
-            _stop(_children() - before)  # a failed start leaves its daemons running
+            _stop(child_pids() - before)  # a failed start leaves its daemons running
             timed_out = isinstance(e, TimeoutError) or "timed out" in str(e).lower()
             if not timed_out:
                 raise DanError(f"cannot start a local Ray cluster ({_one_line(e)}); "
@@ -197,7 +197,7 @@ def _environ(env: dict[str, str]) -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _children() -> set[int]:
+def child_pids() -> set[int]:
     """Pids of this process's descendants (Ray's daemons are children of its driver)."""
     tick_parent: dict[int, int] = {}
     for d in os.listdir("/proc"):

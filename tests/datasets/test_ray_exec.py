@@ -69,10 +69,10 @@ def test_an_unreachable_address_is_one_line_and_writes_nothing(tmp_path, danctl)
 def test_a_local_cluster_that_does_not_start_in_time_is_one_line_and_leaves_nothing(tmp_path, danctl):
     """--ray-timeout 0.01: Ray's wait for its GCS gets 0 s and fails; the start is not retried past
     the timeout, the attempt's daemons are stopped, the output directory is not created."""
-    from dan.datasets.ray_exec import _children
+    from dan.datasets.ray_exec import child_pids
     from tests.conftest import one_error_line
 
-    before = _children()
+    before = child_pids()
     code, _, err = danctl("gen", "--envs", "1", "--no-images", "--executor", "ray", "--ray-timeout", "0.01",
                           "-o", tmp_path / "ds")
     assert code == 2
@@ -81,23 +81,23 @@ def test_a_local_cluster_that_does_not_start_in_time_is_one_line_and_leaves_noth
                            "Ray: "), line
     assert line.endswith("the machine is busy: raise --ray-timeout, or use the process pool (--executor local)")
     assert not (tmp_path / "ds").exists() and not ray.is_initialized()
-    assert not _children() - before, "the failed start's Ray daemons are stopped"
+    assert not child_pids() - before, "the failed start's Ray daemons are stopped"
 
 
 def test_the_gens_own_local_cluster_builds_the_pool_bytes_and_is_stopped(pool_noimg, tmp_path):
     """`--executor ray` alone: the gen starts a local cluster whose workers inherit the tasks'
     environment (no runtime_env, so Ray's prestarted workers run the shards), then stops it."""
-    from dan.datasets.ray_exec import _children
+    from dan.datasets.ray_exec import child_pids
 
-    before = _children()
+    before = child_pids()
     info = _gen(tmp_path / "ray", images=False, executor="ray", workers=2)
     assert _shards(tmp_path / "ray") == _shards(pool_noimg) and _same_index(tmp_path / "ray", pool_noimg)
     assert info["stats"]["worker_nice_max"] == os.nice(0)
     assert not ray.is_initialized()
     deadline = time.time() + 30
-    while _children() - before and time.time() < deadline:
+    while child_pids() - before and time.time() < deadline:
         time.sleep(0.2)
-    assert not _children() - before, "the gen's local cluster is stopped"
+    assert not child_pids() - before, "the gen's local cluster is stopped"
 
 
 @pytest.fixture(scope="module")

@@ -133,7 +133,7 @@ class _ValueIteration(torch.autograd.Function):
     gradient Σ_h V_h ⊗ gE_h in one op (homogeneous: one conv weight-gradient over all sweeps;
     heterogeneous: one accumulation per sweep into the per-cell kernels' layout).
 
-    V_h, D_h and gE_h live in a few chunked buffers (:class:`_Sweeps`; the weight gradient reads
+    V_h, D_h and gE_h live in a few chunked buffers (:class:`Sweeps`; the weight gradient reads
     them as they are, no concatenation) and every sweep works in place where it can: the sweeps
     are a large share of a B4 training step, most of it passes over memory."""
 
@@ -145,8 +145,8 @@ class _ValueIteration(torch.autograd.Function):
         Kx = _hom_weight(K) if hom else K.permute(0, 5, 6, 7, 1, 2, 3, 4).reshape(B, 36, A * 4, n * n).contiguous()
         glive = gamma * live.unsqueeze(1)
         keep = any(ctx.needs_input_grad[:2])          # nothing to save when no gradient is wanted
-        per = _Sweeps.per_chunk(R, (B, A, 4, n, n))
-        Vs, Ds = _Sweeps(R, (B, 4, n, n), per), _Sweeps(R, (B, A, 4, n, n), per)
+        per = Sweeps.per_chunk(R, (B, A, 4, n, n))
+        Vs, Ds = Sweeps(R, (B, 4, n, n), per), Sweeps(R, (B, A, 4, n, n), per)
         Q, V_old = R, None
         for _ in range((H if H is not None else VI_MAX_SWEEPS) - 1):
             V, D = _backup_and_derivative(Q, backup, temperature, keep, *((Vs.next(), Ds.next()) if keep else ()))
@@ -174,7 +174,7 @@ class _ValueIteration(torch.autograd.Function):
         g = gQ.contiguous()                      # the output's gradient may arrive as any strided view
         gR = g.clone()
         gbuf = torch.empty_like(gR)              # gQ_h of the sweep at hand (read before it is rewritten)
-        gEs = _Sweeps(g, (B, A, 4, n, n), Vs.per, total=S) if need_K and ctx.hom else None
+        gEs = Sweeps(g, (B, A, 4, n, n), Vs.per, total=S) if need_K and ctx.hom else None
         gKx = torch.zeros_like(Kx) if need_K and not ctx.hom else None
         # Heterogeneous: the kernels once more in cell-major layout (B·n·n, A·4, 36), so each sweep's
         # adjoint Σ_c K[b, k, c, s] gE[b, c, s] is one batched matrix product (4x faster than 36
@@ -206,7 +206,7 @@ class _ValueIteration(torch.autograd.Function):
         return gR if ctx.needs_input_grad[0] else None, gK, None, None, None, None, None
 
 
-class _Sweeps:
+class Sweeps:
     """Per-sweep tensors of one shape, in chunks of ``per`` sweeps allocated as the sweeps come
     (or ``total`` at once). A chunk stays under ``CHUNK_BYTES``: glibc serves larger blocks by
     mmap, fresh (page-faulted) memory on every call, where smaller ones are reused."""
@@ -221,7 +221,7 @@ class _Sweeps:
 
     @staticmethod
     def per_chunk(like: Tensor, shape: tuple[int, ...]) -> int:
-        return max(1, _Sweeps.CHUNK_BYTES // (math.prod(shape) * like.element_size()))
+        return max(1, Sweeps.CHUNK_BYTES // (math.prod(shape) * like.element_size()))
 
     def next(self) -> Tensor:
         i, j = divmod(self.n, self.per)

@@ -9,7 +9,7 @@ from dan.expert import ExpertCache, expert_trajectory, qmdp_action_values
 from dan.sim import MAX_STEPS
 from dan.sim.kernels import terminal_map
 from dan.training.algorithms.filter import hf_step
-from dan.training.algorithms.planner import (VI_MAX_SWEEPS, _Sweeps, expected_next, qmdp, value_iteration,
+from dan.training.algorithms.planner import (VI_MAX_SWEEPS, Sweeps, expected_next, qmdp, value_iteration,
                                              value_iteration_reference)
 
 N = 19
@@ -157,7 +157,7 @@ def test_fast_vi_equals_the_reference_values_and_gradients(kind, backup, chunk, 
     g = torch.Generator().manual_seed(4)
     B, n, H = 3, 7, 9
     if chunk is not None:
-        monkeypatch.setattr(_Sweeps, "CHUNK_BYTES", chunk * B * 4 * 4 * n * n * 8)   # float64 D_h per sweep
+        monkeypatch.setattr(Sweeps, "CHUNK_BYTES", chunk * B * 4 * 4 * n * n * 8)   # float64 D_h per sweep
     R = torch.randn(B, 4, 4, n, n, generator=g, dtype=torch.float64, requires_grad=True)
     shape = (4, 4, 36) if kind == "hom" else (B, 4, 4, n, n, 36)
     logits = torch.randn(shape, generator=g, dtype=torch.float64, requires_grad=True)
@@ -181,7 +181,7 @@ def test_fast_vi_to_convergence_equals_the_reference_with_chunked_buffers(monkey
     converges): the same values and gradients as the reference, buffers in chunks of 4 sweeps."""
     g = torch.Generator().manual_seed(6)
     B, n = 2, 5
-    monkeypatch.setattr(_Sweeps, "CHUNK_BYTES", 4 * B * 4 * 4 * n * n * 8)
+    monkeypatch.setattr(Sweeps, "CHUNK_BYTES", 4 * B * 4 * 4 * n * n * 8)
     R = torch.randn(B, 4, 4, n, n, generator=g, dtype=torch.float64, requires_grad=True)
     logits = torch.randn(4, 4, 36, generator=g, dtype=torch.float64, requires_grad=True)
     term = torch.rand(B, 4, n, n, generator=g) < 0.1
