@@ -110,12 +110,9 @@ def val_seconds(arch: str, data: Path, stage_index: int, batch: int) -> tuple[fl
     return time.perf_counter() - t0, sum(len(b["length"]) for b in val)
 
 
-def denormal_rate(arch: str, data: Path, n: int, weights: Path | None, repeats: int = 2) -> dict:
-    """CPU seconds per training batch (one update per batch of whole envs, the row's last stage
-    without images) with denormal floats kept and flushed to zero, alternating ``repeats`` times
-    on the same batches, from fresh weights or from a trained run's ``best.pt`` (denormals appear
-    as training sharpens the soft-max backups and the beliefs). The learning rate is 0, so every
-    timed step sees the same weights."""
+def _frozen_step(arch: str, data: Path, weights: Path | None, n: int, batch: int | None, group: bool):
+    """The row's last stage without images from fresh or trained (``best.pt``) weights, an
+    optimizer with lr 0 (every timed step sees the same weights) and ``n`` training batches."""
     from dan.training.checkpoint import load_checkpoint
     net = build(arch, seed=0)
     if weights is not None:
@@ -126,16 +123,28 @@ def denormal_rate(arch: str, data: Path, n: int, weights: Path | None, repeats: 
     d = derived(cfg, arch, spec.task)
     params = stage_parameters(net, stage)
     opt = torch.optim.SGD(params, lr=0.0)
-    it = iter(TrajectorySegments(data, "train", spec.task, batch_size=d.batch_size, segment_len=d.bptt, seed=1))
+    it = iter(TrajectorySegments(data, "train", spec.task, batch_size=batch or d.batch_size, segment_len=d.bptt,
+                                 seed=1, group_envs=group))
     batches = [next(it) for _ in range(n)]
+    return (lambda b: train_batch(net, b, stage, opt, params, cfg, spec.task)), batches
+
+
+def denormal_rate(arch: str, data: Path, n: int, weights: Path | None, repeats: int = 2) -> dict:
+    """CPU seconds per training batch (one update per batch, the row's last stage
+    without images) with denormal floats kept and flushed to zero, alternating ``repeats`` times
+    on the same batches, from fresh weights or from a trained run's ``best.pt`` (denormals appear
+    as training sharpens the soft-max backups and the beliefs). The learning rate is 0, so every
+    timed step sees the same weights. Its batches are random ones (about 78 maps per batch, not
+    the trainer's whole environments), as when the README's figures were measured."""
+    step, batches = _frozen_step(arch, data, weights, n, None, group=False)
     cpu = {False: 0.0, True: 0.0}
     for _ in range(repeats):
         for flush in (False, True):
             with denormals_flushed(flush):
-                train_batch(net, batches[0], stage, opt, params, cfg, spec.task)  # warm-up
+                step(batches[0])  # warm-up
                 c0 = time.process_time()
                 for b in batches:
-                    train_batch(net, b, stage, opt, params, cfg, spec.task)
+                    step(b)
                 cpu[flush] += time.process_time() - c0
     per = {k: v / (repeats * n) for k, v in cpu.items()}
     return {"arch": arch, "weights": str(weights) if weights else "fresh", "batches": n, "repeats": repeats,
@@ -151,25 +160,13 @@ def step_cpu(arch: str, data: Path, n: int, weights: Path | None, batch: int | N
     import resource
 
     import dan.training.train as trainer
-    from dan.training.checkpoint import load_checkpoint
     getattr(trainer, "keep_freed_memory", lambda: False)()
-    net = build(arch, seed=0)
-    if weights is not None:
-        net.load_state_dict(load_checkpoint(weights, arch=arch, model=net, kind="best")["model"])
-    spec = net.spec
-    stage = [st for st in spec.curriculum if st.observation != "image"][-1]
-    cfg = TrainConfig(arch=arch, data=data, progress=False)
-    d = derived(cfg, arch, spec.task)
-    params = stage_parameters(net, stage)
-    opt = torch.optim.SGD(params, lr=0.0)
-    it = iter(TrajectorySegments(data, "train", spec.task, batch_size=batch or d.batch_size, segment_len=d.bptt,
-                                 seed=1, group_envs=True))
-    batches = [next(it) for _ in range(n + 1)]
+    step, batches = _frozen_step(arch, data, weights, n + 1, batch, group=True)
     with denormals_flushed(True):
-        train_batch(net, batches[0], stage, opt, params, cfg, spec.task)  # warm-up
+        step(batches[0])  # warm-up
         f0, c0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.process_time()
         for b in batches[1:]:
-            train_batch(net, b, stage, opt, params, cfg, spec.task)
+            step(b)
         cpu = (time.process_time() - c0) / n
     return {"cpu_s_per_batch": cpu, "page_faults_per_batch": (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / n}
 
