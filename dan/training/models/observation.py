@@ -34,9 +34,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dan.sim import N_OBS
+from dan.training.models._grid import map_input
 
 LIKELIHOOD_FLOOR = 1e-6  # (ours) the least likelihood a learned Z gives any state (see above)
-from dan.training.models._grid import map_input
 
 # (8, 3) the bits of each packed observation o = 4·fl + 2·f + fr
 OBS_BITS = torch.tensor([[(o >> 2) & 1, (o >> 1) & 1, o & 1] for o in range(N_OBS)], dtype=torch.float32)
