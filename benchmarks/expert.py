@@ -137,6 +137,28 @@ def _baseline_cpu():
     return mod.solve_pomdp
 
 
+def _solver_at(rev: str):
+    """``solve_pomdp`` of dan/expert/pointbased.py as it was at git revision ``rev`` (e.g. main, to
+    measure a change against the code before it in the same run, on the same models and limits)."""
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:dan/expert/pointbased.py"], check=True,
+                             capture_output=True, text=True).stdout
+    except subprocess.CalledProcessError as e:
+        sys.exit(f"expert.py: error: --baseline-rev {rev}: {e.stderr.strip().splitlines()[-1] if e.stderr else e}")
+    path = Path(tempfile.mkdtemp(prefix="dan-rev-")) / "pointbased_rev.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("pointbased_rev", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod.solve_pomdp
+
+
 def _sarsop(path: Path, seconds: float) -> dict | None:
     """SARSOP's bounds at b0 after ``seconds`` if a ``pomdpsol`` binary is on PATH (never shipped
     with danctl). Reads the last row of its progress table (time, trials, backups, LB, UB, ...)."""
@@ -170,7 +192,8 @@ CLASSIC_NAMES = ("4x3.95", "4x4.95", "cheese.95", "network", "shuttle.95", "tige
                  "mit", "pentagon")
 
 
-def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES) -> list[tuple[str, object, Path | None]]:
+def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES,
+                 shared_names=("Tiger", "Hallway")) -> list[tuple[str, object, Path | None]]:
     """(name, PomdpModel, plain-text file for SARSOP) for Tiger and Hallway from ``shared/pomdp``
     beside the repository, the bundled classic problems ``classic_names``, and the navigation
     POMDP exported from the first ``nav_worlds`` test500 worlds with full and subset b0 (what
@@ -185,7 +208,7 @@ def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES) -> list[tuple[str
     out = []
     tmp = Path(tempfile.mkdtemp(prefix="dan-bench-"))
     shared = _shared_pomdp()
-    for name in ("Tiger", "Hallway"):
+    for name in shared_names:
         if shared is not None:
             out.append((name, read_pomdp(shared / f"{name}.pomdp"), shared / f"{name}.pomdp"))
     for name in classic_names:
@@ -207,19 +230,22 @@ def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES) -> list[tuple[str
 
 
 def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = True,
-            classic_names=CLASSIC_NAMES) -> dict:
+            classic_names=CLASSIC_NAMES, shared_names=("Tiger", "Hallway"), baseline_rev: str | None = None) -> dict:
     """Per model: lower/upper bound at b0 after 1, 10 and ``seconds`` of single-threaded CPU, ours
     (one solve, read from its trace) and the landed solver's (one solve per mark); SARSOP's when
     ``pomdpsol`` is on PATH. Navigation models: ``nav_seconds``, the expert's value beside, the
-    CPU time to reach 1 % of it, and our policy rolled out from every start of b0."""
+    CPU time to reach 1 % of it, and our policy rolled out from every start of b0. With
+    ``baseline_rev``, the solver as it was at that git revision too, same limits, one solve
+    (``rev``), and both solvers' CPU milliseconds per backup."""
     from dan.expert.learned import BeliefPolicy, rollout
     from dan.expert.pointbased import solve_pomdp
     from dan.expert.solve import solve_env
     from dan.sim import GAMMA, NavPOMDP, probe_episode
 
     old_solve = _baseline_cpu() if old else None
+    rev_solve = _solver_at(baseline_rev) if baseline_rev else None
     out = {}
-    for name, m, path in pomdp_models(nav_worlds, classic_names):
+    for name, m, path in pomdp_models(nav_worlds, classic_names, shared_names):
         nav = name.startswith("nav")
         limit = nav_seconds if nav else seconds
         marks = [x for x in (1.0, 10.0, limit) if x <= limit]
@@ -228,7 +254,11 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
         sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=limit, epsilon=1e-3, clock="cpu")
         rec["ours"] = {"at": [sol.bounds_at(x) for x in marks], "final": [sol.lower_bound, sol.upper_bound],
                        "cpu_s": sol.cpu_time, "wall_s": sol.solve_time, "trials": sol.trials, "nodes": sol.nodes,
-                       "alphas": len(sol.alphas), "setup": sol.setup}
+                       "alphas": len(sol.alphas), "setup": sol.setup, "backups": sol.backups}
+        if rev_solve is not None:
+            r = rev_solve(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=limit, epsilon=1e-3, clock="cpu")
+            rec["rev"] = {"rev": baseline_rev, "at": [r.bounds_at(x) for x in marks], "cpu_s": r.cpu_time,
+                          "trials": r.trials, "backups": r.backups, "nodes": r.nodes}
         if old_solve is not None:
             rec["old"] = {"at": []}
             for x in marks:
@@ -269,6 +299,11 @@ def _classic_row(name: str, rec: dict) -> str:
         t1 = "not reached" if n["cpu_s_to_1pct"] is None else f"{n['cpu_s_to_1pct']:.1f} s"
         extra = (f" | expert {n['expert_lower']:.3f} / {n['expert_upper']:.3f}, 1 % at {t1}, "
                  f"success {100 * n['success']:.0f} %, policy value {n['policy_value']:.3f}")
+    if "rev" in rec:
+        r, o = rec["rev"], rec["ours"]
+        ms_r, ms_o = 1e3 * r["cpu_s"] / max(r["backups"], 1), 1e3 * o["cpu_s"] / max(o["backups"], 1)
+        extra += (f" | at {r['rev']}: {fmt(r['at'])}, {r['trials']} trials, {ms_r:.2f} ms per backup; "
+                  f"ours {o['trials']} trials, {ms_o:.2f} ms per backup ({ms_r / ms_o:.2f}x)")
     return (f"| {name} ({rec['states']} states) | {' · '.join(f'{x:g}' for x in rec['marks_cpu_s'])} s | "
             f"{fmt(rec['ours']['at'])} | {old} | {sar}{extra} |")
 
@@ -370,6 +405,10 @@ def main() -> None:
     ap.add_argument("--no-old", action="store_true", help="skip the landed solver (the baseline)")
     ap.add_argument("--classic", nargs="*", default=list(CLASSIC_NAMES),
                     help="bundled classic problems (tests/data/pomdp) to solve; none: only Tiger, Hallway")
+    ap.add_argument("--shared", nargs="*", default=["Tiger", "Hallway"],
+                    help="models from shared/pomdp beside the repository to solve (default Tiger Hallway)")
+    ap.add_argument("--baseline-rev", metavar="REV",
+                    help="also run dan/expert/pointbased.py as of this git revision (e.g. main), same limits")
     ap.add_argument("--b1-worlds", type=int, default=3, help="test500 worlds for the B1/C1 path on true models")
     ap.add_argument("--b1-run", type=Path, default=None,
                     help="a trained B1 run (danctl train --regime independent --arch B1): its learned models")
@@ -384,10 +423,10 @@ def main() -> None:
               "command": "python benchmarks/expert.py " + " ".join(
                   f"--{k.replace('_', '-')}" if v is True else
                   f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-                  for k, v in vars(args).items() if v is not False),
+                  for k, v in vars(args).items() if v is not False and v is not None),
               "summary": {k: {w: summary(r, w) for w in ("search", "rollout", "qmdp")} for k, r in recs.items()},
-              "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old, args.classic)
-              if args.pomdp_time > 0 else {},
+              "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old, args.classic,
+                                 args.shared, args.baseline_rev) if args.pomdp_time > 0 else {},
               "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds and not args.b1_run else {},
               "b1_learned": b1_learned(args.b1_run, args.b1_worlds, args.b1_seconds) if args.b1_run else {},
               "envs": recs}

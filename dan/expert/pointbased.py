@@ -20,6 +20,15 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
 - **Upper bound**: the **sawtooth** interpolation over the backed-up nodes, its corners the
   **fast informed bound (FIB)**, never looser than QMDP; evaluated exactly, but each point is
   first screened by its top state (ratio <= b(m)/p(m)) so few pairs are computed in full.
+  A node's bound starts at the FIB value of its own belief, max_a b·Q_FIB(·, a), not at the
+  corners' interpolation Σ_s b(s) max_a Q_FIB(s, a) (the min of two valid bounds is one; the
+  first is tighter wherever b mixes states whose best actions differ: Hallway2's b0 0.982, not
+  1.033). At a one-state b0 (MIT, Pentagon) the FIB is exact for one step, so only this lets
+  backups a few steps deep pull the bound at b0 below its FIB value.
+- **Lazy upper Q** (ours): the successors' cached upper bounds only fall, so a stale Q(b, a) is
+  an upper bound of the fresh one; a trial step or backup refreshes (sawtooth) the successors of
+  the action of largest Q until the largest is fresh, usually one action of A: the argmax and
+  max are exact, the other actions keep valid, looser values.
 - **Incremental bounds**: α-vectors and sawtooth points are append-only logs; each node
   remembers how much of each log it has seen and folds in only what is new, batched over a
   node's successors with numpy (this, not the per-belief recomputation of the landed solver,
@@ -124,12 +133,12 @@ class _Grow:
 
 
 class _Node:
-    __slots__ = ("id", "idx", "p", "Rb", "depth", "kids", "ka", "ko", "kP", "CB", "Uc", "cbase")
+    __slots__ = ("id", "idx", "p", "Rb", "depth", "kids", "ka", "ko", "kP", "CB", "Uc", "cbase", "kst")
 
     def __init__(self, nid: int, idx: np.ndarray, p: np.ndarray, Rb: np.ndarray, depth: int):
         self.id, self.idx, self.p, self.Rb, self.depth = nid, idx, p, Rb, depth
         self.kids = None     # successor node ids (n,), their action ka, observation ko, probability kP
-        self.ka = self.ko = self.kP = self.CB = self.Uc = self.cbase = None
+        self.ka = self.ko = self.kP = self.CB = self.Uc = self.cbase = self.kst = None
 
 
 class _Solver:
@@ -255,6 +264,7 @@ class _Solver:
             Q, it, fib_done = self._certified(self._fib_backup, Q, stop, tol, max_iter)
             stage = "fib converged" if fib_done else ("fib" if it else stage)
         self.setup.update(fib_iterations=it, upper=stage)
+        self.Qup = Q
         return Q.max(1)
 
     def _certified(self, backup: Callable[[np.ndarray], np.ndarray], X: np.ndarray, stop: Callable[[], bool],
@@ -282,7 +292,7 @@ class _Solver:
         self.index[key] = nid
         self.nodes.append(_Node(nid, idx, p, p @ self.R[idx], depth))
         self.nL.add(-np.inf)
-        self.nU.add(float(p @ self.corner[idx]))
+        self.nU.add(min(float(p @ self.corner[idx]), float((p @ self.Qup[idx]).max())))
         self.nLk.add(0)
         self.nlv.add(0)
         self.nuv.add(0)
@@ -300,44 +310,61 @@ class _Solver:
         a_e = np.repeat(rows // S, cnt)
         val = np.repeat(pw, cnt) * self.e_w[pos]
         key = (a_e * O + self.e_obs[pos]) * S + self.e_col[pos]
-        ukey, inv = np.unique(key, return_inverse=True)
-        mass = np.bincount(inv, weights=val)
+        # One sort of the entries' (a, o, s') keys; the rest from its runs (np.unique three times
+        # was ~40 % of an expansion, ~half of the solve on MIT and Pentagon).
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        first = np.flatnonzero(np.concatenate(([True], ks[1:] != ks[:-1])))
+        mass = np.add.reduceat(val[order], first)
         keep = mass > 0
-        ukey, mass = ukey[keep], mass[keep]
+        ukey, mass = ks[first][keep], mass[keep]
         ao, st = ukey // S, ukey % S
-        Uc, col = np.unique(st, return_inverse=True)
-        uao, row = np.unique(ao, return_inverse=True)
-        P = np.bincount(row, weights=mass)
+        seen = np.zeros(S, bool)
+        seen[st] = True
+        Uc = np.flatnonzero(seen)
+        col = (np.cumsum(seen) - 1)[st]
+        starts = np.flatnonzero(np.concatenate(([True], ao[1:] != ao[:-1])))
+        uao = ao[starts]
+        row = np.zeros(len(ao), np.int64)
+        row[starts[1:]] = 1
+        row = np.cumsum(row)
+        P = np.add.reduceat(mass, starts)
+        v = mass / P[row]                                  # the successors' beliefs, entry by entry
         CB = np.zeros((len(uao), len(Uc)))
-        CB[row, col] = mass / P[row]
-        starts = np.concatenate(([0], np.flatnonzero(np.diff(ao)) + 1, [len(ao)]))
-        # Children looked up (merged) or created in one batch: their keys from one rounding, the
-        # per-node arrays extended once (most children of a node are new and never visited).
-        rounded = np.round(CB, 10)
+        CB[row, col] = v
+        # Children looked up (merged) or created in one batch: keys sliced from two byte strings
+        # of all entries (states, values rounded once), the per-node arrays extended once (most
+        # children of a node are new and never visited); a child's belief is a view of v.
+        bst, bv = st.tobytes(), np.round(v, 10).tobytes()
         Rb = CB @ self.R[Uc]
         base = CB @ self.corner[Uc]
-        kids = np.empty(len(uao), np.int64)
+        # (FIB at the belief) max_a b.Q_a, never looser than the corners' interpolation b.max_a Q
+        # and strictly tighter where b mixes states whose best actions differ.
+        start = np.minimum(base, (CB @ self.Qup[Uc]).max(1))
+        n = len(uao)
+        kids = np.empty(n, np.int64)
+        ends = np.append(starts[1:], len(ao)).tolist()
         new = []
-        for i in range(len(uao)):
-            sl = slice(starts[i], starts[i + 1])
-            idx = st[sl]
-            key = idx.tobytes() + rounded[i, col[sl]].tobytes()
-            nid = self.index.get(key)
+        index, nodes, depth = self.index, self.nodes, nd.depth + 1
+        for i, (a0, a1) in enumerate(zip(starts.tolist(), ends)):
+            key = bst[8 * a0:8 * a1] + bv[8 * a0:8 * a1]
+            nid = index.get(key)
             if nid is None:
-                nid = len(self.nodes)
-                self.index[key] = nid
-                self.nodes.append(_Node(nid, idx, CB[i, col[sl]], Rb[i], nd.depth + 1))
+                nid = len(nodes)
+                index[key] = nid
+                nodes.append(_Node(nid, st[a0:a1], v[a0:a1], Rb[i], depth))
                 new.append(i)
             kids[i] = nid
         k = len(new)
         if k:
             self.nL.extend(np.full(k, -np.inf))
-            self.nU.extend(base[new])
+            self.nU.extend(start[new])
             for g in (self.nLk, self.nlv, self.nuv):
                 g.extend(np.zeros(k, np.int64))
             self.npt.extend(np.full(k, -1))
         nd.kids, nd.ka, nd.ko, nd.kP, nd.CB, nd.Uc = kids, uao // O, uao % O, P, CB, Uc
         nd.cbase = base
+        nd.kst = np.searchsorted(nd.ka, np.arange(self.A + 1))      # kids sorted by action: a's slice
 
     # --- incremental bounds ---------------------------------------------------------------
     def refresh(self, ids: np.ndarray, B: np.ndarray, Uc: np.ndarray, base: np.ndarray, upper: bool = True) -> None:
@@ -356,8 +383,11 @@ class _Solver:
             self.nlv.a[ids] = nA
             if nA > max(1000, 3 * self.alive_at):
                 self.compact()
-        if not upper:
-            return
+        if upper:
+            self.refresh_upper(ids, B, Uc, base)
+
+    def refresh_upper(self, ids: np.ndarray, B: np.ndarray, Uc: np.ndarray, base: np.ndarray) -> None:
+        """The upper half of ``refresh``: the sawtooth points added or lowered since."""
         nlog = self.ulog.n
         u0 = int(self.nuv.a[ids].min())
         if u0 < nlog:
@@ -440,6 +470,24 @@ class _Solver:
         nd = self.nodes[nid]
         self.refresh(np.array([nid]), nd.p[None, :], nd.idx, np.array([float(nd.p @ self.corner[nd.idx])]), upper)
 
+    def upper_q(self, nd: _Node) -> np.ndarray:
+        """Upper Q(b, a) from the successors' bounds, exact at its argmax, lazily (ours): the
+        successors' cached upper bounds only fall as points are added, so a stale Q is an upper
+        bound of the fresh one; the action of largest Q has its successors refreshed, until the
+        largest is fresh. The other actions keep valid, looser values. Typically one action of
+        A is refreshed (MIT, Pentagon: one of 4), the sawtooth being most of a trial's cost."""
+        qu = nd.Rb + self.g * np.bincount(nd.ka, weights=nd.kP * self.nU.a[nd.kids], minlength=self.A)
+        fresh = np.zeros(self.A, bool)
+        fresh[nd.kst[1:] == nd.kst[:-1]] = True             # no successors: Q is R(b, a)
+        while True:
+            a = int(np.argmax(qu))
+            if fresh[a]:
+                return qu
+            sl = slice(nd.kst[a], nd.kst[a + 1])
+            self.refresh_upper(nd.kids[sl], nd.CB[sl], nd.Uc, nd.cbase[sl])
+            qu[a] = nd.Rb[a] + self.g * float(nd.kP[sl] @ self.nU.a[nd.kids[sl]])
+            fresh[a] = True
+
     def q_values(self, nd: _Node) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper Q(b, a) from the successors' cached bounds (refresh them first)."""
         wl = np.bincount(nd.ka, weights=nd.kP * self.nL.a[nd.kids], minlength=self.A)
@@ -452,11 +500,11 @@ class _Solver:
         nd = self.nodes[nid]
         if nd.kids is None:
             self.expand(nd)
-        self.refresh_kids(nd, upper)
+        self.refresh_kids(nd, upper=False)
         self.refresh_self(nid, upper)
-        ql, qu = self.q_values(nd)
+        ql = nd.Rb + self.g * np.bincount(nd.ka, weights=nd.kP * self.nL.a[nd.kids], minlength=self.A)
         self.backups += 1
-        u = float(qu.max())
+        u = float(self.upper_q(nd).max()) if upper else np.inf
         if upper and u < self.nU.a[nid] - 1e-12:
             self.nU.a[nid] = u
             pt = int(self.npt.a[nid])
@@ -649,13 +697,13 @@ class _Solver:
             nd = self.nodes[nid]
             if nd.kids is None:
                 self.expand(nd)
-            self.refresh_kids(nd)
             if self.nU.a[nid] - self.nL.a[nid] <= eps * self.g ** (-t):
                 break
             path.append(nid)
             on_path.add(nid)
-            _, qu = self.q_values(nd)
-            sel = np.flatnonzero(nd.ka == int(np.argmax(qu)))
+            a = int(np.argmax(self.upper_q(nd)))
+            sel = slice(nd.kst[a], nd.kst[a + 1])
+            self.refresh(nd.kids[sel], nd.CB[sel], nd.Uc, nd.cbase[sel], upper=False)
             kids = nd.kids[sel]
             excess = nd.kP[sel] * (self.nU.a[kids] - self.nL.a[kids] - eps * self.g ** (-(t + 1)))
             # (ours) Never the way back onto the path (a self-loop or cycle of merged beliefs):

@@ -352,9 +352,48 @@ def test_trials_stay_short_at_a_discount_near_one():
 
 def test_trials_are_capped_at_max_depth():
     # MIT (γ = 0.99): trials ran ~50-90 steps deep, each step expanding ~100 successors; capped
-    # at 40 (the default) the same 4 trials make fewer backups for the same bound at b0.
+    # at 40 (the default) the same 6 trials make fewer backups for about the same bound at b0.
     m = read_pomdp(CLASSIC / "mit.pomdp.gz")
-    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=4, graph=False)
-    # Measured (2026-12-17): 143 backups, [0.4858, 0.8852]; 195 with max_depth = 200.
-    assert sol.backups <= 4 * 40, sol.backups
-    assert sol.lower_bound >= 0.48 and sol.upper_bound <= 0.8853, (sol.lower_bound, sol.upper_bound)
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=6, graph=False)
+    # Measured (2026-12-17, successors starting at their FIB value): 173 backups, [0.4096,
+    # 0.88503]; 227 backups, [0.4130, 0.88503] with max_depth = 200.
+    assert sol.backups <= 200, sol.backups
+    assert sol.lower_bound >= 0.40 and sol.upper_bound <= 0.88504, (sol.lower_bound, sol.upper_bound)
+
+
+def _fib_q(m: PomdpModel, tol: float = 1e-9) -> np.ndarray:
+    """The fast informed bound's Q(s, a) (Hauskrecht 2000), dense: value iteration on
+    Q(s,a) = R(s,a) + γ Σ_o max_a' Σ_s' T(s'|s,a) Z(o|s',a) Q(s',a'), stopped by MacQueen's
+    bounds within ``tol`` of the fixed point (its upper end returned)."""
+    TZ = np.einsum("ast,ato->aost", m.T, m.Z)                    # (a, o, s, s')
+    Q = np.zeros_like(m.R)
+    while True:
+        nQ = m.R + m.gamma * (TZ @ Q).max(-1).sum(1).T
+        d, Q = nQ - Q, nQ
+        if (d.max() - d.min()) * m.gamma / (1 - m.gamma) < tol:
+            return Q + m.gamma * d.max() / (1 - m.gamma)
+
+
+def test_the_upper_bound_starts_at_the_fib_value_of_the_belief():
+    # Hallway2's b0 spreads over 88 states: the fast informed bound there, max_a b0·Q_a, is
+    # tighter than the sawtooth's corner interpolation Σ_s b0(s) max_a Q(s,a) it started from.
+    m = read_pomdp(CLASSIC / "hallway2.pomdp.gz")
+    Q = _fib_q(m)
+    fib, corners = float((m.b0 @ Q).max()), float(m.b0 @ Q.max(1))
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=0)
+    # Measured (2026-12-17): FIB 0.98181, corners 1.03348, the solver's upper bound 0.98181.
+    assert corners - fib > 0.05, (fib, corners)
+    assert fib - 1e-6 <= sol.upper_bound <= fib + 1e-5, (sol.upper_bound, fib)
+
+
+def test_the_upper_bound_leaves_the_fib_value_at_a_corner_b0():
+    # MIT starts at one state, where the FIB is exact for one step: the bound at b0 falls below
+    # it only once beliefs a few steps deep are bounded tighter, by their own FIB value (a
+    # successor's belief mixes states) and their sawtooth points. Before (corner interpolation
+    # below b0), 10 trials left it at the FIB value, 0.885191.
+    m = read_pomdp(CLASSIC / "mit.pomdp.gz")
+    fib = float((m.b0 @ _fib_q(m)).max())
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=10, graph=False)
+    # Measured (2026-12-17): FIB 0.885191, the bound after 10 trials 0.885019.
+    assert sol.upper_bound <= fib - 1e-4, (sol.upper_bound, fib)
+    assert sol.lower_bound <= sol.upper_bound
