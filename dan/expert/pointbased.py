@@ -476,6 +476,11 @@ class _Solver:
         bound of the fresh one; the action of largest Q has its successors refreshed, until the
         largest is fresh. The other actions keep valid, looser values. Typically one action of
         A is refreshed (MIT, Pentagon: one of 4), the sawtooth being most of a trial's cost."""
+        if len(nd.kids) <= 64:
+            # Few successors (network, shuttle: a handful): one refresh of all of them costs less
+            # than the per-call overhead of refreshing action by action.
+            self.refresh_upper(nd.kids, nd.CB, nd.Uc, nd.cbase)
+            return nd.Rb + self.g * np.bincount(nd.ka, weights=nd.kP * self.nU.a[nd.kids], minlength=self.A)
         qu = nd.Rb + self.g * np.bincount(nd.ka, weights=nd.kP * self.nU.a[nd.kids], minlength=self.A)
         fresh = np.zeros(self.A, bool)
         fresh[nd.kst[1:] == nd.kst[:-1]] = True             # no successors: Q is R(b, a)
