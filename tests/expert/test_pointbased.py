@@ -345,8 +345,9 @@ def test_trials_stay_short_at_a_discount_near_one():
     # at 5 s of CPU).
     m = read_pomdp(CLASSIC / "aloha.10.pomdp.gz")
     sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=24, graph=False)
-    # Measured (2026-12-17): 708 backups (1889 with ζ = 0.9), [534.39, 545.98].
-    assert sol.backups <= 24 * 40, sol.backups
+    # Measured (2026-12-17, upper bounds starting at the FIB of the belief): 431 backups (775
+    # with ζ = 0.9), [534.81, 545.86]; before that start, 708 (1889 with ζ = 0.9 and no depth cap).
+    assert sol.backups <= 600, sol.backups
     assert 534.0 <= sol.lower_bound <= sol.upper_bound <= 546.2, (sol.lower_bound, sol.upper_bound)
 
 
