@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from dan.training.algorithms import native
+
 # Normalisation guard: a belief whose mass vanished (an observation the model says is impossible
 # everywhere it could be, or mass below the smallest normal number of the dtype) becomes zero
 # instead of NaN, and passes no gradient: dividing by the clamped total would otherwise send
@@ -132,10 +134,18 @@ class _HomRollout(torch.autograd.Function):
     slice of it, no concatenation); a vanished belief (total below the dtype's smallest normal,
     see :func:`_normalise`) is divided by +inf, which gives the same zero and the same zero
     gradient as a ``where`` in one pass; no convolution is run whose result is unused (step 0
-    of rows that start here, the adjoint into a ``b0`` that needs no gradient)."""
+    of rows that start here, the adjoint into a ``b0`` that needs no gradient).
+
+    Where the fused C kernels load (``native``, float32 on the CPU) the same forward and backward
+    run there instead, one call each for the whole segment (tested equal)."""
 
     @staticmethod
     def forward(ctx, b0, K, Z_seq, a_seq, skip0):
+        ctx.native = native.usable(b0, K, Z_seq)
+        if ctx.native:
+            bel, prior, dens = native.hf_forward(b0, K, Z_seq, a_seq, skip0)
+            ctx.save_for_backward(K, Z_seq, a_seq, skip0, bel, prior, dens)
+            return bel[:, 1:]
         B, L = Z_seq.shape[:2]
         n = b0.shape[-1]
         Kt = K[a_seq.T].reshape(L, B * 4, 4, 3, 3)       # (L, B·4, 4, 3, 3): each row's kernel per step
@@ -165,6 +175,11 @@ class _HomRollout(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gout):
+        if ctx.native:
+            K, Z_seq, a_seq, skip0, bel, prior, dens = ctx.saved_tensors
+            need_b0, need_K, need_Z = ctx.needs_input_grad[:3]
+            gb0, g_Z, g_K = native.hf_backward(K, Z_seq, a_seq, skip0, bel, prior, dens, gout, need_b0, need_Z, need_K)
+            return gb0, g_K, g_Z, None, None
         K, Z_seq, a_seq, skip0, Kt, bel, dens = ctx.saved_tensors
         skip_all, skip_any = ctx.flags
         B, L = Z_seq.shape[:2]

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dan.sim import GAMMA
+from dan.training.algorithms import native
 
 SOFTMAX_TEMPERATURE = 0.1
 VI_TOL = 1e-4          # H=None ("to convergence"): stop when max |V_h - V_{h-1}| < VI_TOL ...
@@ -135,12 +136,25 @@ class _ValueIteration(torch.autograd.Function):
 
     V_h, D_h and gE_h live in a few chunked buffers (:class:`Sweeps`; the weight gradient reads
     them as they are, no concatenation) and every sweep works in place where it can: the sweeps
-    are a large share of a B4 training step, most of it passes over memory."""
+    are a large share of a B4 training step, most of it passes over memory.
+
+    Homogeneous kernels, the Boltzmann backup and a fixed ``H`` (B4's VI) run in the fused C
+    kernels where they load (``native``, float32 on the CPU, 4 actions): all sweeps in one call,
+    map by map, and the backward in another (tested equal)."""
 
     @staticmethod
     def forward(ctx, R, K, live, H, gamma, backup, temperature):
         hom = K.ndim == 5
         B, A, _, n, _ = R.shape
+        ctx.native = (hom and backup == "softmax" and H is not None and A == 4 and tuple(K.shape) == (4, 4, 4, 3, 3)
+                      and native.usable(R, K, live))
+        if ctx.native:
+            keep = any(ctx.needs_input_grad[:2])
+            Q, Vs, Ds = native.vi_forward(R, K, live, H - 1, gamma, temperature, keep)
+            ctx.gamma = gamma
+            if keep:
+                ctx.save_for_backward(K, live, Vs, Ds)
+            return Q
         # Heterogeneous: neighbour-major (B, 36, A·4, n·n), one copy per VI (a view's storage may already be close).
         Kx = _hom_weight(K) if hom else K.permute(0, 5, 6, 7, 1, 2, 3, 4).reshape(B, 36, A * 4, n * n).contiguous()
         glive = gamma * live.unsqueeze(1)
@@ -166,6 +180,10 @@ class _ValueIteration(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gQ):
+        if ctx.native:
+            K, live, Vs, Ds = ctx.saved_tensors
+            gR, gK = native.vi_backward(K, live, ctx.gamma, Vs, Ds, gQ, ctx.needs_input_grad[1])
+            return gR if ctx.needs_input_grad[0] else None, gK, None, None, None, None, None
         Kx, glive, live = ctx.saved_tensors
         B, A, n = ctx.shape
         need_K = ctx.needs_input_grad[1]

@@ -1,0 +1,434 @@
+/* danctl's fused CPU kernels for B4's training step (dan/training/algorithms/native.py builds this
+ * file with the system's C compiler and calls it through ctypes; without a compiler the torch
+ * code runs instead).
+ *
+ * Why: the homogeneous filter and VI convolve 4-channel 3x3 maps of 19x19 cells. oneDNN runs
+ * these at 3-7 GMAC/s (per-op overhead and layouts built for many channels), and a step also makes
+ * a dozen elementwise passes per filter step or VI sweep. Here one call does a whole segment's
+ * filter (or all of a VI's sweeps) row by row (map by map), with each row's planes in L1.
+ *
+ * Layout: a plane of an n x n map lives zero-padded in a (n+2)-wide grid, W = n + 2, with the
+ * cell (y, x) at (y+1)*W + (x+1) and room to spare (PS floats per plane). A 3x3 correlation
+ * out(q) = sum_k w_k * P(q + off_k), over the flat index q = y*W + x of the first n rows (the two
+ * columns x = n, n+1 of each row are junk, dropped), becomes 9 contiguous multiply-adds per
+ * input plane: the compiler vectorises them. The junk columns of a padded plane read from q + W + 1
+ * are its (zero) border, so "plane in W-wide layout" is a free view of the padded plane.
+ *
+ * Sums run in another order than torch's (float32 rounding differs; the tests bound it). */
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define QB 16 /* floats per vector: one AVX-512 register (two AVX2 ones on machines without it) */
+
+typedef float v16 __attribute__((vector_size(4 * QB)));
+static inline v16 ld(const float *p) { v16 v; memcpy(&v, p, sizeof v); return v; }
+static inline void st(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+typedef int32_t v16i __attribute__((vector_size(4 * QB)));
+static inline v16 vsel(v16i m, v16 a, v16 b) { return (v16)((m & (v16i)a) | (~m & (v16i)b)); }
+static inline v16 vmax(v16 a, v16 b) { return vsel(a > b, a, b); }
+static inline float hsum(v16 v) {
+    float t = 0.0f;
+    for (int j = 0; j < QB; j++) t += v[j];
+    return t;
+}
+
+typedef struct {
+    int n, W, NQ, PS; /* grid, padded width, outputs per plane (n*W rounded up to QB), plane stride */
+} geom;
+
+static geom mkgeom(int n) {
+    geom g;
+    g.n = n;
+    g.W = n + 2;
+    g.NQ = ((n * g.W + 2 * QB - 1) / (2 * QB)) * (2 * QB); /* two vectors per block */
+    int ps = g.NQ + 2 * g.W + 2; /* the largest read: q < NQ at offset <= 2W + 2 */
+    if (ps < g.W * g.W) ps = g.W * g.W;
+    g.PS = ((ps + QB - 1) / QB) * QB;
+    return g;
+}
+
+/* sum_i x[i] * y[i] (y NULL: sum_i x[i]) in QB partial sums: vectorised, and a smaller rounding
+ * error than one running sum. */
+static float dot_or_sum(const float *x, const float *y, int m) {
+    float acc[QB] = {0};
+    int i = 0;
+    if (y)
+        for (; i + QB <= m; i += QB)
+            for (int j = 0; j < QB; j++) acc[j] += x[i + j] * y[i + j];
+    else
+        for (; i + QB <= m; i += QB)
+            for (int j = 0; j < QB; j++) acc[j] += x[i + j];
+    float t = 0.0f;
+    for (; i < m; i++) t += y ? x[i] * y[i] : x[i];
+    for (int j = 0; j < QB; j++) t += acc[j];
+    return t;
+}
+
+/* Zero-padded copy of c planes of n x n (contiguous) into dst (c planes of stride PS). */
+static void pad_planes(const geom *g, const float *src, int c, float *dst) {
+    const int n = g->n, W = g->W;
+    memset(dst, 0, sizeof(float) * (size_t)c * g->PS);
+    for (int i = 0; i < c; i++)
+        for (int y = 0; y < n; y++)
+            memcpy(dst + (size_t)i * g->PS + (y + 1) * W + 1, src + ((size_t)i * n + y) * n, sizeof(float) * n);
+}
+
+/* The (ky, kx) offsets of a 3x3 correlation: "shift" reads the cell at (y+ky-1, x+kx-1) (a
+ * convolution with padding 1), "flip" the one at (y-ky+1, x-kx+1) (its transpose). */
+static void offsets(const geom *g, int flip, int *off) {
+    for (int ky = 0; ky < 3; ky++)
+        for (int kx = 0; kx < 3; kx++)
+            off[ky * 3 + kx] = flip ? (2 - ky) * g->W + (2 - kx) : ky * g->W + kx;
+}
+
+/* out[co][q] = sum_{ci, k} wt[(co*cin + ci)*9 + k] * P[ci][q + off[k]] for q < NQ (W-wide
+ * layout, junk columns included); cout a multiple of 4, out planes of stride NQ. Blocks of
+ * 4 output planes x 2 vectors: 8 independent accumulators, one load per 4 multiply-adds. */
+static void conv_gather(const geom *g, const float *P, int cin, const float *wt, int cout, const int *off,
+                        float *out) {
+    const int NQ = g->NQ, PS = g->PS;
+    for (int co = 0; co < cout; co += 4) {
+        const float *w0 = wt + (size_t)(co + 0) * cin * 9, *w1 = wt + (size_t)(co + 1) * cin * 9;
+        const float *w2 = wt + (size_t)(co + 2) * cin * 9, *w3 = wt + (size_t)(co + 3) * cin * 9;
+        for (int q0 = 0; q0 < NQ; q0 += 2 * QB) {
+            v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, b0 = {0}, b1 = {0}, b2 = {0}, b3 = {0};
+            for (int ci = 0; ci < cin; ci++) {
+                const float *p = P + (size_t)ci * PS + q0;
+                for (int k = 0; k < 9; k++) {
+                    const v16 u = ld(p + off[k]), v = ld(p + off[k] + QB);
+                    const float x0 = w0[ci * 9 + k], x1 = w1[ci * 9 + k], x2 = w2[ci * 9 + k], x3 = w3[ci * 9 + k];
+                    a0 += x0 * u; b0 += x0 * v;
+                    a1 += x1 * u; b1 += x1 * v;
+                    a2 += x2 * u; b2 += x2 * v;
+                    a3 += x3 * u; b3 += x3 * v;
+                }
+            }
+            float *o = out + (size_t)co * NQ + q0;
+            st(o, a0); st(o + QB, b0);
+            st(o + NQ, a1); st(o + NQ + QB, b1);
+            st(o + 2 * NQ, a2); st(o + 2 * NQ + QB, b2);
+            st(o + 3 * NQ, a3); st(o + 3 * NQ + QB, b3);
+        }
+    }
+}
+
+/* gw[(co*cin + ci)*9 + k] += sum_q A[co][q] * P[ci][q + off[k]], A's planes of stride astride in
+ * W-wide layout with zero junk columns and zero slack up to NQ: the weight gradient of a 3x3
+ * correlation. The 9 offsets of one (co, ci) at once: 9 accumulators, 10 loads per 9 multiply-adds. */
+static void weight_grad(const geom *g, const float *A, int astride, int cout, const float *P, int cin,
+                        const int *off, double *gw) {
+    const int NQ = g->NQ, PS = g->PS;
+    for (int co = 0; co < cout; co++) {
+        const float *a = A + (size_t)co * astride;
+        for (int ci = 0; ci < cin; ci++) {
+            const float *p = P + (size_t)ci * PS;
+            v16 acc[9];
+            for (int k = 0; k < 9; k++) acc[k] = (v16){0};
+            for (int q0 = 0; q0 < NQ; q0 += QB) {
+                const v16 x = ld(a + q0);
+                for (int k = 0; k < 9; k++) acc[k] += x * ld(p + q0 + off[k]);
+            }
+            for (int k = 0; k < 9; k++) gw[((size_t)co * cin + ci) * 9 + k] += hsum(acc[k]);
+        }
+    }
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * The histogram filter over a segment with homogeneous kernels K (A, 4, 4, 3, 3) [a, θ, θ', ky, kx]
+ * shared by the batch (filter.py's _HomRollout): per row and step, the prior
+ * prior[θ'](y+ky-1, x+kx-1) += b[θ](y, x) K[a_t][θ][θ'][ky][kx] (a transposed convolution; the
+ * step-0 prior of a row in skip0 is b0 itself), u = prior * Z_t, total = sum u,
+ * dens = total (or +inf where total < tiny: a vanished belief becomes 0), b_{t+1} = u / dens.
+ * bel (B, L+1, 4, n, n) holds b0 then each step's belief; prior (B, L, 4, n, n); dens (B, L). */
+
+/* The transposed kernel of every action in conv_gather's order: [a][θ'][θ][k] = K[a][θ][θ'][k]. */
+static void filter_weights(const float *K, int A, float *wt) {
+    for (int a = 0; a < A; a++)
+        for (int t = 0; t < 4; t++)
+            for (int t2 = 0; t2 < 4; t2++)
+                for (int k = 0; k < 9; k++)
+                    wt[(((size_t)a * 4 + t2) * 4 + t) * 9 + k] = K[(((size_t)a * 4 + t) * 4 + t2) * 9 + k];
+}
+
+int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, const float *Z,
+                   const int64_t *act, const uint8_t *skip0, float tiny, float *bel, float *prior, float *dens) {
+    const geom g = mkgeom(n);
+    const int S = 4 * n * n;
+    float *wt = malloc(sizeof(float) * A * 144);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
+    if (!wt || !pad || !acc) { free(wt); free(pad); free(acc); return -1; }
+    filter_weights(K, A, wt);
+    int off[9];
+    offsets(&g, 1, off);
+    for (int b = 0; b < B; b++) {
+        float *bb = bel + (size_t)b * (L + 1) * S;
+        memcpy(bb, b0 + (size_t)b * S, sizeof(float) * S);
+        for (int t = 0; t < L; t++) {
+            float *pr = prior + ((size_t)b * L + t) * S;
+            const float *z = Z + ((size_t)b * L + t) * S;
+            const float *cur = bb + (size_t)t * S;
+            float *nxt = bb + (size_t)(t + 1) * S;
+            if (t == 0 && skip0[b]) {
+                memcpy(pr, cur, sizeof(float) * S);
+            } else {
+                const int64_t a = act[(size_t)b * L + t];
+                pad_planes(&g, cur, 4, pad);
+                conv_gather(&g, pad, 4, wt + (size_t)a * 144, 4, off, acc);
+                for (int c = 0; c < 4; c++)
+                    for (int y = 0; y < n; y++)
+                        memcpy(pr + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
+            }
+            for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
+            const float total = dot_or_sum(nxt, NULL, S);
+            const float d = total >= tiny ? total : INFINITY;
+            dens[(size_t)b * L + t] = d;
+            for (int i = 0; i < S; i++) nxt[i] /= d;
+        }
+    }
+    free(wt);
+    free(pad);
+    free(acc);
+    return 0;
+}
+
+/* Backward of dan_hf_forward, per row in reverse: gb += gout_t; gu = (gb - <gb, b_{t+1}>) / dens_t;
+ * gZ_t = gu * prior_t; gp = gu * Z_t; gb = the convolution of gp with K[a_t] (the adjoint of the
+ * prediction; gp itself at a skipped step 0); gK[a_t] += the weight gradient of (b_t, gp).
+ * gb0, gZ, gK may be NULL (not wanted). gK (A*144 doubles) is accumulated into. */
+int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, const int64_t *act,
+                    const uint8_t *skip0, const float *bel, const float *prior, const float *dens,
+                    const float *gout, float *gb0, float *gZ, double *gK) {
+    const geom g = mkgeom(n);
+    const int S = 4 * n * n;
+    float *gb = malloc(sizeof(float) * S);
+    float *gp = malloc(sizeof(float) * S);
+    float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
+    if (!gb || !gp || !padg || !padb || !acc) { free(gb); free(gp); free(padg); free(padb); free(acc); return -1; }
+    int off_shift[9];
+    offsets(&g, 0, off_shift);
+    for (int b = 0; b < B; b++) {
+        const float *bb = bel + (size_t)b * (L + 1) * S;
+        memset(gb, 0, sizeof(float) * S);
+        for (int t = L - 1; t >= 0; t--) {
+            const size_t bt = (size_t)b * L + t;
+            const float *go = gout + bt * S, *nxt = bb + (size_t)(t + 1) * S, *z = Z + bt * S;
+            for (int i = 0; i < S; i++) gb[i] += go[i];
+            const float dot = dot_or_sum(gb, nxt, S);
+            const float d = dens[bt];
+            for (int i = 0; i < S; i++) {
+                const float gu = (gb[i] - dot) / d;
+                if (gZ) gZ[bt * S + i] = gu * prior[bt * S + i];
+                gp[i] = gu * z[i];
+            }
+            const int skipped = t == 0 && skip0[b];
+            if (skipped) {
+                memcpy(gb, gp, sizeof(float) * S);
+                continue;
+            }
+            const float *Ka = K + (size_t)act[bt] * 144;
+            pad_planes(&g, gp, 4, padg);
+            if (gK) {
+                pad_planes(&g, bb + (size_t)t * S, 4, padb);
+                weight_grad(&g, padb + g.W + 1, g.PS, 4, padg, 4, off_shift, gK + (size_t)act[bt] * 144);
+            }
+            if (t > 0 || gb0) {
+                /* gb[θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] gp[θ'](y+ky-1, x+kx-1): K as it is. */
+                conv_gather(&g, padg, 4, Ka, 4, off_shift, acc);
+                for (int c = 0; c < 4; c++)
+                    for (int y = 0; y < n; y++)
+                        memcpy(gb + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
+            }
+        }
+        if (gb0) memcpy(gb0 + (size_t)b * S, gb, sizeof(float) * S);
+    }
+    free(gb);
+    free(gp);
+    free(padg);
+    free(padb);
+    free(acc);
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Value iteration with homogeneous kernels K (A, 4, 4, 3, 3) and the Boltzmann backup
+ * (planner.py's _ValueIteration): per map and sweep h < S, V_h = live * sum_a p_a Q_a with
+ * p = softmax(Q / τ) over the actions, D_h = p * (1 + (Q - V)/τ) (V before the mask, as torch
+ * computes it), then Q = R + γ live E with E[a, θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] V_h[θ'](y+ky-1, x+kx-1).
+ * Vs (U, S, 4, n, n), Ds (U, S, A, 4, n, n) are kept for the backward (keep = 0: no backward
+ * wanted, Vs and Ds hold one sweep each and are scratch). */
+
+/* exp(x) for x <= 0, 16 at a time; 0 below -87 (near the smallest normal float, where torch's
+ * would be subnormal or 0): 2^k * p(r), r = x - k ln 2 in [-ln2/2, ln2/2], p the degree-6 Taylor
+ * polynomial (relative error < 2e-7). */
+static inline v16 vexp_nonpos(v16 x) {
+    const v16 lim = (v16){0} - 87.0f;
+    const v16i small = x < lim;
+    const v16 xc = vsel(small, lim, x);
+    const v16i k = __builtin_convertvector(xc * 1.44269504088896341f - 0.5f, v16i); /* round to nearest, x <= 0 */
+    const v16 kf = __builtin_convertvector(k, v16);
+    const v16 r = (xc - kf * 0.693145751953125f) - kf * 1.428606765330187e-06f;
+    v16 p = r * 1.3888889e-03f + 8.3333333e-03f;
+    p = p * r + 4.1666667e-02f;
+    p = p * r + 1.6666667e-01f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    const v16 scale = (v16)((k + 127) << 23);
+    return (v16)(~small & (v16i)(p * scale));
+}
+
+/* The Boltzmann backup of 16 cells: q[a] the actions' values -> V (unmasked) and D[a] = p_a (1 + (q_a - V)/τ). */
+static inline v16 backup16(const v16 *q, float itau, v16 *D) {
+    const v16 m = vmax(vmax(q[0], q[1]), vmax(q[2], q[3]));
+    v16 e[4];
+    for (int a = 0; a < 4; a++) e[a] = vexp_nonpos((q[a] - m) * itau);
+    const v16 is = 1.0f / (((e[0] + e[1]) + e[2]) + e[3]);
+    v16 v = (v16){0};
+    for (int a = 0; a < 4; a++) {
+        e[a] *= is;
+        v += e[a] * q[a];
+    }
+    for (int a = 0; a < 4; a++) D[a] = e[a] * (1.0f + (q[a] - v) * itau);
+    return v;
+}
+
+int dan_vi_forward(int U, int S, int n, int A, /* A must be 4 */ const float *R, const float *K, const float *live,
+                   float gamma, float tau, int keep, float *Q, float *Vs, float *Ds) {
+    const geom g = mkgeom(n);
+    const int C = n * n, P4 = 4 * C, PA = A * P4;
+    float *wt = malloc(sizeof(float) * (size_t)A * 144);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *E = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * g.NQ);
+    float *V = malloc(sizeof(float) * P4);
+    if (!wt || !pad || !E || !V) { free(wt); free(pad); free(E); free(V); return -1; }
+    memcpy(wt, K, sizeof(float) * (size_t)A * 144); /* [a·4+θ][θ'][k]: conv_gather's order already */
+    int off[9];
+    offsets(&g, 0, off);
+    const float itau = 1.0f / tau;
+    for (int u = 0; u < U; u++) {
+        const float *Ru = R + (size_t)u * PA, *lv = live + (size_t)u * P4;
+        float *Qu = Q + (size_t)u * PA;
+        memcpy(Qu, Ru, sizeof(float) * PA);
+        for (int h = 0; h < S; h++) {
+            const size_t slot = keep ? (size_t)u * S + h : 0; /* not kept: one slot, rewritten */
+            float *Vh = Vs + slot * P4, *Dh = Ds + slot * PA;
+            for (int i = 0; i < P4; i += QB) {
+                const int m = P4 - i < QB ? P4 - i : QB; /* the last block may be partial */
+                v16 q[4], D[4];
+                float tmp[QB] = {0};
+                for (int a = 0; a < 4; a++) {
+                    if (m == QB) {
+                        q[a] = ld(Qu + (size_t)a * P4 + i);
+                    } else {
+                        memcpy(tmp, Qu + (size_t)a * P4 + i, sizeof(float) * m);
+                        q[a] = ld(tmp);
+                    }
+                }
+                v16 l;
+                if (m == QB) {
+                    l = ld(lv + i);
+                } else {
+                    memset(tmp, 0, sizeof tmp);
+                    memcpy(tmp, lv + i, sizeof(float) * m);
+                    l = ld(tmp);
+                }
+                const v16 v = backup16(q, itau, D) * l;
+                for (int a = 0; a < 4; a++) {
+                    st(tmp, D[a]);
+                    memcpy(Dh + (size_t)a * P4 + i, tmp, sizeof(float) * m);
+                }
+                st(tmp, v);
+                memcpy(V + i, tmp, sizeof(float) * m);
+            }
+            memcpy(Vh, V, sizeof(float) * P4);
+            pad_planes(&g, V, 4, pad);
+            conv_gather(&g, pad, 4, wt, A * 4, off, E);
+            for (int c = 0; c < A * 4; c++) {
+                const float *Ec = E + (size_t)c * g.NQ, *Rc = Ru + (size_t)c * C, *lc = lv + (size_t)(c % 4) * C;
+                float *Qc = Qu + (size_t)c * C;
+                for (int y = 0; y < n; y++)
+                    for (int x = 0; x < n; x++)
+                        Qc[y * n + x] = Rc[y * n + x] + gamma * lc[y * n + x] * Ec[y * g.W + x];
+            }
+        }
+    }
+    free(wt);
+    free(pad);
+    free(E);
+    free(V);
+    return 0;
+}
+
+/* Backward of dan_vi_forward, per map from g = gQ: per sweep in reverse, gE = γ live g,
+ * gV[θ'](y', x') = sum_{a, θ, k} K[a][θ][θ'][k] gE[a, θ](y'-ky+1, x'-kx+1) (the transposed
+ * convolution), gK += the weight gradient of (gE, V_h), g = D_h * live * gV, gR += g.
+ * gR (U, A, 4, n, n) is written; gK (A*144 doubles) accumulated into (NULL: not wanted). */
+int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *live, float gamma, const float *Vs,
+                    const float *Ds, const float *gQ, float *gR, double *gK) {
+    const geom g = mkgeom(n);
+    const int C = n * n, P4 = 4 * C, PA = A * P4;
+    float *wt = malloc(sizeof(float) * (size_t)A * 144);
+    float *padE = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * g.PS);
+    float *padV = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *gV = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
+    float *gq = malloc(sizeof(float) * PA);
+    float *gE = malloc(sizeof(float) * PA);
+    float *gv = malloc(sizeof(float) * P4);
+    if (!wt || !padE || !padV || !gV || !gq || !gE || !gv) {
+        free(wt); free(padE); free(padV); free(gV); free(gq); free(gE); free(gv);
+        return -1;
+    }
+    /* [θ'][a·4+θ][k] = K[a][θ][θ'][k] */
+    for (int c = 0; c < A * 4; c++)
+        for (int t2 = 0; t2 < 4; t2++)
+            for (int k = 0; k < 9; k++)
+                wt[((size_t)t2 * A * 4 + c) * 9 + k] = K[((size_t)c * 4 + t2) * 9 + k];
+    int off_flip[9], off_shift[9];
+    offsets(&g, 1, off_flip);
+    offsets(&g, 0, off_shift);
+    for (int u = 0; u < U; u++) {
+        const float *lv = live + (size_t)u * P4;
+        float *gRu = gR + (size_t)u * PA;
+        memcpy(gq, gQ + (size_t)u * PA, sizeof(float) * PA);
+        memcpy(gRu, gq, sizeof(float) * PA);
+        for (int h = S - 1; h >= 0; h--) {
+            const float *Vh = Vs + ((size_t)u * S + h) * P4, *Dh = Ds + ((size_t)u * S + h) * PA;
+            for (int c = 0; c < A * 4; c++) {
+                const float *lc = lv + (size_t)(c % 4) * C;
+                for (int i = 0; i < C; i++) gE[(size_t)c * C + i] = gq[(size_t)c * C + i] * (gamma * lc[i]);
+            }
+            pad_planes(&g, gE, A * 4, padE);
+            if (gK) {
+                pad_planes(&g, Vh, 4, padV);
+                weight_grad(&g, padE + g.W + 1, g.PS, A * 4, padV, 4, off_shift, gK);
+            }
+            conv_gather(&g, padE, A * 4, wt, 4, off_flip, gV);
+            for (int c = 0; c < 4; c++)
+                for (int y = 0; y < n; y++)
+                    for (int x = 0; x < n; x++)
+                        gv[c * C + y * n + x] = gV[(size_t)c * g.NQ + y * g.W + x] * lv[c * C + y * n + x];
+            for (int a = 0; a < A; a++) {
+                const float *Da = Dh + (size_t)a * P4;
+                float *ga = gq + (size_t)a * P4, *ra = gRu + (size_t)a * P4;
+                for (int i = 0; i < P4; i++) {
+                    ga[i] = Da[i] * gv[i];
+                    ra[i] += ga[i];
+                }
+            }
+        }
+    }
+    free(wt);
+    free(padE);
+    free(padV);
+    free(gV);
+    free(gq);
+    free(gE);
+    free(gv);
+    return 0;
+}

@@ -1,0 +1,172 @@
+"""Optional fused CPU kernels for the homogeneous filter rollout and VI (``native.c``), called
+through ctypes; the torch code in ``filter.py`` / ``planner.py`` is the fallback and the reference.
+
+Why (ours): a B4 training step is mostly 4-channel 3x3 convolutions of 19x19 maps and the
+elementwise passes around them; oneDNN runs those convolutions at 3-7 GMAC/s and each filter
+step or VI sweep is a dozen small ops. ``native.c`` does a whole segment of the filter (or all
+sweeps of a VI) in one call, row by row with the row's planes in L1, vectorised by the C
+compiler. The same values and gradients as the torch code up to float32 rounding (tested).
+
+Built on first use with the system's C compiler (``$CC``, else ``cc`` / ``gcc``; ~1 s), cached in
+``$DANCTL_CACHE`` (default ``~/.cache/danctl``) under a hash of the source, the flags and the
+CPU, and loaded with ctypes: no torch headers, no Python build step. No compiler, a failed build
+or ``DANCTL_NATIVE=0``: :func:`library` is None and every caller takes its torch path.
+Float32 CPU tensors only (float64 — gradcheck — and other devices take the torch path).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("native.c")
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC")
+
+_lock = threading.Lock()
+_state: dict = {}          # "lib": the loaded library or None, "reason": why not
+
+
+def _cpu_key() -> bytes:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        return "\n".join(sorted({ln for ln in lines if ln.startswith(("flags", "model name"))})).encode()
+    except OSError:
+        return os.uname().machine.encode()
+
+
+def _build() -> tuple[ctypes.CDLL | None, str]:
+    if os.environ.get("DANCTL_NATIVE", "1") == "0":
+        return None, "disabled by DANCTL_NATIVE=0"
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc or not shutil.which(cc):
+        return None, "no C compiler ($CC, cc or gcc) on PATH"
+    src = SOURCE.read_bytes()
+    try:
+        version = subprocess.run([cc, "--version"], capture_output=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError) as e:
+        return None, f"{cc} --version failed: {e}"
+    key = hashlib.sha256(src + " ".join(FLAGS).encode() + version + _cpu_key()).hexdigest()[:16]
+    cache = Path(os.environ.get("DANCTL_CACHE") or Path.home() / ".cache" / "danctl") / "native"
+    so = cache / f"native-{key}.so"
+    if not so.exists():
+        try:
+            cache.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=cache) as tmp:   # built aside, renamed: ranks may race
+                out = Path(tmp) / so.name
+                res = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(out), "-lm"], capture_output=True,
+                                     text=True, timeout=300)
+                if res.returncode != 0:
+                    return None, f"{cc} failed: {res.stderr.strip().splitlines()[-1:] or res.returncode}"
+                os.replace(out, so)
+        except (OSError, subprocess.SubprocessError) as e:
+            return None, f"build failed: {e}"
+    try:
+        lib = ctypes.CDLL(str(so))
+    except OSError as e:
+        return None, f"load failed: {e}"
+    P, I, F = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+    lib.dan_hf_forward.argtypes = [I, I, I, I, P, P, P, P, P, F, P, P, P]
+    lib.dan_hf_backward.argtypes = [I, I, I, I, P, P, P, P, P, P, P, P, P, P, P]
+    lib.dan_vi_forward.argtypes = [I, I, I, I, P, P, P, F, F, I, P, P, P]
+    lib.dan_vi_backward.argtypes = [I, I, I, I, P, P, F, P, P, P, P, P]
+    for f in (lib.dan_hf_forward, lib.dan_hf_backward, lib.dan_vi_forward, lib.dan_vi_backward):
+        f.restype = I
+    return lib, "ok"
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernels, or None (then :func:`reason` says why). Built once per process."""
+    with _lock:
+        if "lib" not in _state:
+            _state["lib"], _state["reason"] = _build()
+        return _state["lib"]
+
+
+def reason() -> str:
+    library()
+    return _state["reason"]
+
+
+def usable(*tensors: Tensor) -> bool:
+    """Whether the kernels can take these tensors: the library loaded, all float32 on the CPU."""
+    return all(t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors) and library() is not None
+
+
+def _p(t: Tensor | None):
+    return None if t is None else ctypes.c_void_p(t.data_ptr())
+
+
+def _check(rc: int, name: str) -> None:
+    if rc != 0:
+        raise MemoryError(f"native {name}: out of memory")
+
+
+def hf_forward(b0: Tensor, K: Tensor, Z: Tensor, act: Tensor, skip0: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """b0 (B, 4, n, n), K (A, 4, 4, 3, 3), Z (B, L, 4, n, n), act (B, L) long, skip0 (B,) bool ->
+    bel (B, L+1, 4, n, n) (b0, then the belief after each step), prior (B, L, 4, n, n), dens (B, L)."""
+    B, L, _, n, _ = Z.shape
+    b0, K, Z = b0.contiguous(), K.contiguous(), Z.contiguous()
+    act, skip = act.contiguous().to(torch.int64), skip0.contiguous().to(torch.uint8)
+    bel = b0.new_empty((B, L + 1, 4, n, n))
+    prior = b0.new_empty((B, L, 4, n, n))
+    dens = b0.new_empty((B, L))
+    _check(library().dan_hf_forward(B, L, n, K.shape[0], _p(b0), _p(K), _p(Z), _p(act), _p(skip),
+                                    torch.finfo(torch.float32).tiny, _p(bel), _p(prior), _p(dens)), "hf_forward")
+    return bel, prior, dens
+
+
+def hf_backward(K: Tensor, Z: Tensor, act: Tensor, skip0: Tensor, bel: Tensor, prior: Tensor, dens: Tensor,
+                gout: Tensor, need_b0: bool, need_Z: bool, need_K: bool):
+    """Gradients (b0, Z, K) of :func:`hf_forward`'s beliefs bel[:, 1:] given theirs ``gout``
+    (B, L, 4, n, n); None where not needed."""
+    B, L, _, n, _ = Z.shape
+    A = K.shape[0]
+    K, Z, gout = K.contiguous(), Z.contiguous(), gout.contiguous()
+    act, skip = act.contiguous().to(torch.int64), skip0.contiguous().to(torch.uint8)
+    gb0 = Z.new_empty((B, 4, n, n)) if need_b0 else None
+    gZ = torch.empty_like(Z) if need_Z else None
+    gK = torch.zeros(A * 144, dtype=torch.float64) if need_K else None
+    _check(library().dan_hf_backward(B, L, n, A, _p(K), _p(Z), _p(act), _p(skip), _p(bel), _p(prior), _p(dens),
+                                     _p(gout), _p(gb0), _p(gZ), _p(gK)), "hf_backward")
+    return gb0, gZ, None if gK is None else gK.to(K.dtype).view_as(K)
+
+
+def vi_forward(R: Tensor, K: Tensor, live: Tensor, sweeps: int, gamma: float, temperature: float,
+               keep: bool = True):
+    """R (U, 4, 4, n, n), K (4, 4, 4, 3, 3), live (U, 4, n, n) 0/1 -> Q after ``sweeps`` Boltzmann
+    sweeps from Q = R, and the per-sweep V (U, S, 4, n, n), D = dV/dQ (U, S, 4, 4, n, n) for the
+    backward (None unless ``keep``)."""
+    U, A, _, n, _ = R.shape
+    if A != 4 or K.shape != (4, 4, 4, 3, 3):
+        raise ValueError(f"native VI: 4 actions and (4, 4, 4, 3, 3) kernels, got {tuple(R.shape)}, {tuple(K.shape)}")
+    R, K, live = R.contiguous(), K.contiguous(), live.contiguous()
+    Q = torch.empty_like(R)
+    k = sweeps if keep else min(sweeps, 1)
+    Vs = R.new_empty((U if keep else 1, k, 4, n, n))
+    Ds = R.new_empty((U if keep else 1, k, A, 4, n, n))
+    _check(library().dan_vi_forward(U, sweeps, n, A, _p(R), _p(K), _p(live), gamma, temperature, int(keep), _p(Q),
+                                    _p(Vs), _p(Ds)), "vi_forward")
+    return (Q, Vs, Ds) if keep else (Q, None, None)
+
+
+def vi_backward(K: Tensor, live: Tensor, gamma: float, Vs: Tensor, Ds: Tensor, gQ: Tensor, need_K: bool):
+    """(gR, gK) of :func:`vi_forward`'s Q given its gradient ``gQ``; gK None when not needed."""
+    U, S, A, _, n, _ = Ds.shape
+    gQ = gQ.contiguous()
+    gR = torch.empty_like(gQ)
+    gK = torch.zeros(A * 144, dtype=torch.float64) if need_K else None
+    _check(library().dan_vi_backward(U, S, n, A, _p(K.contiguous()), _p(live.contiguous()), gamma, _p(Vs), _p(Ds),
+                                     _p(gQ), _p(gR), _p(gK)), "vi_backward")
+    return gR, None if gK is None else gK.to(K.dtype).view_as(K)
+
+
+__all__ = ["library", "reason", "usable", "hf_forward", "hf_backward", "vi_forward", "vi_backward"]
