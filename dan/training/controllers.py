@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from dan.datasets.loaders import TrajectorySegments, segments
 from dan.errors import DanError
+from dan.training import algorithms as alg
 from dan.training.distributed import LOCAL, Dist
 from dan.training.e2e import _rows, imitation, longest_first, run_schedule
 from dan.training.harness import BatchStream, Phase, Run
@@ -60,9 +61,7 @@ def controller_values(net, state, seg: dict, prev: Tensor, fully_observed: bool)
     if not fully_observed:
         return net.rollout(state, obs, prev)
     dev = net.device
-    q = state.q[state.q_index].flatten(2)                                   # (B, A, S)
-    s = seg["state"].to(dev).long()                                          # (B, L) the true states
-    v = q.gather(2, s.unsqueeze(1).expand(-1, q.shape[1], -1)).transpose(1, 2)
+    v = alg.q_at_states(state.q, state.q_index, seg["state"].to(dev).long())   # (B, L, 4) at the true states
     values, lstm = net.models["controller"].rollout(obs[..., net.ctrl_head, :].to(dev), v, prev.to(dev).long(),
                                                    state.lstm)
     return values, replace(state, lstm=lstm, last_action=prev[:, -1].to(dev).long(), t=state.t + prev.shape[1])

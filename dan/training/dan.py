@@ -199,6 +199,8 @@ class DAN(_Stepwise, nn.Module):
         for k in ("z", "z_f"):
             if k in m:
                 feats[k] = m[k].map_features(map_u)
+                if m[k].obs == "bits":                                    # what hard bits read, once per batch
+                    feats[k + "_table"] = m[k].table(feats[k])
         for k, tk in (("kernels", "transition"), ("kernels_f", "transition_f")):
             if tk in m:
                 feats[k] = m[tk].kernels() if isinstance(m[tk], HomogeneousTransition) else m[tk](map_u)
@@ -279,11 +281,11 @@ class DAN(_Stepwise, nn.Module):
             return v.squeeze(1), st
         belief = state.belief
         if pc.kind == "state":
-            q = state.q[state.q_index].flatten(2)                          # (B, A, S)
-            values = q.gather(2, pc.state.view(-1, 1, 1).expand(-1, q.shape[1], 1)).squeeze(2)
+            values = alg.q_at_states(state.q, state.q_index, pc.state)     # (B, A)
         else:
             zk = "z_f" if pc.kind == "image" and "z_f" in m else "z"
-            Z = m[zk].likelihood_rows(state.features[zk], state.env_index, pc.filt)
+            Z = m[zk].likelihood_rows(state.features[zk], state.env_index, pc.filt,
+                                      state.features.get(zk + "_table"))
             first = prev_action < 0
             if bool(first.all()):
                 belief = alg.hf_step(belief, None, Z)
@@ -305,7 +307,7 @@ class DAN(_Stepwise, nn.Module):
                 low = np.where(np.isfinite(v), v, np.inf).min(1, keepdims=True) - 1.0
                 values = torch.tensor(np.where(np.isfinite(v), v, low), dtype=torch.float32, device=self.device)
             else:
-                values = alg.qmdp(read, state.q[state.q_index])
+                values = alg.qmdp(read, state.q.index_select(0, state.q_index))
         values, lstm = self._control(values, pc, prev_action, state.lstm, seq=False)
         return values, replace(state, belief=belief, lstm=lstm, last_action=prev_action, t=state.t + 1)
 
@@ -362,17 +364,18 @@ class DAN(_Stepwise, nn.Module):
             return self._unstructured(state, pc, prev_actions, seq=True)
         belief = state.belief
         if pc.kind == "state":
-            q = state.q[state.q_index].flatten(2)                          # (B, A, S)
-            values = q.gather(2, pc.state.unsqueeze(1).expand(-1, q.shape[1], -1)).transpose(1, 2)
+            values = alg.q_at_states(state.q, state.q_index, pc.state)     # (B, L, A)
         else:
             zk = "z_f" if pc.kind == "image" and "z_f" in m else "z"
-            Z = m[zk].likelihood_rows(state.features[zk], state.env_index, pc.filt)      # (B, L, 4, n, n)
+            Z = m[zk].likelihood_rows(state.features[zk], state.env_index, pc.filt,
+                                      state.features.get(zk + "_table"))                # (B, L, 4, n, n)
             K = state.features["kernels_f" if "kernels_f" in state.features else "kernels"]
             kernels = K if K.dim() == 5 else (lambda a: K[state.env_index, a])
             beliefs = alg.hf_rollout(belief, kernels, Z, prev_actions, first=prev_actions[:, 0] < 0)
             read = (alg.readout_ml(beliefs.flatten(0, 1)).view_as(beliefs) if self.spec.filter == "hf_ml"
                     else alg.readout_bel(beliefs))
-            values = alg.qmdp(read, state.q[state.q_index])
+            # index_select, not q[q_index]: its backward adds whole rows (advanced indexing's adds element by element)
+            values = alg.qmdp(read, state.q.index_select(0, state.q_index))
             belief = beliefs[:, -1]
         values, lstm = self._control(values, pc, prev_actions, state.lstm, seq=True)
         return values, replace(state, belief=belief, lstm=lstm, last_action=prev_actions[:, -1],

@@ -165,17 +165,19 @@ def test_training_flushes_denormals_and_restores_the_process_default():
         assert float(tiny * 1.0) > 0.0
 
 
-@pytest.mark.parametrize("arch", ["B4", "A4", "B4+LSTM"])
+@pytest.mark.parametrize("arch,kernels", [("B4", "default"), ("B4", "torch"), ("A4", "default"),
+                                          ("B4+LSTM", "default")])
 def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_training_batch(toy_noimg_dataset,
-                                                                                           arch, monkeypatch):
+                                                                                           arch, kernels, monkeypatch):
     """One training batch (whole envs, several segments, trajectories ending at different steps)
     through the hand-written rollout and VI backward equals the same batch through the plain
     references (the step loop of the filter, autograd through every VI sweep): loss and every
     parameter's gradient. "B4+LSTM" is B4 with the LSTM controller inside DAN(...) (as D9, D10
-    have it; Task D's loader needs images, which this dataset lacks)."""
+    have it; Task D's loader needs images, which this dataset lacks). ``kernels``: "default" runs
+    the fused C kernels where they load (``native``), "torch" the torch code they replace."""
     from dan.datasets.loaders import TrajectorySegments
     from dan.training import algorithms as alg
-    from dan.training.algorithms import planner
+    from dan.training.algorithms import native, planner
     from dan.training.archs import ArchSpec
     from dan.training.dan import build
     from dan.training.e2e import stage_parameters, train_batch
@@ -195,6 +197,8 @@ def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_trai
                                              segment_len=4, seed=5, group_envs=True)))
         assert len(set(batch["length"].tolist())) > 2 and int(batch["length"].max()) > 3 * 4
         with monkeypatch.context() as m:
+            if kernels == "torch":
+                m.setattr(native, "library", lambda: None)
             if reference:
                 fast_rollout = alg.hf_rollout
                 m.setattr(alg, "hf_rollout", lambda b0, K, Z, prev, first=False: fast_rollout(

@@ -122,10 +122,12 @@ def test_observation_model_bits_is_a_categorical_and_hard_bits_pick_it():
     assert p.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("soft", [False, True])
-def test_likelihood_of_rows_from_per_map_features_equals_the_gathered_contraction(soft):
+@pytest.mark.parametrize("soft,kept", [(False, False), (False, True), (True, False), (True, True)])
+def test_likelihood_of_rows_from_per_map_features_equals_the_gathered_contraction(soft, kept):
     """Rows point at distinct maps; hard bits take the gather (exact values), soft bits the
-    contraction: both equal likelihood(M[rows], obs) with the same gradient into the map net."""
+    contraction: both equal likelihood(M[rows], obs) with the same gradient into the map net.
+    ``kept``: the table of P(o | s) computed once by the caller (as a DAN does per batch) and
+    passed in."""
     torch.manual_seed(3)
     Zm = ObservationModel("bits")
     with torch.no_grad():
@@ -141,7 +143,8 @@ def test_likelihood_of_rows_from_per_map_features_equals_the_gathered_contractio
     for fast in (True, False):
         Zm.zero_grad()
         M = Zm.map_features(m)
-        Z = Zm.likelihood_rows(M, rows, obs) if fast else Zm.likelihood(M[rows], obs)
+        table = Zm.table(M) if kept else None
+        Z = Zm.likelihood_rows(M, rows, obs, table) if fast else Zm.likelihood(M[rows], obs)
         (Z * W).sum().backward()
         out.append((Z.detach(), [p.grad.clone() for p in Zm.parameters()]))
         if fast:

@@ -12,9 +12,9 @@ kernel of the action taken drops the A axis. Each sums to 1 over its last three 
 
 from dan.training.algorithms.control import mark_obstacle, obstacle_cell, sm_controller
 from dan.training.algorithms.filter import correct, hf_rollout, hf_step, predict, readout_bel, readout_ml
-from dan.training.algorithms.planner import (SOFTMAX_TEMPERATURE, backup_values, expected_next, qmdp,
+from dan.training.algorithms.planner import (SOFTMAX_TEMPERATURE, backup_values, expected_next, q_at_states, qmdp,
                                              value_iteration)
 
 __all__ = ["mark_obstacle", "obstacle_cell", "sm_controller", "correct", "hf_rollout", "hf_step", "predict",
            "readout_bel", "readout_ml", "SOFTMAX_TEMPERATURE", "backup_values", "expected_next", "qmdp",
-           "value_iteration"]
+           "q_at_states", "value_iteration"]

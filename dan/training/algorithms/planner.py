@@ -296,6 +296,17 @@ def _backup_and_derivative(Q: Tensor, backup: Backup, temperature: float, deriva
     return V, D.div_(temperature).add_(1).mul_(p)          # p·(1 + (Q - V)/τ)
 
 
+def q_at_states(Q: Tensor, rows: Tensor, states: Tensor) -> Tensor:
+    """Q (U, A, 4, n, n) per distinct map read at each row's flat states: ``rows`` (B,) the map of
+    each row, ``states`` (B, L) or (B,) -> (B, L, A) or (B, A). One gather of the B·L·A values (its
+    backward adds into those entries only, not a (B, A, S) copy of Q per row)."""
+    A, S = Q.shape[1], Q[0, 0].numel()
+    s = states if states.dim() == 2 else states.unsqueeze(1)
+    idx = (rows.view(-1, 1, 1) * A + torch.arange(A, device=Q.device).view(1, 1, A)) * S + s.unsqueeze(-1).long()
+    out = Q.reshape(-1).index_select(0, idx.reshape(-1)).view(idx.shape)
+    return out if states.dim() == 2 else out.squeeze(1)
+
+
 def qmdp(belief: Tensor, Q: Tensor) -> Tensor:
     """Σ_s b(s) Q(s, a): belief (B, 4, n, n) -> (B, A), or a segment (B, L, 4, n, n) -> (B, L, A)."""
     Qf = Q.flatten(2)                                                # (B, A, S)
@@ -307,4 +318,4 @@ def qmdp(belief: Tensor, Q: Tensor) -> Tensor:
 
 
 __all__ = ["SOFTMAX_TEMPERATURE", "VI_TOL", "VI_MAX_SWEEPS", "expected_next", "backup_values", "value_iteration",
-           "value_iteration_reference", "qmdp"]
+           "value_iteration_reference", "q_at_states", "qmdp"]

@@ -77,21 +77,30 @@ class ObservationModel(nn.Module):
             Z = F.softplus(torch.einsum("bthwk,blk->blthw", M, o.to(M.dtype))) + LIKELIHOOD_FLOOR
         return Z if seq else Z.squeeze(1)
 
-    def likelihood_rows(self, M_maps: Tensor, rows: Tensor, obs: Tensor) -> Tensor:
+    def table(self, M_maps: Tensor) -> Tensor:
+        """(U·K, 4, n, n) ``[u·8 + o]`` -> P(o | s) + ``LIKELIHOOD_FLOOR`` of map features per
+        distinct map (bits only): what :meth:`likelihood_rows` gathers hard bits from. A DAN
+        computes it once per batch of maps (with the map features), not once per segment."""
+        U, _, n, _, K = M_maps.shape
+        return M_maps.exp().permute(0, 4, 1, 2, 3).reshape(U * K, 4, n, n) + LIKELIHOOD_FLOOR
+
+    def likelihood_rows(self, M_maps: Tensor, rows: Tensor, obs: Tensor, table: Tensor | None = None) -> Tensor:
         """``likelihood(M_maps[rows], obs)``: map features per distinct map (U, 4, n, n, K) and each
         row's map index ``rows`` (B,). Hard bits that need no gradient (the ground truth of Task B
         and of the bit stages) make the observation distribution one-hot, so Σ_o P(o | s) q(o) is
         exactly P(o* | s): then the likelihoods are gathered straight from the maps' P (one small
-        gather, no per-row copy of M, no contraction; the same values, the same gradients up to the
-        order of a sum). Anything else takes :meth:`likelihood`."""
+        gather of :meth:`table`, or of ``table`` when the caller kept it; no per-row copy of M, no
+        contraction; the same values, the same gradients up to the order of a sum). Anything else
+        takes :meth:`likelihood`."""
         if self.obs != "bits" or obs.requires_grad or not bool(((obs == 0) | (obs == 1)).all()):
-            return self.likelihood(M_maps[rows], obs)
+            return self.likelihood(M_maps.index_select(0, rows), obs)
         seq = obs.dim() == 3
         o = obs if seq else obs.unsqueeze(1)                                   # (B, L, 3)
         packed = (o.long() * torch.tensor([4, 2, 1], device=o.device)).sum(-1)  # o = 4·fl + 2·f + fr
-        U, _, n, _, K = M_maps.shape
-        P = M_maps.exp().permute(0, 4, 1, 2, 3).reshape(U * K, 4, n, n)      # [u·8 + o] -> P(o | s)
-        Z = P[rows.view(-1, 1) * K + packed] + LIKELIHOOD_FLOOR               # (B, L, 4, n, n)
+        n, K = M_maps.shape[-2], M_maps.shape[-1]
+        P = self.table(M_maps) if table is None else table
+        # index_select, not P[idx]: its backward adds whole planes (advanced indexing's, element by element)
+        Z = P.index_select(0, (rows.view(-1, 1) * K + packed).reshape(-1)).view(*packed.shape, 4, n, n)
         return Z if seq else Z.squeeze(1)
 
     def log_prob(self, M: Tensor, state: Tensor, obs_index: Tensor) -> Tensor:
