@@ -202,6 +202,7 @@ int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, 
 int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, const int64_t *act,
                     const uint8_t *skip0, const float *bel, const float *prior, const float *dens,
                     const float *gout, float *gb0, float *gZ, double *gK) {
+    (void)A; /* K's rows are read through act */
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
     float *gb = malloc(sizeof(float) * S);
@@ -298,6 +299,45 @@ static inline v16 backup16(const v16 *q, float itau, v16 *D) {
     return v;
 }
 
+/* One sweep's backup of a map: V = live * (the Boltzmann backup of Q) and D (A = 4). */
+static void vi_backup_sweep(int P4, const float *Qu, const float *lv, float itau, float *V, float *Dh) {
+    for (int i = 0; i < P4; i += QB) {
+        const int m = P4 - i < QB ? P4 - i : QB; /* the last block may be partial: through tmp */
+        v16 q[4], D[4], l;
+        float tmp[QB] = {0};
+        for (int a = 0; a < 4; a++) {
+            if (m == QB) {
+                q[a] = ld(Qu + (size_t)a * P4 + i);
+            } else {
+                memcpy(tmp, Qu + (size_t)a * P4 + i, sizeof(float) * m);
+                q[a] = ld(tmp);
+            }
+        }
+        if (m == QB) {
+            l = ld(lv + i);
+        } else {
+            memset(tmp, 0, sizeof tmp);
+            memcpy(tmp, lv + i, sizeof(float) * m);
+            l = ld(tmp);
+        }
+        const v16 v = backup16(q, itau, D) * l;
+        for (int a = 0; a < 4; a++) {
+            if (m == QB) {
+                st(Dh + (size_t)a * P4 + i, D[a]);
+            } else {
+                st(tmp, D[a]);
+                memcpy(Dh + (size_t)a * P4 + i, tmp, sizeof(float) * m);
+            }
+        }
+        if (m == QB) {
+            st(V + i, v);
+        } else {
+            st(tmp, v);
+            memcpy(V + i, tmp, sizeof(float) * m);
+        }
+    }
+}
+
 int dan_vi_forward(int U, int S, int n, int A, /* A must be 4 */ const float *R, const float *K, const float *live,
                    float gamma, float tau, int keep, float *Q, float *Vs, float *Ds) {
     const geom g = mkgeom(n);
@@ -318,34 +358,7 @@ int dan_vi_forward(int U, int S, int n, int A, /* A must be 4 */ const float *R,
         for (int h = 0; h < S; h++) {
             const size_t slot = keep ? (size_t)u * S + h : 0; /* not kept: one slot, rewritten */
             float *Vh = Vs + slot * P4, *Dh = Ds + slot * PA;
-            for (int i = 0; i < P4; i += QB) {
-                const int m = P4 - i < QB ? P4 - i : QB; /* the last block may be partial */
-                v16 q[4], D[4];
-                float tmp[QB] = {0};
-                for (int a = 0; a < 4; a++) {
-                    if (m == QB) {
-                        q[a] = ld(Qu + (size_t)a * P4 + i);
-                    } else {
-                        memcpy(tmp, Qu + (size_t)a * P4 + i, sizeof(float) * m);
-                        q[a] = ld(tmp);
-                    }
-                }
-                v16 l;
-                if (m == QB) {
-                    l = ld(lv + i);
-                } else {
-                    memset(tmp, 0, sizeof tmp);
-                    memcpy(tmp, lv + i, sizeof(float) * m);
-                    l = ld(tmp);
-                }
-                const v16 v = backup16(q, itau, D) * l;
-                for (int a = 0; a < 4; a++) {
-                    st(tmp, D[a]);
-                    memcpy(Dh + (size_t)a * P4 + i, tmp, sizeof(float) * m);
-                }
-                st(tmp, v);
-                memcpy(V + i, tmp, sizeof(float) * m);
-            }
+            vi_backup_sweep(P4, Qu, lv, itau, V, Dh);
             memcpy(Vh, V, sizeof(float) * P4);
             pad_planes(&g, V, 4, pad);
             conv_gather(&g, pad, 4, wt, A * 4, off, E);
@@ -430,5 +443,165 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
     free(gq);
     free(gE);
     free(gv);
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Value iteration with heterogeneous kernels (a kernel per cell: A4's VI-short) and the Boltzmann
+ * backup: as dan_vi_forward but E[c](y, x) = sum_{θ', k} K[c][θ'·9+k](y, x) V_h[θ'](y+ky-1, x+kx-1),
+ * c = a·4 + θ, with K (U, A·4, 36, n, n) (the transition model's own successor-major storage).
+ * Per map, K is copied once into the W-wide layout (KW, junk columns 0), so every sweep is flat
+ * multiply-adds over it. */
+
+/* KW[c][j][y*W + x] = K[c][j][y*n + x] for the 16 x 36 planes of one map (junk and slack 0). */
+static void het_to_w(const geom *g, const float *K, int planes, float *KW) {
+    const int n = g->n;
+    memset(KW, 0, sizeof(float) * (size_t)planes * g->NQ);
+    for (int p = 0; p < planes; p++)
+        for (int y = 0; y < n; y++)
+            memcpy(KW + (size_t)p * g->NQ + y * g->W, K + ((size_t)p * n + y) * n, sizeof(float) * n);
+}
+
+int dan_vi_het_forward(int U, int S, int n, const float *R, const float *K, const float *live, float gamma,
+                       float tau, int keep, float *Q, float *Vs, float *Ds) {
+    const geom g = mkgeom(n);
+    const int A = 4, C = n * n, P4 = 4 * C, PA = A * P4, NQ = g.NQ;
+    float *KW = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * 36 * NQ);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *E = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * NQ);
+    float *V = malloc(sizeof(float) * P4);
+    if (!KW || !pad || !E || !V) { free(KW); free(pad); free(E); free(V); return -1; }
+    int off[9];
+    offsets(&g, 0, off);
+    const float itau = 1.0f / tau;
+    for (int u = 0; u < U; u++) {
+        const float *Ru = R + (size_t)u * PA, *lv = live + (size_t)u * P4;
+        float *Qu = Q + (size_t)u * PA;
+        het_to_w(&g, K + (size_t)u * A * 4 * 36 * C, A * 4 * 36, KW);
+        memcpy(Qu, Ru, sizeof(float) * PA);
+        for (int h = 0; h < S; h++) {
+            const size_t slot = keep ? (size_t)u * S + h : 0;
+            vi_backup_sweep(P4, Qu, lv, itau, V, Ds + slot * PA);
+            memcpy(Vs + slot * P4, V, sizeof(float) * P4);
+            pad_planes(&g, V, 4, pad);
+            for (int c = 0; c < A * 4; c++) {
+                const float *Kc = KW + (size_t)c * 36 * NQ;
+                for (int q0 = 0; q0 < NQ; q0 += 2 * QB) {
+                    v16 e0 = {0}, e1 = {0};
+                    for (int t2 = 0; t2 < 4; t2++) {
+                        const float *p = pad + (size_t)t2 * g.PS + q0;
+                        for (int k = 0; k < 9; k++) {
+                            const float *kk = Kc + (size_t)(t2 * 9 + k) * NQ + q0;
+                            e0 += ld(kk) * ld(p + off[k]);
+                            e1 += ld(kk + QB) * ld(p + off[k] + QB);
+                        }
+                    }
+                    st(E + (size_t)c * NQ + q0, e0);
+                    st(E + (size_t)c * NQ + q0 + QB, e1);
+                }
+                const float *Ec = E + (size_t)c * NQ, *Rc = Ru + (size_t)c * C, *lc = lv + (size_t)(c % 4) * C;
+                float *Qc = Qu + (size_t)c * C;
+                for (int y = 0; y < n; y++)
+                    for (int x = 0; x < n; x++)
+                        Qc[y * n + x] = Rc[y * n + x] + gamma * lc[y * n + x] * Ec[y * g.W + x];
+            }
+        }
+    }
+    free(KW);
+    free(pad);
+    free(E);
+    free(V);
+    return 0;
+}
+
+/* Backward of dan_vi_het_forward, per map and sweep in reverse: gE = γ live g;
+ * M[θ'·9+k](y, x) = sum_c K[c][θ'·9+k](y, x) gE[c](y, x); gV[θ'](y', x') = sum_k M[θ'·9+k](y'-ky+1, x'-kx+1)
+ * (the fold: mass sent to each successor summed into place); gK[c][θ'·9+k](y, x) += gE[c](y, x) V_h[θ'](y+ky-1, x+kx-1);
+ * g = D_h * live * gV, gR += g. gK (U, A·4, 36, n, n) is written (NULL: not wanted). */
+int dan_vi_het_backward(int U, int S, int n, const float *K, const float *live, float gamma, const float *Vs,
+                        const float *Ds, const float *gQ, float *gR, float *gK) {
+    const geom g = mkgeom(n);
+    const int A = 4, C = n * n, P4 = 4 * C, PA = A * P4, NQ = g.NQ, W = g.W;
+    float *KW = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * 36 * NQ);
+    float *gKW = gK ? aligned_alloc(64, sizeof(float) * (size_t)A * 4 * 36 * NQ) : NULL;
+    float *gEW = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * NQ);
+    float *Mp = aligned_alloc(64, sizeof(float) * 36 * g.PS);
+    float *padV = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *gV = aligned_alloc(64, sizeof(float) * 4 * NQ);
+    float *gq = malloc(sizeof(float) * PA);
+    float *gv = malloc(sizeof(float) * P4);
+    if (!KW || (gK && !gKW) || !gEW || !Mp || !padV || !gV || !gq || !gv) {
+        free(KW); free(gKW); free(gEW); free(Mp); free(padV); free(gV); free(gq); free(gv);
+        return -1;
+    }
+    int off_flip[9], off_shift[9];
+    offsets(&g, 1, off_flip);
+    offsets(&g, 0, off_shift);
+    memset(gEW, 0, sizeof(float) * (size_t)A * 4 * NQ); /* junk columns and slack stay 0 */
+    memset(Mp, 0, sizeof(float) * 36 * g.PS);           /* borders stay 0: M's junk is 0 (KW's is) */
+    for (int u = 0; u < U; u++) {
+        const float *lv = live + (size_t)u * P4;
+        float *gRu = gR + (size_t)u * PA;
+        het_to_w(&g, K + (size_t)u * A * 4 * 36 * C, A * 4 * 36, KW);
+        if (gKW) memset(gKW, 0, sizeof(float) * (size_t)A * 4 * 36 * NQ);
+        memcpy(gq, gQ + (size_t)u * PA, sizeof(float) * PA);
+        memcpy(gRu, gq, sizeof(float) * PA);
+        for (int h = S - 1; h >= 0; h--) {
+            const float *Vh = Vs + ((size_t)u * S + h) * P4, *Dh = Ds + ((size_t)u * S + h) * PA;
+            for (int c = 0; c < A * 4; c++) {
+                const float *lc = lv + (size_t)(c % 4) * C, *gc = gq + (size_t)c * C;
+                for (int y = 0; y < n; y++)
+                    for (int x = 0; x < n; x++)
+                        gEW[(size_t)c * NQ + y * W + x] = gc[y * n + x] * (gamma * lc[y * n + x]);
+            }
+            /* M straight into its padded planes (cell (y, x) at (y+1)W + x+1 = q + W + 1). */
+            for (int j = 0; j < 36; j++) {
+                float *m = Mp + (size_t)j * g.PS + W + 1;
+                for (int q0 = 0; q0 < NQ; q0 += QB) {
+                    v16 acc = {0};
+                    for (int c = 0; c < A * 4; c++)
+                        acc += ld(KW + ((size_t)c * 36 + j) * NQ + q0) * ld(gEW + (size_t)c * NQ + q0);
+                    st(m + q0, acc);
+                }
+            }
+            for (int t2 = 0; t2 < 4; t2++)
+                for (int q0 = 0; q0 < NQ; q0 += QB) {
+                    v16 acc = {0};
+                    for (int k = 0; k < 9; k++) acc += ld(Mp + (size_t)(t2 * 9 + k) * g.PS + q0 + off_flip[k]);
+                    st(gV + (size_t)t2 * NQ + q0, acc);
+                }
+            if (gKW) {
+                pad_planes(&g, Vh, 4, padV);
+                for (int c = 0; c < A * 4; c++)
+                    for (int t2 = 0; t2 < 4; t2++) {
+                        const float *p = padV + (size_t)t2 * g.PS;
+                        for (int k = 0; k < 9; k++) {
+                            float *gk = gKW + ((size_t)c * 36 + t2 * 9 + k) * NQ;
+                            const float *e = gEW + (size_t)c * NQ, *s = p + off_shift[k];
+                            for (int q0 = 0; q0 < NQ; q0 += QB) st(gk + q0, ld(gk + q0) + ld(e + q0) * ld(s + q0));
+                        }
+                    }
+            }
+            for (int c = 0; c < 4; c++)
+                for (int y = 0; y < n; y++)
+                    for (int x = 0; x < n; x++)
+                        gv[c * C + y * n + x] = gV[(size_t)c * NQ + y * W + x] * lv[c * C + y * n + x];
+            for (int a = 0; a < A; a++) {
+                const float *Da = Dh + (size_t)a * P4;
+                float *ga = gq + (size_t)a * P4, *ra = gRu + (size_t)a * P4;
+                for (int i = 0; i < P4; i++) {
+                    ga[i] = Da[i] * gv[i];
+                    ra[i] += ga[i];
+                }
+            }
+        }
+        if (gKW) {
+            float *out = gK + (size_t)u * A * 4 * 36 * C;
+            for (int p = 0; p < A * 4 * 36; p++)
+                for (int y = 0; y < n; y++)
+                    memcpy(out + ((size_t)p * n + y) * n, gKW + (size_t)p * NQ + y * W, sizeof(float) * n);
+        }
+    }
+    free(KW); free(gKW); free(gEW); free(Mp); free(padV); free(gV); free(gq); free(gv);
     return 0;
 }

@@ -78,7 +78,10 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
     lib.dan_hf_backward.argtypes = [I, I, I, I, P, P, P, P, P, P, P, P, P, P, P]
     lib.dan_vi_forward.argtypes = [I, I, I, I, P, P, P, F, F, I, P, P, P]
     lib.dan_vi_backward.argtypes = [I, I, I, I, P, P, F, P, P, P, P, P]
-    for f in (lib.dan_hf_forward, lib.dan_hf_backward, lib.dan_vi_forward, lib.dan_vi_backward):
+    lib.dan_vi_het_forward.argtypes = [I, I, I, P, P, P, F, F, I, P, P, P]
+    lib.dan_vi_het_backward.argtypes = [I, I, I, P, P, F, P, P, P, P, P]
+    for f in (lib.dan_hf_forward, lib.dan_hf_backward, lib.dan_vi_forward, lib.dan_vi_backward,
+              lib.dan_vi_het_forward, lib.dan_vi_het_backward):
         f.restype = I
     return lib, "ok"
 
@@ -169,4 +172,40 @@ def vi_backward(K: Tensor, live: Tensor, gamma: float, Vs: Tensor, Ds: Tensor, g
     return gR, None if gK is None else gK.to(K.dtype).view_as(K)
 
 
-__all__ = ["library", "reason", "usable", "hf_forward", "hf_backward", "vi_forward", "vi_backward"]
+def _het_storage(K: Tensor) -> Tensor:
+    """Heterogeneous kernels (U, A, 4, n, n, 4, 3, 3) as their successor-major storage
+    (U, A, 4, 4, 3, 3, n, n), contiguous (free for the transition model's own output)."""
+    return K.permute(0, 1, 2, 5, 6, 7, 3, 4).contiguous()
+
+
+def vi_het_forward(R: Tensor, K: Tensor, live: Tensor, sweeps: int, gamma: float, temperature: float,
+                   keep: bool = True):
+    """:func:`vi_forward` with heterogeneous kernels K (U, 4, 4, n, n, 4, 3, 3)."""
+    U, A, _, n, _ = R.shape
+    if A != 4 or K.shape != (U, 4, 4, n, n, 4, 3, 3):
+        raise ValueError(f"native VI: 4 actions and (U, 4, 4, n, n, 4, 3, 3) kernels, got {tuple(K.shape)}")
+    R, live = R.contiguous(), live.contiguous()
+    Ks = _het_storage(K)
+    Q = torch.empty_like(R)
+    k = sweeps if keep else min(sweeps, 1)
+    Vs = R.new_empty((U if keep else 1, k, 4, n, n))
+    Ds = R.new_empty((U if keep else 1, k, A, 4, n, n))
+    _check(library().dan_vi_het_forward(U, sweeps, n, _p(R), _p(Ks), _p(live), gamma, temperature, int(keep), _p(Q),
+                                        _p(Vs), _p(Ds)), "vi_het_forward")
+    return (Q, Vs, Ds) if keep else (Q, None, None)
+
+
+def vi_het_backward(K: Tensor, live: Tensor, gamma: float, Vs: Tensor, Ds: Tensor, gQ: Tensor, need_K: bool):
+    """(gR, gK) of :func:`vi_het_forward`'s Q; gK (U, 4, 4, n, n, 4, 3, 3) a view of its
+    successor-major storage, None when not needed."""
+    U, S, A, _, n, _ = Ds.shape
+    gQ = gQ.contiguous()
+    gR = torch.empty_like(gQ)
+    gK = gQ.new_empty((U, A, 4, 4, 3, 3, n, n)) if need_K else None
+    _check(library().dan_vi_het_backward(U, S, n, _p(_het_storage(K)), _p(live.contiguous()), gamma, _p(Vs), _p(Ds),
+                                         _p(gQ), _p(gR), _p(gK)), "vi_het_backward")
+    return gR, None if gK is None else gK.permute(0, 1, 2, 6, 7, 3, 4, 5)
+
+
+__all__ = ["library", "reason", "usable", "hf_forward", "hf_backward", "vi_forward", "vi_backward", "vi_het_forward",
+           "vi_het_backward"]

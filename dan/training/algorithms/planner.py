@@ -138,20 +138,21 @@ class _ValueIteration(torch.autograd.Function):
     them as they are, no concatenation) and every sweep works in place where it can: the sweeps
     are a large share of a B4 training step, most of it passes over memory.
 
-    Homogeneous kernels, the Boltzmann backup and a fixed ``H`` (B4's VI) run in the fused C
-    kernels where they load (``native``, float32 on the CPU, 4 actions): all sweeps in one call,
-    map by map, and the backward in another (tested equal)."""
+    The Boltzmann backup with a fixed ``H`` (B4's VI, homogeneous kernels; A4's VI-short,
+    heterogeneous) runs in the fused C kernels where they load (``native``, float32 on the CPU,
+    4 actions): all sweeps in one call, map by map, and the backward in another (tested equal)."""
 
     @staticmethod
     def forward(ctx, R, K, live, H, gamma, backup, temperature):
         hom = K.ndim == 5
         B, A, _, n, _ = R.shape
-        ctx.native = (hom and backup == "softmax" and H is not None and A == 4 and tuple(K.shape) == (4, 4, 4, 3, 3)
-                      and native.usable(R, K, live))
+        shape_ok = tuple(K.shape) == ((4, 4, 4, 3, 3) if hom else (B, 4, 4, n, n, 4, 3, 3))
+        ctx.native = backup == "softmax" and H is not None and A == 4 and shape_ok and native.usable(R, K, live)
         if ctx.native:
             keep = any(ctx.needs_input_grad[:2])
-            Q, Vs, Ds = native.vi_forward(R, K, live, H - 1, gamma, temperature, keep)
-            ctx.gamma = gamma
+            fwd = native.vi_forward if hom else native.vi_het_forward
+            Q, Vs, Ds = fwd(R, K, live, H - 1, gamma, temperature, keep)
+            ctx.gamma, ctx.hom = gamma, hom
             if keep:
                 ctx.save_for_backward(K, live, Vs, Ds)
             return Q
@@ -182,7 +183,8 @@ class _ValueIteration(torch.autograd.Function):
     def backward(ctx, gQ):
         if ctx.native:
             K, live, Vs, Ds = ctx.saved_tensors
-            gR, gK = native.vi_backward(K, live, ctx.gamma, Vs, Ds, gQ, ctx.needs_input_grad[1])
+            bwd = native.vi_backward if ctx.hom else native.vi_het_backward
+            gR, gK = bwd(K, live, ctx.gamma, Vs, Ds, gQ, ctx.needs_input_grad[1])
             return gR if ctx.needs_input_grad[0] else None, gK, None, None, None, None, None
         Kx, glive, live = ctx.saved_tensors
         B, A, n = ctx.shape

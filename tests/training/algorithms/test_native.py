@@ -69,14 +69,20 @@ def test_native_filter_rollout_equals_the_torch_path(n, need_b0, monkeypatch):
 
 
 @needs_native
+@pytest.mark.parametrize("kind", ["hom", "het"])
 @pytest.mark.parametrize("H,n,scale", [(1, 7, 1.0), (2, 7, 1.0), (30, 7, 1.0), (12, 19, 1.0), (12, 7, 30.0)])
-def test_native_vi_equals_the_torch_path(H, n, scale, monkeypatch):
+def test_native_vi_equals_the_torch_path(kind, H, n, scale, monkeypatch):
     """Fixed horizons from 1 sweep up, goal cells (terminal) in every map, and (scale 30) action
-    values so far apart that the soft-max's smaller terms underflow to zero."""
+    values so far apart that the soft-max's smaller terms underflow to zero; kernels shared by
+    the batch (B4's VI) or one per cell (A4's VI-short, in the transition model's own layout)."""
     g = torch.Generator().manual_seed(H + n)
     U = 3
     R = torch.randn(U, 4, 4, n, n, generator=g) * scale
-    K = torch.randn(16, 36, generator=g).mul(2).softmax(-1).view(4, 4, 4, 3, 3)
+    if kind == "hom":
+        K = torch.randn(16, 36, generator=g).mul(2).softmax(-1).view(4, 4, 4, 3, 3)
+    else:
+        K = (torch.randn(U, 4, 4, 36, n, n, generator=g).mul(2).softmax(3).view(U, 4, 4, 4, 3, 3, n, n)
+             .permute(0, 1, 2, 6, 7, 3, 4, 5))
     terminal = torch.zeros(U, 4, n, n, dtype=torch.bool)
     terminal[torch.arange(U), :, torch.arange(U) + 1, n - 2 - torch.arange(U)] = True
     gQ = torch.randn(U, 4, 4, n, n, generator=g)
@@ -88,7 +94,7 @@ def test_native_vi_equals_the_torch_path(H, n, scale, monkeypatch):
             Q_eval = pl.value_iteration(R, K, terminal, H, backup="softmax", temperature=0.1)
         return Q.detach(), Q_eval, torch.autograd.grad(Q, (Rl, Kl), gQ)
 
-    calls = _spy(monkeypatch, "vi_forward")
+    calls = _spy(monkeypatch, "vi_forward" if kind == "hom" else "vi_het_forward")
     Q, Q_eval, grads = run()
     assert len(calls) == 2, "the native VI did not run"
     with monkeypatch.context() as m:
@@ -97,6 +103,7 @@ def test_native_vi_equals_the_torch_path(H, n, scale, monkeypatch):
     _close(Q, ref_Q)
     assert torch.equal(Q_eval, Q)                              # no backward wanted: the same sweeps, nothing kept
     for got, want in zip(grads, ref_grads, strict=True):
+        assert got.shape == want.shape
         _close(got, want, rtol=1e-4)
 
 
