@@ -117,9 +117,11 @@ static void conv_gather(const geom *g, const float *P, int cin, const float *wt,
 
 /* gw[(co*cin + ci)*9 + k] += sum_q A[co][q] * P[ci][q + off[k]], A's planes of stride astride in
  * W-wide layout with zero junk columns and zero slack up to NQ: the weight gradient of a 3x3
- * correlation. The 9 offsets of one (co, ci) at once: 9 accumulators, 10 loads per 9 multiply-adds. */
+ * correlation. The 9 offsets of one (co, ci) at once (9 accumulators, 10 loads per 9
+ * multiply-adds), into vector accumulators gw: their lanes are summed once, by flush_grad, at
+ * the end of a call (a horizontal sum per weight and step cost as much as the products). */
 static void weight_grad(const geom *g, const float *A, int astride, int cout, const float *P, int cin,
-                        const int *off, double *gw) {
+                        const int *off, v16 *gw) {
     const int NQ = g->NQ, PS = g->PS;
     for (int co = 0; co < cout; co++) {
         const float *a = A + (size_t)co * astride;
@@ -131,9 +133,21 @@ static void weight_grad(const geom *g, const float *A, int astride, int cout, co
                 const v16 x = ld(a + q0);
                 for (int k = 0; k < 9; k++) acc[k] += x * ld(p + q0 + off[k]);
             }
-            for (int k = 0; k < 9; k++) gw[((size_t)co * cin + ci) * 9 + k] += hsum(acc[k]);
+            v16 *out = gw + ((size_t)co * cin + ci) * 9;
+            for (int k = 0; k < 9; k++) out[k] += acc[k];
         }
     }
+}
+
+/* out[i] += the sum of gw[i]'s lanes, for i < m. */
+static void flush_grad(const v16 *gw, int m, double *out) {
+    for (int i = 0; i < m; i++) out[i] += hsum(gw[i]);
+}
+
+static v16 *zero_vectors(int m) {
+    v16 *v = aligned_alloc(64, sizeof(v16) * (size_t)m);
+    if (v) memset(v, 0, sizeof(v16) * (size_t)m);
+    return v;
 }
 
 /* ---------------------------------------------------------------------------------------------
@@ -202,7 +216,6 @@ int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, 
 int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, const int64_t *act,
                     const uint8_t *skip0, const float *bel, const float *prior, const float *dens,
                     const float *gout, float *gb0, float *gZ, double *gK) {
-    (void)A; /* K's rows are read through act */
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
     float *gb = malloc(sizeof(float) * S);
@@ -210,7 +223,11 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
     float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
-    if (!gb || !gp || !padg || !padb || !acc) { free(gb); free(gp); free(padg); free(padb); free(acc); return -1; }
+    v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
+    if (!gb || !gp || !padg || !padb || !acc || (gK && !gKv)) {
+        free(gb); free(gp); free(padg); free(padb); free(acc); free(gKv);
+        return -1;
+    }
     int off_shift[9];
     offsets(&g, 0, off_shift);
     for (int b = 0; b < B; b++) {
@@ -236,7 +253,7 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
             pad_planes(&g, gp, 4, padg);
             if (gK) {
                 pad_planes(&g, bb + (size_t)t * S, 4, padb);
-                weight_grad(&g, padb + g.W + 1, g.PS, 4, padg, 4, off_shift, gK + (size_t)act[bt] * 144);
+                weight_grad(&g, padb + g.W + 1, g.PS, 4, padg, 4, off_shift, gKv + (size_t)act[bt] * 144);
             }
             if (t > 0 || gb0) {
                 /* gb[θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] gp[θ'](y+ky-1, x+kx-1): K as it is. */
@@ -248,6 +265,8 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
         }
         if (gb0) memcpy(gb0 + (size_t)b * S, gb, sizeof(float) * S);
     }
+    if (gK) flush_grad(gKv, A * 144, gK);
+    free(gKv);
     free(gb);
     free(gp);
     free(padg);
@@ -393,8 +412,9 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
     float *gq = malloc(sizeof(float) * PA);
     float *gE = malloc(sizeof(float) * PA);
     float *gv = malloc(sizeof(float) * P4);
-    if (!wt || !padE || !padV || !gV || !gq || !gE || !gv) {
-        free(wt); free(padE); free(padV); free(gV); free(gq); free(gE); free(gv);
+    v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
+    if (!wt || !padE || !padV || !gV || !gq || !gE || !gv || (gK && !gKv)) {
+        free(wt); free(padE); free(padV); free(gV); free(gq); free(gE); free(gv); free(gKv);
         return -1;
     }
     /* [θ'][a·4+θ][k] = K[a][θ][θ'][k] */
@@ -419,7 +439,7 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
             pad_planes(&g, gE, A * 4, padE);
             if (gK) {
                 pad_planes(&g, Vh, 4, padV);
-                weight_grad(&g, padE + g.W + 1, g.PS, A * 4, padV, 4, off_shift, gK);
+                weight_grad(&g, padE + g.W + 1, g.PS, A * 4, padV, 4, off_shift, gKv);
             }
             conv_gather(&g, padE, A * 4, wt, 4, off_flip, gV);
             for (int c = 0; c < 4; c++)
@@ -440,6 +460,8 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
     free(padE);
     free(padV);
     free(gV);
+    if (gK) flush_grad(gKv, A * 144, gK);
+    free(gKv);
     free(gq);
     free(gE);
     free(gv);
