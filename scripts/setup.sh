@@ -20,6 +20,18 @@ if [ ${#need_pkgs[@]} -gt 0 ]; then
         exit 1
     fi
 fi
+# A C compiler for the fused training kernels (dan/training/algorithms/native.c, built on first use).
+# Optional: without one training takes the torch path (same results, ~3x slower), so a failure here
+# is a note, not an error.
+if ! command -v cc >/dev/null && ! command -v gcc >/dev/null; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "setup: installing gcc for the fused training kernels (optional)" >&2
+        { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc; } >/dev/null 2>&1 \
+            || echo "setup: gcc could not be installed; training will use the torch path" >&2
+    else
+        echo "setup: no C compiler: training will use the torch path (install gcc for ~3x faster steps)" >&2
+    fi
+fi
 
 # A line every 15 s while a long step runs: pip prints nothing while it unpacks and installs
 # (about 1.5 min for torch and the rest), and creating the venv can take a minute on a busy machine.
