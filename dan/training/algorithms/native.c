@@ -319,6 +319,14 @@ static inline v16 backup16(const v16 *q, float itau, v16 *D) {
 }
 
 /* One sweep's backup of a map: V = live * (the Boltzmann backup of Q) and D (A = 4). */
+/* One plane of Q = R + γ live E, E in the padded W-wide layout (both VI forwards). */
+static inline void q_plane(int n, int W, float gamma, const float *Rc, const float *lc, const float *Ec,
+                           float *Qc) {
+    for (int y = 0; y < n; y++)
+        for (int x = 0; x < n; x++)
+            Qc[y * n + x] = Rc[y * n + x] + gamma * lc[y * n + x] * Ec[y * W + x];
+}
+
 static void vi_backup_sweep(int P4, const float *Qu, const float *lv, float itau, float *V, float *Dh) {
     for (int i = 0; i < P4; i += QB) {
         const int m = P4 - i < QB ? P4 - i : QB; /* the last block may be partial: through tmp */
@@ -382,11 +390,8 @@ int dan_vi_forward(int U, int S, int n, int A, /* A must be 4 */ const float *R,
             pad_planes(&g, V, 4, pad);
             conv_gather(&g, pad, 4, wt, A * 4, off, E);
             for (int c = 0; c < A * 4; c++) {
-                const float *Ec = E + (size_t)c * g.NQ, *Rc = Ru + (size_t)c * C, *lc = lv + (size_t)(c % 4) * C;
-                float *Qc = Qu + (size_t)c * C;
-                for (int y = 0; y < n; y++)
-                    for (int x = 0; x < n; x++)
-                        Qc[y * n + x] = Rc[y * n + x] + gamma * lc[y * n + x] * Ec[y * g.W + x];
+                q_plane(n, g.W, gamma, Ru + (size_t)c * C, lv + (size_t)(c % 4) * C, E + (size_t)c * g.NQ,
+                        Qu + (size_t)c * C);
             }
         }
     }
@@ -521,11 +526,8 @@ int dan_vi_het_forward(int U, int S, int n, const float *R, const float *K, cons
                     st(E + (size_t)c * NQ + q0, e0);
                     st(E + (size_t)c * NQ + q0 + QB, e1);
                 }
-                const float *Ec = E + (size_t)c * NQ, *Rc = Ru + (size_t)c * C, *lc = lv + (size_t)(c % 4) * C;
-                float *Qc = Qu + (size_t)c * C;
-                for (int y = 0; y < n; y++)
-                    for (int x = 0; x < n; x++)
-                        Qc[y * n + x] = Rc[y * n + x] + gamma * lc[y * n + x] * Ec[y * g.W + x];
+                q_plane(n, g.W, gamma, Ru + (size_t)c * C, lv + (size_t)(c % 4) * C, E + (size_t)c * NQ,
+                        Qu + (size_t)c * C);
             }
         }
     }
