@@ -188,6 +188,7 @@ class _Solver:
             self.alpha_node.add(-1)
         self.corner = self._fib(stop, tol)
         self.alive_at = A                   # α count after the last compaction
+        self._aT, self._aT_n = np.empty((S, 64)), 0     # the α log transposed (see _alphas_t)
         # Sawtooth points: dense beliefs, their corner value, their value; ulog = point ids changed.
         self.pts = _Grow(S)
         self.pbase = _Grow(None)
@@ -374,7 +375,7 @@ class _Solver:
         lv = self.nlv.a[ids]
         v0 = int(lv.min())
         if v0 < nA:
-            vals = B @ self.alphas.a[v0:nA][:, Uc].T
+            vals = B @ self._alphas_t(nA)[Uc, v0:nA]
             k = vals.argmax(1)
             mx = vals[np.arange(len(ids)), k]
             better = mx > self.nL.a[ids]
@@ -385,6 +386,19 @@ class _Solver:
                 self.compact()
         if upper:
             self.refresh_upper(ids, B, Uc, base)
+
+    def _alphas_t(self, n: int) -> np.ndarray:
+        """The α-vectors as columns (S, K), synced up to ``n``: a node's refresh reads the rows
+        of its states, contiguous here, instead of a strided column gather of the (K, S) log
+        (~25 % of the refresh's product and gather at MIT's sizes)."""
+        if self._aT.shape[1] < n:
+            new = np.empty((self.S, max(n, 2 * self._aT.shape[1])))
+            new[:, :self._aT_n] = self._aT[:, :self._aT_n]
+            self._aT = new
+        if self._aT_n < n:
+            self._aT[:, self._aT_n:n] = self.alphas.a[self._aT_n:n].T
+            self._aT_n = n
+        return self._aT
 
     def refresh_upper(self, ids: np.ndarray, B: np.ndarray, Uc: np.ndarray, base: np.ndarray) -> None:
         """The upper half of ``refresh``: the sawtooth points added or lowered since."""
@@ -461,6 +475,7 @@ class _Solver:
         self.alpha_succ.a[:len(kept)] = new_of[self.alpha_succ.a[kept]]
         self.alpha_node.a[:len(kept)] = self.alpha_node.a[kept]
         self.alphas.n = self.alpha_act.n = self.alpha_succ.n = self.alpha_node.n = len(kept)
+        self._aT_n = 0                                         # re-synced from the log on next use
         self.alive_at = len(kept)
 
     def refresh_kids(self, nd: _Node, upper: bool = True) -> None:
