@@ -192,6 +192,7 @@ class _Solver:
         # Sawtooth points: dense beliefs, their corner value, their value; ulog = point ids changed.
         self.pts = _Grow(S)
         self.pbase = _Grow(None)
+        self.pq = _Grow(self.A)              # each point's FIB plane values b_j . Q_FIB(., a)
         self.pval = _Grow(None)
         self.pnsup = _Grow(None, np.int64)
         self.pmax, self.pmaxv = _Grow(None, np.int64), _Grow(None)   # each point's top state, its mass
@@ -419,13 +420,23 @@ class _Solver:
             self.nuv.a[ids] = nlog
 
     def _sawtooth(self, B, base, pid, sub, pos, Uc) -> np.ndarray:
-        """min over points j of base + (v_j - base_j) * min_{s in supp p_j} b(s) / p_j(s), for each
-        row b of B. Exact, but screened: the ratio is at most b(m_j) / p_j(m_j) at p_j's top state
-        m_j, so only pairs whose screened term could beat the best found are computed in full."""
-        coef = self.pval.a[pid] - self.pbase.a[pid]                      # <= 0
+        """The sawtooth bound over the FIB planes (ours; LP-free), for each row b of B: min over
+        points j of r v_j + max_a (b - r b_j) . Q_FIB(., a), r = min_{s in supp b_j} b(s) / b_j(s).
+        Why it holds: b = r b_j + (1 - r) b' with b' a belief, V* is convex, so V*(b) <= r v_j +
+        (1 - r) V*(b'), and (1 - r) V*(b') <= max_a (1 - r) b' . Q_a (the FIB bound at b'). The
+        classic sawtooth bounds (1 - r) V*(b') by the corners, (b - r b_j) . max_a Q_a, which is
+        never lower (the max of a sum of nonnegative weights): this is never looser, and tighter
+        where b and b_j mix states whose best FIB actions differ. Exact, but screened: since
+        max_a (x_a - r y_a) >= max_a x_a - r max_a y_a, a pair is worth at least FIB(b) + r
+        (v_j - FIB(b_j)), and r is at most b(m_j) / b_j(m_j) at b_j's top state m_j, so only
+        pairs whose screened term could beat the best found are computed in full."""
+        BQ = B @ self.Qup[Uc]                                            # (n, A): b . Q_a
+        fib = BQ.max(1)
+        pq, pv = self.pq.a[pid], self.pval.a[pid]
+        coef = np.minimum(pv - pq.max(1), 0.0)                           # v_j - FIB(b_j) <= 0
         top = np.searchsorted(Uc, self.pmax.a[pid])
         r_ub = B[:, top] / self.pmaxv.a[pid][None, :]                    # (n, k)
-        t_lb = base[:, None] + coef[None, :] * r_ub
+        t_lb = fib[:, None] + coef[None, :] * r_ub
         # 1 / p(s) on the support; p(s) floored at 1e-300 so the reciprocal never overflows (an inf
         # there would make 0 x inf = NaN, which fmin skips, and overstate the ratio; the floor can
         # only understate it, which keeps the bound valid).
@@ -433,13 +444,15 @@ class _Solver:
 
         def exact(rows, cols):
             with np.errstate(invalid="ignore"):
-                r = np.fmin.reduce(B[rows][:, None, :] * inv[cols], axis=-1) if cols.ndim == 2 else \
-                    np.fmin.reduce(B[rows] * inv[cols], axis=-1)
-            return base[rows, None] + coef[cols] * r if cols.ndim == 2 else base[rows] + coef[cols] * r
+                if cols.ndim == 2:
+                    r = np.fmin.reduce(B[rows][:, None, :] * inv[cols], axis=-1)          # (n, m)
+                    return r * pv[cols] + (BQ[rows][:, None, :] - r[..., None] * pq[cols]).max(-1)
+                r = np.fmin.reduce(B[rows] * inv[cols], axis=-1)
+                return r * pv[cols] + (BQ[rows] - r[:, None] * pq[cols]).max(-1)
 
         m = min(4, len(pid))
         first = np.argpartition(t_lb, m - 1, axis=1)[:, :m] if m < len(pid) else np.tile(np.arange(len(pid)), (len(B), 1))
-        best = np.minimum(base, exact(np.arange(len(B)), first).min(1))
+        best = np.minimum(np.minimum(base, fib), exact(np.arange(len(B)), first).min(1))
         rows, cols = np.nonzero(t_lb < best[:, None] - 1e-12)
         if len(rows):
             vals = exact(rows, cols)
@@ -533,6 +546,7 @@ class _Solver:
                 dense[nd.idx] = nd.p
                 pt = self.pts.add(dense)
                 self.pbase.add(float(nd.p @ self.corner[nd.idx]))
+                self.pq.add(nd.p @ self.Qup[nd.idx])
                 self.pval.add(u)
                 self.pnsup.add(len(nd.idx))
                 top = int(np.argmax(nd.p))
