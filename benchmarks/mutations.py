@@ -337,6 +337,19 @@ MUTATIONS: list[Mutation] = [
       "            if fresh[a]:\n                return qu\n", "            return qu\n",
       "the lazy upper Q refreshes the successors of the best action until it is fresh (exact at the argmax)",
       ("tests/expert/test_pointbased.py::test_the_upper_bound_leaves_the_fib_value_at_a_corner_b0",)),
+    M(13, "pointbased-sawtooth-corners", "dan/expert/pointbased.py",
+      "        BQ = B @ self.Qup[Uc]                                            # (n, A): b . Q_a\n"
+      "        fib = BQ.max(1)\n        pq, pv = self.pq.a[pid], self.pval.a[pid]\n",
+      "        BQ = np.repeat((B @ self.corner[Uc])[:, None], self.A, 1)\n"
+      "        fib = np.minimum(BQ.max(1), (B @ self.Qup[Uc]).max(1))\n"
+      "        pq, pv = np.repeat(self.pbase.a[pid][:, None], self.A, 1), self.pval.a[pid]\n",
+      "the sawtooth bounds the rest of a belief by the FIB planes, not the corners (Hallway2 after 40 trials 0.8877, not 0.8982)",
+      ("tests/expert/test_pointbased.py::test_the_sawtooth_over_fib_planes_tightens_hallway2",)),
+    M(13, "pointbased-sawtooth-fib-planes-min", "dan/expert/pointbased.py",
+      "                return r * pv[cols] + (BQ[rows] - r[:, None] * pq[cols]).max(-1)\n",
+      "                return r * pv[cols] + (BQ[rows] - r[:, None] * pq[cols]).min(-1)\n",
+      "the sawtooth over the FIB planes stays an upper bound (Tiger's exact value in the bracket from every belief)",
+      ("tests/expert/test_pointbased.py::test_the_sawtooth_over_fib_planes_stays_an_upper_bound",)),
     # --- issue 15: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
     M(15, "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
       "a Ray worker killed mid-shard is retried and the result is still identical",

@@ -20,6 +20,10 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
 - **Upper bound**: the **sawtooth** interpolation over the backed-up nodes, its corners the
   **fast informed bound (FIB)**, never looser than QMDP; evaluated exactly, but each point is
   first screened by its top state (ratio <= b(m)/p(m)) so few pairs are computed in full.
+  (ours, LP-free) The rest of a belief, b - r b_j, is bounded by the FIB planes,
+  max_a (b - r b_j).Q_a, instead of the corners, (b - r b_j).max_a Q_a: never looser, and
+  tighter where a belief mixes states whose best actions differ (Hallway2 after 40 trials
+  0.8877, not 0.8982; MIT's and Pentagon's near-certain beliefs gain nothing).
   A node's bound starts at the FIB value of its own belief, max_a b·Q_FIB(·, a), not at the
   corners' interpolation Σ_s b(s) max_a Q_FIB(s, a) (the min of two valid bounds is one; the
   first is tighter wherever b mixes states whose best actions differ: Hallway2's b0 0.982, not

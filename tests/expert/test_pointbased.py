@@ -21,6 +21,10 @@ CLASSIC = Path(__file__).resolve().parents[1] / "data" / "pomdp"     # bundled: 
 def _exact_two_state(m: PomdpModel, iters: int = 400) -> float:
     """Exact value iteration over α-vectors for a 2-state POMDP, pruning to the upper envelope
     (each surviving vector is the maximum somewhere on a fine grid of p = b(s1))."""
+    return float(np.max(_exact_two_state_alphas(m, iters) @ m.b0))
+
+
+def _exact_two_state_alphas(m: PomdpModel, iters: int = 400) -> np.ndarray:
     grid = np.linspace(0, 1, 401)
     B = np.stack([1 - grid, grid], 1)
     alphas = np.zeros((1, 2))
@@ -37,7 +41,7 @@ def _exact_two_state(m: PomdpModel, iters: int = 400) -> float:
             new.append(cross)
         alphas = np.concatenate(new)
         alphas = alphas[np.unique(np.argmax(B @ alphas.T, 1))]
-    return float(np.max(alphas @ m.b0))
+    return alphas
 
 
 def test_tiger_matches_exact_solution():
@@ -398,3 +402,28 @@ def test_the_upper_bound_leaves_the_fib_value_at_a_corner_b0():
     # Measured (2026-12-17): FIB 0.885191, the bound after 10 trials 0.885019.
     assert sol.upper_bound <= fib - 1e-4, (sol.upper_bound, fib)
     assert sol.lower_bound <= sol.upper_bound
+
+
+@pytest.mark.parametrize("p", [0.5, 0.3, 0.12, 0.8, 0.03])
+def test_the_sawtooth_over_fib_planes_stays_an_upper_bound(p):
+    # Tiger from beliefs across the simplex, after 1-8 trials (the sawtooth points then decide
+    # the successors' bounds; Tiger's two states have different best FIB actions, open left /
+    # open right, where the FIB planes are tighter than the corners): the exact value lies in
+    # the bracket at every one.
+    m = _tiger()
+    b = np.array([p, 1 - p])
+    exact = float(np.max(_exact_two_state_alphas(m, 300) @ b))
+    for k in (1, 2, 4, 8):
+        sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, b, time_limit=1e9, max_trials=k)
+        assert sol.lower_bound - 1e-6 <= exact <= sol.upper_bound + 1e-6, (k, sol.lower_bound, exact, sol.upper_bound)
+
+
+def test_the_sawtooth_over_fib_planes_tightens_hallway2():
+    # Hallway2's beliefs spread over many states with different best actions: bounding the rest
+    # of a belief (b - r b_j) by the FIB planes, max_a (b - r b_j).Q_a, rather than by the
+    # corners, (b - r b_j).max_a Q_a, lowers the bound at b0 after the same trials.
+    m = read_pomdp(CLASSIC / "hallway2.pomdp.gz")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40, graph=False)
+    # Measured (2026-12-17): 0.88770 after 40 trials, 0.89822 with the corners (73c9634).
+    assert sol.upper_bound <= 0.892, sol.upper_bound
+    assert sol.lower_bound >= 0.25, sol.lower_bound
