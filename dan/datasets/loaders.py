@@ -37,12 +37,20 @@ STEP_KEYS = ("state", "action", "reward", "collided", "next_state", "bits_all", 
              "unexpected")
 
 
-class _ShardCache:
-    """Per-process LRU of decoded shard blocks: (split, shard, kind) -> arrays."""
+# Decoded shards a stream without images keeps across passes (ours): a B row trains ~100 passes
+# over the same ~0.2 GB of decoded trajectories, and decoding them again each pass was ~15 % of
+# its training step. Bounded: shards beyond this many bytes are evicted oldest first.
+KEEP_DECODED_BYTES = 1 << 30
 
-    def __init__(self, reader: DatasetReader, capacity: int):
-        self.reader, self.capacity = reader, max(1, capacity)
+
+class _ShardCache:
+    """Per-process LRU of decoded shard blocks: (split, shard, kind) -> arrays; at most
+    ``capacity`` blocks and (beyond the newest one) ``max_bytes``."""
+
+    def __init__(self, reader: DatasetReader, capacity: int, max_bytes: int | None = None):
+        self.reader, self.capacity, self.max_bytes = reader, max(1, capacity), max_bytes
         self._lru: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
+        self._bytes: dict[tuple, int] = {}
 
     def get(self, split: str, shard: int, kind: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         key = (split, shard, kind, keys)
@@ -57,8 +65,11 @@ class _ShardCache:
         for k in ("occupied", "walls", "goal", "init_belief", "env_index"):
             block[f"env_{k}"] = r.read(split, shard, f"envs/{k}")
         self._lru[key] = block
-        while len(self._lru) > self.capacity:
-            self._lru.popitem(last=False)
+        self._bytes[key] = sum(v.nbytes for v in block.values())
+        while len(self._lru) > self.capacity or (self.max_bytes is not None and len(self._lru) > 1
+                                                  and sum(self._bytes.values()) > self.max_bytes):
+            old, _ = self._lru.popitem(last=False)
+            del self._bytes[old]
         return block
 
 
@@ -66,7 +77,7 @@ class _ShardStream(IterableDataset):
     """Common machinery: this worker's shards, in an epoch-seeded order, a few at a time."""
 
     def __init__(self, root: str | Path, split: str, task: str, batch_size: int, shuffle: bool, seed: int,
-                 shards_in_memory: int, verify: bool, envs: int | None = None):
+                 shards_in_memory: int, verify: bool, envs: int | None = None, keep_decoded: bool = False):
         if batch_size < 1:
             raise DanError(f"batch_size must be >= 1, got {batch_size}")
         if envs is not None and envs < 1:
@@ -89,6 +100,9 @@ class _ShardStream(IterableDataset):
             starts = {s["shard"]: s["env_start"] for s in self.reader.info["shards"] if s["split"] == split}
             self.shards = [s for s in self.shards if starts[s] < envs]
             self.rows = self.rows[self.reader.episodes["env"][self.rows] < envs]
+        # keep_decoded: every shard stays decoded across passes (up to KEEP_DECODED_BYTES); the
+        # order of batches is the same either way (it depends on shards_in_memory only).
+        self.keep_decoded = keep_decoded
         self._cache: _ShardCache | None = None
 
     def set_epoch(self, epoch: int) -> None:
@@ -107,7 +121,8 @@ class _ShardStream(IterableDataset):
 
     def _cache_get(self, shard: int, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         if self._cache is None:
-            self._cache = _ShardCache(self.reader, self.shards_in_memory)
+            self._cache = (_ShardCache(self.reader, len(self.shards), KEEP_DECODED_BYTES) if self.keep_decoded
+                           else _ShardCache(self.reader, self.shards_in_memory))
         return self._cache.get(self.split, shard, self.kind, keys)
 
     def __getstate__(self):
@@ -123,7 +138,10 @@ class TrajectorySegments(_ShardStream):
                  segment_len: int | None = None, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
                  shards_in_memory: int = 2, verify: bool = True, bucket: bool = False, envs: int | None = None,
                  group_envs: bool = False):
-        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify, envs)
+        spec = task_spec(task)
+        # Without images a split's decoded trajectories are small: decode each shard once, not once per pass.
+        super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify, envs,
+                         keep_decoded=not spec.needs_images)
         if bucket and group_envs:
             raise DanError("bucket and group_envs are exclusive (an environment's trajectories differ in length)")
         self.bucket = bucket  # batch trajectories of similar length (less padding; batch order still shuffled)

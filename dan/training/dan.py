@@ -381,6 +381,30 @@ class DAN(_Stepwise, nn.Module):
         return values, replace(state, belief=belief, lstm=lstm, last_action=prev_actions[:, -1],
                                t=state.t + prev_actions.shape[1])
 
+    def trajectory_values(self, state: DANState, obs: Tensor, prev_actions: Tensor, lengths: Tensor,
+                          cut: int) -> Tensor | None:
+        """Action values (B, T, A) of whole trajectories from their reset ``state`` (t = 0), the
+        belief's gradient cut every ``cut`` steps: what :meth:`rollout` over consecutive segments
+        of ``cut`` steps gives with the belief detached between them (the trainer's
+        ``trajectory`` update), in one fused call (:func:`~dan.training.algorithms.fused.hf_qmdp_trajectories`).
+        Values at and past a row's ``lengths`` are 0. None where this row or input has no fused
+        path — anything but a homogeneous in-DAN filter on hard bits read out by QMDP with no
+        control, or no fused kernels here — and the caller rolls out segment by segment."""
+        s, m = self.spec, self.models
+        if (state.t != 0 or state.belief is None or state.q is None or s.filter in (None, "hf_ml")
+                or s.control is not None or s.planner in ("vi_repl", "sarsop") or "unstructured" in m
+                or "kernels_f" in state.features or "z_table" not in state.features):
+            return None
+        K, P, Q = state.features["kernels"], state.features["z_table"], state.q
+        if K.dim() != 5 or not alg.fused_available(state.belief, K, P, Q):
+            return None
+        pc = self._perceive(obs, seq=True)
+        idx = m["z"].plane_index(state.env_index, pc.filt) if pc.kind == "bits" else None
+        if idx is None:
+            return None
+        return alg.hf_qmdp_trajectories(state.belief, K, P, idx, Q, state.q_index,
+                                        prev_actions.to(self.device).long(), lengths.to(self.device), cut)
+
     def _unstructured(self, state: DANState, pc: _Percept, prev: Tensor, seq: bool):
         net = self.models["unstructured"]
         if pc.kind == "state":

@@ -1,8 +1,8 @@
 """Data-parallel training under ``torchrun`` (DistributedDataParallel; gloo on CPU, NCCL on GPU).
 
 Every rank reads the same stream of global batches (same seed, same position: resume is
-unchanged) and trains on its own contiguous share of each batch's trajectories
-(:meth:`Dist.shard`), so N ranks at batch B see exactly the batches one process sees at batch
+unchanged) and trains on its own share of each batch's trajectories, whole environments
+balanced by length (:meth:`Dist.shard`), so N ranks at batch B see exactly the batches one process sees at batch
 B. The imitation loss is normalised by the **global** number of real steps times N (DDP
 averages gradients over the ranks), so the update equals the single-process one up to float
 rounding. Metrics and the validation loss are summed over ranks and rank 0's result is
@@ -46,14 +46,14 @@ class Dist:
         return self.rank == 0
 
     def shard(self, batch: dict) -> dict:
-        """This rank's contiguous share of a batch's trajectories (tensors whose first dimension
-        is the batch's). A rank whose share is empty (a last batch smaller than the world) gets
+        """This rank's share of a batch's trajectories (:func:`balanced_shares`; tensors whose
+        first dimension is the batch's). A rank whose share is empty (a last batch smaller than the world) gets
         the first trajectory with its mask cleared: it takes part in every collective but adds
         no loss and no steps."""
         if self.world == 1:
             return batch
         B = int(batch["mask"].shape[0])
-        rows = torch.arange(B).tensor_split(self.world)[self.rank]
+        rows = balanced_shares(batch, self.world)[self.rank]
         empty = len(rows) == 0
         if empty:
             rows = torch.zeros(1, dtype=torch.long)
@@ -102,6 +102,32 @@ class Unit(nn.Module):
 LOCAL = Dist()
 
 
+def balanced_shares(batch: dict, world: int) -> list[Tensor]:
+    """Each rank's rows of a batch: whole environments (consecutive rows with the same ``env``;
+    each row its own group without it), about as many per rank (what is computed once per map
+    costs the same on every rank), dealt longest total first to the least loaded rank that has
+    room, so the ranks' real steps — the filter's work, and the wait at each gradient sync —
+    come out about equal (contiguous halves of 20 environments differed by ~13 % of a rank's
+    steps on B4's batches, dealt by length ~1 %). Rows keep their order within a share;
+    deterministic. Which rank computes which trajectory changes nothing but float rounding:
+    the loss is a sum over all ranks."""
+    B = int(batch["mask"].shape[0])
+    env = batch.get("env")
+    length = batch["mask"].sum(1) if "length" not in batch else batch["length"]
+    if env is None or len(env) != B:
+        env = torch.arange(B)
+    starts = [0] + [i for i in range(1, B) if int(env[i]) != int(env[i - 1])]
+    groups = [(a, b) for a, b in zip(starts, starts[1:] + [B])]
+    load = [int(length[a:b].sum()) for a, b in groups]
+    cap = -(-len(groups) // world)
+    owner, tot, cnt = [0] * len(groups), [0] * world, [0] * world
+    for g in sorted(range(len(groups)), key=lambda g: (-load[g], g)):
+        r = min((r for r in range(world) if cnt[r] < cap), key=lambda r: (tot[r], r))
+        owner[g], tot[r], cnt[r] = r, tot[r] + load[g], cnt[r] + 1
+    return [torch.tensor([i for g, (a, b) in enumerate(groups) if owner[g] == r for i in range(a, b)],
+                         dtype=torch.long) for r in range(world)]
+
+
 def torchrun_env() -> bool:
     """True when launched by torchrun (or any launcher that sets its variables) with > 1 process."""
     return int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -131,4 +157,4 @@ def teardown(d: Dist) -> None:
         tdist.destroy_process_group()
 
 
-__all__ = ["Dist", "LOCAL", "Unit", "setup", "teardown", "torchrun_env"]
+__all__ = ["Dist", "LOCAL", "Unit", "balanced_shares", "setup", "teardown", "torchrun_env"]

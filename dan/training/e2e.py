@@ -46,13 +46,15 @@ def imitation(values: Tensor, seg: dict, weight_unexpected: float | None) -> tup
     Only Task D's trajectories have unexpected-obstacle steps (the flag is False elsewhere), so
     the weight applies to every task without a task rule here."""
     mask = seg["mask"].to(values.device)
-    action = seg["action"].to(values.device).long()
-    nll = F.cross_entropy(values.flatten(0, 1), action.flatten(), reduction="none").view_as(mask)
-    w = mask.float()
+    # Only the real steps (a batch's padding is most of its (B, T) grid: rows end at their lengths).
+    real = mask.flatten().nonzero().squeeze(1)
+    v = values.flatten(0, 1).index_select(0, real)
+    action = seg["action"].to(values.device).long().flatten().index_select(0, real)
+    nll = F.cross_entropy(v, action, reduction="none")
     if weight_unexpected is not None:
-        w = w * (1.0 + (weight_unexpected - 1.0) * seg["unexpected"].to(values.device).float())
-    correct = ((values.argmax(-1) == action) & mask).sum()
-    return (nll * w).sum(), mask.sum(), correct
+        unexpected = seg["unexpected"].to(values.device).flatten().index_select(0, real).float()
+        nll = nll * (1.0 + (weight_unexpected - 1.0) * unexpected)
+    return nll.sum(), mask.sum(), (v.argmax(-1) == action).sum()
 
 
 def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist = LOCAL,
@@ -88,22 +90,42 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist
         loss_sum, n, ok = imitation(values, seg, w)
         return loss_sum, int(n), int(ok), state
 
-    return run_schedule(net, rollout, len(segs), n_all, None, opt, params, cfg, dist, call)
+    def fused(net_):
+        """The whole batch in one fused call where the row has one (``DAN.trajectory_values``):
+        (loss sum, real steps, correct), or the reset state for the segment loop to start from."""
+        state = net_.reset(ctx)
+        values = net_.trajectory_values(state, observations(batch, task, stage.observation),
+                                        shift_actions(batch["action"]), batch["length"], int(batch["segment_len"]))
+        if values is None:
+            return state
+        loss_sum, n, ok = imitation(values, batch, w)
+        return loss_sum, int(n), int(ok)
+
+    use_fused = cfg.update == "trajectory" and getattr(net, "trajectory_values", None) is not None
+    return run_schedule(net, rollout, len(segs), n_all, None, opt, params, cfg, dist, call,
+                        fused if use_fused else None)
 
 
-def run_schedule(net, rollout, n_segs: int, n_all: list[float], state, opt, params, cfg, dist: Dist, call
-                 ) -> tuple[float, int, int, int, int]:
+def run_schedule(net, rollout, n_segs: int, n_all: list[float], state, opt, params, cfg, dist: Dist, call,
+                 fused=None) -> tuple[float, int, int, int, int]:
     """Drive ``rollout(net_, i, state) -> (loss sum, real steps, correct, state)`` over a batch's
     ``n_segs`` segments from ``state`` under ``cfg.update``: ``trajectory``, one forward over every
     segment and one update; ``segment``, an update after each segment with a real step on some
     rank (``n_all``: real steps per segment, all ranks). Each loss is normalised by the real steps
     of all ranks. Returns (loss sum, real steps, correct, updates taken, updates skipped). The e2e
-    stages and the C / C* controller phases share it."""
+    stages and the C / C* controller phases share it. ``fused(net_)``, under ``trajectory``: the
+    whole batch at once, (loss sum, real steps, correct), or a state to run the segments from."""
     tot, steps, correct, updates, skipped = 0.0, 0, 0, 0, 0
     if cfg.update == "trajectory":
         def whole(net_):
             nonlocal tot, steps, correct
             st, losses = state, []
+            if fused is not None:
+                got = fused(net_)
+                if isinstance(got, tuple):
+                    tot, steps, correct = got[0].item(), got[1], got[2]
+                    return got[0]
+                st = got
             for i in range(n_segs):
                 loss_sum, n, ok, st = rollout(net_, i, st)
                 tot, steps, correct = tot + loss_sum.item(), steps + n, correct + ok
@@ -177,6 +199,13 @@ def evaluate(net, batches, stage, cfg, task: str, dist: Dist = LOCAL) -> dict[st
         ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
         state = net.reset(ctx)
         prev_all = shift_actions(batch["action"])
+        values = net.trajectory_values(state, observations(batch, task, stage.observation), prev_all,
+                                       batch["length"], int(batch["segment_len"])) \
+            if getattr(net, "trajectory_values", None) is not None else None
+        if values is not None:                                   # the whole batch in one fused call
+            loss_sum, n, ok = imitation(values, batch, w)
+            tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
+            continue
         for seg in segments(batch):  # segments only to drop ended trajectories, as in training
             alive = max(1, int((batch["length"] > seg["t0"]).sum()))  # >= 1: a DDP share may have ended
             seg, state, prev_all = _rows(seg, alive), state.head(alive), prev_all[:alive]

@@ -174,3 +174,36 @@ def test_group_envs_batches_hold_whole_environments(sim_dataset):
     assert order(passes(0)) == order(batches) and order(passes(1)) != order(batches)
     with pytest.raises(DanError, match="exclusive"):
         TrajectorySegments(sim_dataset, "train", "B", bucket=True, group_envs=True)
+
+
+def test_without_images_each_shard_is_decoded_once_and_the_order_is_unchanged(sim_dataset, monkeypatch):
+    """A stream without images (Task B) keeps its decoded shards across passes: the second pass
+    reads nothing, and every pass yields exactly what the shards_in_memory-sized cache yields."""
+    from dan.datasets import loaders
+    reads = []
+    real = DatasetReader.read
+    monkeypatch.setattr(DatasetReader, "read", lambda self, *a, **k: reads.append(a) or real(self, *a, **k))
+
+    def passes(keep: bool):
+        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=3, seed=2, group_envs=True,
+                                shards_in_memory=1)
+        ds.keep_decoded = keep
+        out, counts = [], []
+        for epoch in range(3):
+            ds.set_epoch(epoch)
+            n0 = len(reads)
+            out.append([(b["env"].tolist(), b["traj"].tolist(), b["action"].tolist()) for b in ds])
+            counts.append(len(reads) - n0)
+        return out, counts
+
+    kept, kept_reads = passes(True)
+    plain, plain_reads = passes(False)
+    assert kept == plain
+    assert len(TrajectorySegments(sim_dataset, "train", "B").shards) > 1, "the test needs several shards"
+    assert kept_reads[0] > 0 and kept_reads[1:] == [0, 0]
+    assert plain_reads[1] == plain_reads[0] > 0                   # one shard in memory: decoded each pass
+    assert TrajectorySegments(sim_dataset, "train", "B").keep_decoded
+    # Bounded: beyond KEEP_DECODED_BYTES the oldest shards are evicted (the newest always stays).
+    monkeypatch.setattr(loaders, "KEEP_DECODED_BYTES", 1)
+    _, small_reads = passes(True)
+    assert small_reads[1] == small_reads[0]

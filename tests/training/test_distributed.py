@@ -14,7 +14,7 @@ import torch
 from dan.errors import DanError
 from dan.training.checkpoint import load_checkpoint
 from dan.training.config import TrainConfig
-from dan.training.distributed import Dist
+from dan.training.distributed import Dist, balanced_shares
 from dan.training.rundir import read_metrics
 from dan.training.train import train
 
@@ -119,11 +119,25 @@ def _batch(B: int) -> dict:
             "map": torch.zeros(B, 19, 19), "segment_len": torch.tensor(4)}
 
 
-def test_shard_takes_contiguous_shares_and_masks_an_empty_one():
-    b = _batch(5)
+def test_shard_deals_whole_environments_balanced_by_length_and_masks_an_empty_one():
+    # 6 environments of 2 trajectories; contiguous halves would give 3 long ones to rank 0.
+    env = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5])
+    length = torch.tensor([9, 9, 8, 8, 7, 7, 2, 2, 1, 1, 1, 1])
+    b = {"mask": torch.arange(10).view(1, 10) < length.view(-1, 1), "action": torch.arange(12 * 10).view(12, 10),
+         "env": env, "length": length, "segment_len": torch.tensor(4)}
+    rows = balanced_shares(b, 2)
+    assert sorted(torch.cat(rows).tolist()) == list(range(12))
+    assert all(r.tolist() == sorted(r.tolist()) for r in rows)                     # order kept within a share
+    for r in rows:                                                                 # whole environments, 3 each
+        envs = env[r].tolist()
+        assert len(set(envs)) == 3 and all(envs.count(e) == 2 for e in set(envs))
+    loads = [int(length[r].sum()) for r in rows]
+    assert sorted(loads) == [24, 32], loads        # the best split of 3 + 3 environments; contiguous: 48 vs 8
     shares = [Dist(rank=r, world=2).shard(b) for r in range(2)]
-    assert [s["action"][:, 0].tolist() for s in shares] == [[0, 8, 16], [24, 32]]
+    assert [s["action"][:, 0].tolist() for s in shares] == [(rows[r] * 10).tolist() for r in range(2)]
     assert all(int(s["segment_len"]) == 4 for s in shares)
+    assert balanced_shares(b, 2)[0].tolist() == rows[0].tolist()                 # deterministic
+    b = _batch(5)                                                                  # no env: each row its own group
     small = [Dist(rank=r, world=3).shard(_batch(2)) for r in range(3)]
     assert [int(s["mask"].sum()) for s in small] == [8, 8, 0]  # rank 2: a copy with no real steps
     assert small[2]["action"].shape == (1, 8)

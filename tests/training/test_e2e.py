@@ -174,12 +174,13 @@ def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_trai
     references (the step loop of the filter, autograd through every VI sweep): loss and every
     parameter's gradient. "B4+LSTM" is B4 with the LSTM controller inside DAN(...) (as D9, D10
     have it; Task D's loader needs images, which this dataset lacks). ``kernels``: "default" runs
-    the fused C kernels where they load (``native``), "torch" the torch code they replace."""
+    the fused C kernels where they load (``native``; B4's whole batch in one fused filter + QMDP
+    call), "torch" the torch code they replace."""
     from dan.datasets.loaders import TrajectorySegments
     from dan.training import algorithms as alg
     from dan.training.algorithms import native, planner
     from dan.training.archs import ArchSpec
-    from dan.training.dan import build
+    from dan.training.dan import DAN, build
     from dan.training.e2e import stage_parameters, train_batch
 
     spec = (ArchSpec(arch, "B", filter="hf", planner="vi", control="lstm", joint=frozenset("FPC"))
@@ -200,6 +201,7 @@ def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_trai
             if kernels == "torch":
                 m.setattr(native, "library", lambda: None)
             if reference:
+                m.setattr(DAN, "trajectory_values", lambda *a, **k: None)   # segment by segment
                 fast_rollout = alg.hf_rollout
                 m.setattr(alg, "hf_rollout", lambda b0, K, Z, prev, first=False: fast_rollout(
                     b0, (lambda a: K[a]) if torch.is_tensor(K) and K.dim() == 5 else K, Z, prev, first))
@@ -221,3 +223,52 @@ def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_trai
 def test_the_trainer_keeps_freed_memory_with_glibc():
     from dan.training.train import keep_freed_memory
     assert keep_freed_memory() and keep_freed_memory()  # both settings accepted, and again
+
+
+def test_the_fused_whole_batch_path_gives_the_segment_loop_s_loss_gradients_and_validation(toy_noimg_dataset,
+                                                                                           monkeypatch):
+    """B4's trajectory update in one fused filter + QMDP call (``DAN.trajectory_values``) equals
+    the segment loop it replaces, in both curriculum stages (certain and uniform initial beliefs),
+    and so does validation; a row without a fused path (an LSTM controller) says so (None)."""
+    from dan.datasets.loaders import TrajectorySegments
+    from dan.training.algorithms import native
+    from dan.training.archs import ArchSpec
+    from dan.training.dan import DAN, build
+    from dan.training.e2e import evaluate, stage_parameters, train_batch
+    from dan.training.policy import EpisodeContext, observations, shift_actions
+    if native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.reason()}")
+    batch = next(iter(TrajectorySegments(toy_noimg_dataset, "train", "B", batch_size=15, segment_len=4, seed=5,
+                                         group_envs=True)))
+    val = list(TrajectorySegments(toy_noimg_dataset, "val", "B", batch_size=7, shuffle=False))
+    calls = []
+    real = DAN.trajectory_values
+    monkeypatch.setattr(DAN, "trajectory_values", lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    def run(fused: bool, stage_index: int):
+        torch.manual_seed(0)
+        net = build("B4", seed=0)
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        if not fused:
+            net.trajectory_values = lambda *a, **k: None
+        stage = net.spec.curriculum[stage_index]
+        params = stage_parameters(net, stage)
+        loss, steps, correct, *_ = train_batch(net, batch, stage, torch.optim.SGD(params, lr=0.0), params,
+                                               TrainConfig(arch="B4", clip_norm=1e9), "B")
+        return loss, steps, correct, [p.grad.clone() for p in params], evaluate(net, val, stage, TrainConfig(arch="B4"), "B")
+
+    for stage_index in (0, 1):
+        n0 = len(calls)
+        loss, steps, correct, grads, v = run(True, stage_index)
+        assert len(calls) == n0 + 1 + len(val), "the fused path ran for the batch and each validation batch"
+        ref_loss, ref_steps, ref_correct, ref_grads, ref_v = run(False, stage_index)
+        assert (steps, correct) == (ref_steps, ref_correct) and loss == pytest.approx(ref_loss, rel=1e-5)
+        assert v["acc"] == ref_v["acc"] and v["loss"] == pytest.approx(ref_v["loss"], rel=1e-5)
+        for g, r in zip(grads, ref_grads, strict=True):
+            torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5 * float(r.abs().max()))
+    lstm = build(ArchSpec("B4+LSTM", "B", filter="hf", planner="vi", control="lstm", joint=frozenset("FPC")), seed=0)
+    state = lstm.reset(EpisodeContext.from_batch(batch, "B"))
+    assert lstm.trajectory_values(state, observations(batch, "B"), shift_actions(batch["action"]), batch["length"],
+                                  4) is None

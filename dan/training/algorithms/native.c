@@ -276,6 +276,143 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
 }
 
 /* ---------------------------------------------------------------------------------------------
+ * Whole trajectories of the homogeneous filter with the QMDP read-out (fused.py's
+ * _HfQmdpTrajectories): what one update of the "trajectory" schedule computes segment by segment
+ * (hf_rollout, then qmdp over each row's Q), in one call. Per row b and step t < len[b]: the
+ * prior is b0 at t = 0 (the robot observes before it acts), else the prediction of b_t with
+ * K[act[b, t]]; b_{t+1} = prior * Z / dens with Z = P[zidx[b, t]] (the plane of the observation
+ * seen, gathered here, not copied per row); values[b, t, a] = <b_{t+1}, Q[qidx[b], a]>. Steps at
+ * or past len[b] are not computed (values 0). keep = 0: no backward wanted; bel holds two beliefs
+ * and prior one (scratch). */
+int dan_hfq_forward(int B, int T, int n, int A, const float *b0, const float *K, const float *P,
+                    const int64_t *zidx, const float *Q, const int64_t *qidx, const int64_t *act,
+                    const int64_t *len, float tiny, int keep, float *bel, float *prior, float *dens,
+                    float *values) {
+    const geom g = mkgeom(n);
+    const int S = 4 * n * n;
+    float *wt = malloc(sizeof(float) * A * 144);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
+    if (!wt || !pad || !acc) { free(wt); free(pad); free(acc); return -1; }
+    filter_weights(K, A, wt);
+    int off[9];
+    offsets(&g, 1, off);
+    memset(values, 0, sizeof(float) * (size_t)B * T * A);
+    for (int b = 0; b < B; b++) {
+        const size_t row = keep ? (size_t)b : 0;
+        float *bb = bel + row * (T + 1) * S, *pb = prior + row * T * S;
+        const float *Qb = Q + (size_t)qidx[b] * A * S;
+        const int Lb = len[b] < T ? (int)len[b] : T;
+        memcpy(bb, b0 + (size_t)b * S, sizeof(float) * S);
+        for (int t = 0; t < Lb; t++) {
+            const size_t bt = (size_t)b * T + t;
+            /* not kept: two belief slots used in turn, one prior slot */
+            float *pr = keep ? pb + (size_t)t * S : pb;
+            const float *z = P + (size_t)zidx[bt] * S, *cur = bb + (size_t)(keep ? t : t & 1) * S;
+            float *nxt = bb + (size_t)(keep ? t + 1 : (t + 1) & 1) * S;
+            if (t == 0) {
+                memcpy(pr, cur, sizeof(float) * S);
+            } else {
+                pad_planes(&g, cur, 4, pad);
+                conv_gather(&g, pad, 4, wt + (size_t)act[bt] * 144, 4, off, acc);
+                for (int c = 0; c < 4; c++)
+                    for (int y = 0; y < n; y++)
+                        memcpy(pr + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
+            }
+            for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
+            const float total = dot_or_sum(nxt, NULL, S);
+            const float d = total >= tiny ? total : INFINITY;
+            dens[bt] = d;
+            for (int i = 0; i < S; i++) nxt[i] /= d;
+            for (int a = 0; a < A; a++) values[bt * A + a] = dot_or_sum(nxt, Qb + (size_t)a * S, S);
+        }
+    }
+    free(wt);
+    free(pad);
+    free(acc);
+    return 0;
+}
+
+/* Backward of dan_hfq_forward (keep = 1) from gv = d loss / d values, per row in reverse:
+ * gb += sum_a gv_a Q_a and gQ[qidx] += gv_a b_{t+1}; then through the normalisation and the
+ * correction as dan_hf_backward (gP[zidx] += gu * prior); gK[a_t] += the weight gradient of
+ * (b_t, gp). At a step t > 0 with t % cut == 0 a BPTT segment starts from a detached belief: no
+ * gradient flows into b_t, so gb restarts at 0 (truncated BPTT); elsewhere gb = the adjoint of
+ * the prediction. gP (planes of P), gQ (as Q) and gK (A*144 doubles) are accumulated into; any
+ * may be NULL (not wanted). */
+int dan_hfq_backward(int B, int T, int n, int A, int cut, const float *K, const float *P,
+                     const int64_t *zidx, const float *Q, const int64_t *qidx, const int64_t *act,
+                     const int64_t *len, const float *bel, const float *prior, const float *dens,
+                     const float *gv, float *gP, float *gQ, double *gK) {
+    const geom g = mkgeom(n);
+    const int S = 4 * n * n;
+    float *gb = malloc(sizeof(float) * S);
+    float *gp = malloc(sizeof(float) * S);
+    float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
+    v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
+    if (!gb || !gp || !padg || !padb || !acc || (gK && !gKv)) {
+        free(gb); free(gp); free(padg); free(padb); free(acc); free(gKv);
+        return -1;
+    }
+    int off_shift[9];
+    offsets(&g, 0, off_shift);
+    for (int b = 0; b < B; b++) {
+        const float *bb = bel + (size_t)b * (T + 1) * S, *pb = prior + (size_t)b * T * S;
+        const float *Qb = Q + (size_t)qidx[b] * A * S;
+        float *gQb = gQ ? gQ + (size_t)qidx[b] * A * S : NULL;
+        const int Lb = len[b] < T ? (int)len[b] : T;
+        memset(gb, 0, sizeof(float) * S);
+        for (int t = Lb - 1; t >= 0; t--) {
+            const size_t bt = (size_t)b * T + t;
+            const float *nxt = bb + (size_t)(t + 1) * S, *z = P + (size_t)zidx[bt] * S, *pr = pb + (size_t)t * S;
+            for (int a = 0; a < A; a++) {
+                const float w = gv[bt * A + a];
+                if (w == 0.0f) continue;
+                const float *qa = Qb + (size_t)a * S;
+                for (int i = 0; i < S; i++) gb[i] += w * qa[i];
+                if (gQb) {
+                    float *ga = gQb + (size_t)a * S;
+                    for (int i = 0; i < S; i++) ga[i] += w * nxt[i];
+                }
+            }
+            const float dot = dot_or_sum(gb, nxt, S);
+            const float d = dens[bt];
+            float *gz = gP ? gP + (size_t)zidx[bt] * S : NULL;
+            for (int i = 0; i < S; i++) {
+                const float gu = (gb[i] - dot) / d;
+                if (gz) gz[i] += gu * pr[i];
+                gp[i] = gu * z[i];
+            }
+            if (t == 0) break; /* the prior was b0: it needs no gradient */
+            const int a_t = (int)act[bt];
+            pad_planes(&g, gp, 4, padg);
+            if (gK) {
+                pad_planes(&g, bb + (size_t)t * S, 4, padb);
+                weight_grad(&g, padb + g.W + 1, g.PS, 4, padg, 4, off_shift, gKv + (size_t)a_t * 144);
+            }
+            if (t % cut == 0) {
+                memset(gb, 0, sizeof(float) * S);
+            } else {
+                conv_gather(&g, padg, 4, K + (size_t)a_t * 144, 4, off_shift, acc);
+                for (int c = 0; c < 4; c++)
+                    for (int y = 0; y < n; y++)
+                        memcpy(gb + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
+            }
+        }
+    }
+    if (gK) flush_grad(gKv, A * 144, gK);
+    free(gKv);
+    free(gb);
+    free(gp);
+    free(padg);
+    free(padb);
+    free(acc);
+    return 0;
+}
+
+/* ---------------------------------------------------------------------------------------------
  * Value iteration with homogeneous kernels K (A, 4, 4, 3, 3) and the Boltzmann backup
  * (planner.py's _ValueIteration): per map and sweep h < S, V_h = live * sum_a p_a Q_a with
  * p = softmax(Q / τ) over the actions, D_h = p * (1 + (Q - V)/τ) (V before the mask, as torch

@@ -83,8 +83,10 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
     lib.dan_vi_backward.argtypes = [I, I, I, I, P, P, F, P, P, P, P, P]
     lib.dan_vi_het_forward.argtypes = [I, I, I, P, P, P, F, F, I, P, P, P]
     lib.dan_vi_het_backward.argtypes = [I, I, I, P, P, F, P, P, P, P, P]
+    lib.dan_hfq_forward.argtypes = [I, I, I, I, P, P, P, P, P, P, P, P, F, I, P, P, P, P]
+    lib.dan_hfq_backward.argtypes = [I, I, I, I, I, P, P, P, P, P, P, P, P, P, P, P, P, P, P]
     for f in (lib.dan_hf_forward, lib.dan_hf_backward, lib.dan_vi_forward, lib.dan_vi_backward,
-              lib.dan_vi_het_forward, lib.dan_vi_het_backward):
+              lib.dan_vi_het_forward, lib.dan_vi_het_backward, lib.dan_hfq_forward, lib.dan_hfq_backward):
         f.restype = I
     return lib, "ok"
 
@@ -144,6 +146,47 @@ def hf_backward(K: Tensor, Z: Tensor, act: Tensor, skip0: Tensor, bel: Tensor, p
     _check(library().dan_hf_backward(B, L, n, A, _p(K), _p(Z), _p(act), _p(skip), _p(bel), _p(prior), _p(dens),
                                      _p(gout), _p(gb0), _p(gZ), _p(gK)), "hf_backward")
     return gb0, gZ, None if gK is None else gK.to(K.dtype).view_as(K)
+
+
+def hfq_forward(b0: Tensor, K: Tensor, P: Tensor, zidx: Tensor, Q: Tensor, qidx: Tensor, act: Tensor,
+                lengths: Tensor, keep: bool = True):
+    """Whole trajectories of the homogeneous filter with the QMDP read-out: b0 (B, 4, n, n), K
+    (A, 4, 4, 3, 3), P (M, 4, n, n) likelihood planes and zidx (B, T) each step's plane, Q (U, A, 4,
+    n, n) and qidx (B,) each row's, act (B, T) the action before each step (unused at t = 0),
+    lengths (B,) -> values (B, T, A) (0 at and past a row's length), and bel (B, T+1, 4, n, n),
+    prior (B, T, 4, n, n), dens (B, T) for the backward (scratch unless ``keep``)."""
+    B, T = zidx.shape
+    A, n = Q.shape[1], b0.shape[-1]
+    b0, K, P, Q = b0.contiguous(), K.contiguous(), P.contiguous(), Q.contiguous()
+    zidx, qidx, act, lengths = (x.contiguous().to(torch.int64) for x in (zidx, qidx, act, lengths))
+    rows = B if keep else 1
+    bel = b0.new_empty((rows, T + 1 if keep else 2, 4, n, n))
+    prior = b0.new_empty((rows, T if keep else 1, 4, n, n))
+    dens = b0.new_empty((B, T))
+    values = b0.new_empty((B, T, A))
+    _check(library().dan_hfq_forward(B, T, n, A, _p(b0), _p(K), _p(P), _p(zidx), _p(Q), _p(qidx), _p(act),
+                                     _p(lengths), torch.finfo(torch.float32).tiny, int(keep), _p(bel), _p(prior),
+                                     _p(dens), _p(values)), "hfq_forward")
+    return values, bel, prior, dens
+
+
+def hfq_backward(cut: int, K: Tensor, P: Tensor, zidx: Tensor, Q: Tensor, qidx: Tensor, act: Tensor,
+                 lengths: Tensor, bel: Tensor, prior: Tensor, dens: Tensor, gv: Tensor,
+                 need_P: bool, need_Q: bool, need_K: bool):
+    """Gradients (P, Q, K) of :func:`hfq_forward`'s values given theirs ``gv`` (B, T, A), the
+    belief's gradient cut at every step t > 0 with t % ``cut`` == 0 (truncated BPTT); None where
+    not needed."""
+    B, T = zidx.shape
+    A, n = Q.shape[1], bel.shape[-1]
+    K, P, Q, gv = K.contiguous(), P.contiguous(), Q.contiguous(), gv.contiguous()
+    zidx, qidx, act, lengths = (x.contiguous().to(torch.int64) for x in (zidx, qidx, act, lengths))
+    gP = torch.zeros_like(P) if need_P else None
+    gQ = torch.zeros_like(Q) if need_Q else None
+    gK = torch.zeros(K.shape[0] * 144, dtype=torch.float64) if need_K else None
+    _check(library().dan_hfq_backward(B, T, n, A, int(cut), _p(K), _p(P), _p(zidx), _p(Q), _p(qidx), _p(act),
+                                      _p(lengths), _p(bel), _p(prior), _p(dens), _p(gv), _p(gP), _p(gQ), _p(gK)),
+           "hfq_backward")
+    return gP, gQ, None if gK is None else gK.to(K.dtype).view_as(K)
 
 
 def vi_forward(R: Tensor, K: Tensor, live: Tensor, sweeps: int, gamma: float, temperature: float,
@@ -210,5 +253,5 @@ def vi_het_backward(K: Tensor, live: Tensor, gamma: float, Vs: Tensor, Ds: Tenso
     return gR, None if gK is None else gK.permute(0, 1, 2, 6, 7, 3, 4, 5)
 
 
-__all__ = ["library", "reason", "usable", "hf_forward", "hf_backward", "vi_forward", "vi_backward", "vi_het_forward",
+__all__ = ["library", "reason", "usable", "hf_forward", "hf_backward", "hfq_forward", "hfq_backward", "vi_forward", "vi_backward", "vi_het_forward",
            "vi_het_backward"]

@@ -92,16 +92,24 @@ class ObservationModel(nn.Module):
         gather of :meth:`table`, or of ``table`` when the caller kept it; no per-row copy of M, no
         contraction; the same values, the same gradients up to the order of a sum). Anything else
         takes :meth:`likelihood`."""
-        if self.obs != "bits" or obs.requires_grad or not bool(((obs == 0) | (obs == 1)).all()):
-            return self.likelihood(M_maps.index_select(0, rows), obs)
         seq = obs.dim() == 3
-        o = obs if seq else obs.unsqueeze(1)                                   # (B, L, 3)
-        packed = (o.long() * torch.tensor([4, 2, 1], device=o.device)).sum(-1)  # o = 4·fl + 2·f + fr
-        n, K = M_maps.shape[-2], M_maps.shape[-1]
+        idx = self.plane_index(rows, obs if seq else obs.unsqueeze(1))
+        if idx is None:
+            return self.likelihood(M_maps.index_select(0, rows), obs)
+        n = M_maps.shape[-2]
         P = self.table(M_maps) if table is None else table
         # index_select, not P[idx]: its backward adds whole planes (advanced indexing's, element by element)
-        Z = P.index_select(0, (rows.view(-1, 1) * K + packed).reshape(-1)).view(*packed.shape, 4, n, n)
+        Z = P.index_select(0, idx.reshape(-1)).view(*idx.shape, 4, n, n)
         return Z if seq else Z.squeeze(1)
+
+    def plane_index(self, rows: Tensor, obs: Tensor) -> Tensor | None:
+        """(B, L) long: the plane of :meth:`table` that hard bits ``obs`` (B, L, 3) of rows seeing
+        the maps ``rows`` (B,) read, ``rows·8 + 4·fl + 2·f + fr``; None when the bits are not hard
+        0/1 values without gradient (then the likelihood is a contraction, :meth:`likelihood`)."""
+        if self.obs != "bits" or obs.requires_grad or not bool(((obs == 0) | (obs == 1)).all()):
+            return None
+        packed = (obs.long() * torch.tensor([4, 2, 1], device=obs.device)).sum(-1)  # o = 4·fl + 2·f + fr
+        return rows.view(-1, 1) * self.k + packed
 
     def log_prob(self, M: Tensor, state: Tensor, obs_index: Tensor) -> Tensor:
         """(B,) log P(o | s) of packed observations at flat states (bits only): the
