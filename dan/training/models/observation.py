@@ -62,8 +62,10 @@ class ObservationModel(nn.Module):
         """(B, n, n) map -> M (B, 4, n, n, K): log P(o | s) for bits, embeddings for features."""
         out = self.net(map_input(map_))
         B, _, n, _ = out.shape
-        M = out.view(B, 4, self.k, n, n).permute(0, 1, 3, 4, 2)
-        return M.log_softmax(-1) if self.obs == "bits" else M
+        M = out.view(B, 4, self.k, n, n)
+        # The normalisation over the observations along the contiguous layout (the K axis is not
+        # the innermost one: torch's log_softmax over a strided last axis is ~5x slower), then a view.
+        return (M.log_softmax(2) if self.obs == "bits" else M).permute(0, 1, 3, 4, 2)
 
     def likelihood(self, M: Tensor, obs: Tensor) -> Tensor:
         """``obs`` (B, 3) bits / (B, d) features, or (B, L, ·) for L steps at once ->
