@@ -209,6 +209,38 @@ int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, 
     return 0;
 }
 
+/* One filter step's backward through the normalisation and the correction: from gb = d/d b_{t+1}
+ * (b_{t+1} = nxt = prior * z / d), gu = (gb - <gb, nxt>) / d; gz = gu * prior (written, or added
+ * into when add; NULL: not wanted); gp = gu * z, the gradient of the prior. */
+static void correct_backward(int S, const float *gb, const float *nxt, float d, const float *z, const float *pr,
+                             float *gz, int add, float *gp) {
+    const float dot = dot_or_sum(gb, nxt, S);
+    for (int i = 0; i < S; i++) {
+        const float gu = (gb[i] - dot) / d;
+        if (gz) gz[i] = add ? gz[i] + gu * pr[i] : gu * pr[i];
+        gp[i] = gu * z[i];
+    }
+}
+
+/* ... and through the prediction prior = b_t (*) K_a: gKa += the weight gradient of (b_t, gp)
+ * (gKa NULL: not wanted); gb = the adjoint, the convolution of gp with K_a as it is (gb NULL:
+ * not wanted), gb[θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] gp[θ'](y+ky-1, x+kx-1). */
+static void predict_backward(const geom *g, const float *gp, const float *bt, const float *Ka, v16 *gKa,
+                             float *gb, float *padg, float *padb, float *acc, const int *off_shift) {
+    const int n = g->n;
+    pad_planes(g, gp, 4, padg);
+    if (gKa) {
+        pad_planes(g, bt, 4, padb);
+        weight_grad(g, padb + g->W + 1, g->PS, 4, padg, 4, off_shift, gKa);
+    }
+    if (gb) {
+        conv_gather(g, padg, 4, Ka, 4, off_shift, acc);
+        for (int c = 0; c < 4; c++)
+            for (int y = 0; y < n; y++)
+                memcpy(gb + (c * n + y) * n, acc + (size_t)c * g->NQ + y * g->W, sizeof(float) * n);
+    }
+}
+
 /* Backward of dan_hf_forward, per row in reverse: gb += gout_t; gu = (gb - <gb, b_{t+1}>) / dens_t;
  * gZ_t = gu * prior_t; gp = gu * Z_t; gb = the convolution of gp with K[a_t] (the adjoint of the
  * prediction; gp itself at a skipped step 0); gK[a_t] += the weight gradient of (b_t, gp).
@@ -237,31 +269,14 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
             const size_t bt = (size_t)b * L + t;
             const float *go = gout + bt * S, *nxt = bb + (size_t)(t + 1) * S, *z = Z + bt * S;
             for (int i = 0; i < S; i++) gb[i] += go[i];
-            const float dot = dot_or_sum(gb, nxt, S);
-            const float d = dens[bt];
-            for (int i = 0; i < S; i++) {
-                const float gu = (gb[i] - dot) / d;
-                if (gZ) gZ[bt * S + i] = gu * prior[bt * S + i];
-                gp[i] = gu * z[i];
-            }
-            const int skipped = t == 0 && skip0[b];
-            if (skipped) {
+            correct_backward(S, gb, nxt, dens[bt], z, prior + bt * S, gZ ? gZ + bt * S : NULL, 0, gp);
+            if (t == 0 && skip0[b]) { /* the prior was b0 itself */
                 memcpy(gb, gp, sizeof(float) * S);
                 continue;
             }
-            const float *Ka = K + (size_t)act[bt] * 144;
-            pad_planes(&g, gp, 4, padg);
-            if (gK) {
-                pad_planes(&g, bb + (size_t)t * S, 4, padb);
-                weight_grad(&g, padb + g.W + 1, g.PS, 4, padg, 4, off_shift, gKv + (size_t)act[bt] * 144);
-            }
-            if (t > 0 || gb0) {
-                /* gb[θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] gp[θ'](y+ky-1, x+kx-1): K as it is. */
-                conv_gather(&g, padg, 4, Ka, 4, off_shift, acc);
-                for (int c = 0; c < 4; c++)
-                    for (int y = 0; y < n; y++)
-                        memcpy(gb + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
-            }
+            predict_backward(&g, gp, bb + (size_t)t * S, K + (size_t)act[bt] * 144,
+                             gK ? gKv + (size_t)act[bt] * 144 : NULL, t > 0 || gb0 ? gb : NULL, padg, padb, acc,
+                             off_shift);
         }
         if (gb0) memcpy(gb0 + (size_t)b * S, gb, sizeof(float) * S);
     }
@@ -377,29 +392,12 @@ int dan_hfq_backward(int B, int T, int n, int A, int cut, const float *K, const 
                     for (int i = 0; i < S; i++) ga[i] += w * nxt[i];
                 }
             }
-            const float dot = dot_or_sum(gb, nxt, S);
-            const float d = dens[bt];
-            float *gz = gP ? gP + (size_t)zidx[bt] * S : NULL;
-            for (int i = 0; i < S; i++) {
-                const float gu = (gb[i] - dot) / d;
-                if (gz) gz[i] += gu * pr[i];
-                gp[i] = gu * z[i];
-            }
+            correct_backward(S, gb, nxt, dens[bt], z, pr, gP ? gP + (size_t)zidx[bt] * S : NULL, 1, gp);
             if (t == 0) break; /* the prior was b0: it needs no gradient */
-            const int a_t = (int)act[bt];
-            pad_planes(&g, gp, 4, padg);
-            if (gK) {
-                pad_planes(&g, bb + (size_t)t * S, 4, padb);
-                weight_grad(&g, padb + g.W + 1, g.PS, 4, padg, 4, off_shift, gKv + (size_t)a_t * 144);
-            }
-            if (t % cut == 0) {
-                memset(gb, 0, sizeof(float) * S);
-            } else {
-                conv_gather(&g, padg, 4, K + (size_t)a_t * 144, 4, off_shift, acc);
-                for (int c = 0; c < 4; c++)
-                    for (int y = 0; y < n; y++)
-                        memcpy(gb + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
-            }
+            const int a_t = (int)act[bt], cut_here = t % cut == 0;
+            predict_backward(&g, gp, bb + (size_t)t * S, K + (size_t)a_t * 144, gK ? gKv + (size_t)a_t * 144 : NULL,
+                             cut_here ? NULL : gb, padg, padb, acc, off_shift);
+            if (cut_here) memset(gb, 0, sizeof(float) * S);
         }
     }
     if (gK) flush_grad(gKv, A * 144, gK);
