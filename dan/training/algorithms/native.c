@@ -67,41 +67,13 @@ static float dot_or_sum(const float *x, const float *y, int m) {
     return t;
 }
 
-/* d[x] = s[x] for x < n (d, s apart): one row of a plane, inline — a libc call per 19-float row was
- * ~7 % of a B4 step. Rows of at least QB floats in whole vectors, the last one overlapping. */
-static inline __attribute__((always_inline)) void copy_row(float *d, const float *s, int n) {
-    if (n < QB) {
-        memcpy(d, s, sizeof(float) * n);
-        return;
-    }
-    int x = 0;
-    for (; x + QB <= n; x += QB) st(d + x, ld(s + x));
-    if (x < n) st(d + n - QB, ld(s + n - QB));
-}
-
-/* A buffer of m floats for padded planes, zeroed once: pad_planes writes only the planes'
- * interiors, so their borders and slack stay zero for every later call. */
-static float *pad_alloc(size_t m) {
-    float *p = aligned_alloc(64, sizeof(float) * m);
-    if (p) memset(p, 0, sizeof(float) * m);
-    return p;
-}
-
-/* Zero-padded copy of c planes of n x n (contiguous) into dst (c planes of stride PS, from
- * pad_alloc: only the interiors are written). */
+/* Zero-padded copy of c planes of n x n (contiguous) into dst (c planes of stride PS). */
 static void pad_planes(const geom *g, const float *src, int c, float *dst) {
     const int n = g->n, W = g->W;
+    memset(dst, 0, sizeof(float) * (size_t)c * g->PS);
     for (int i = 0; i < c; i++)
         for (int y = 0; y < n; y++)
-            copy_row(dst + (size_t)i * g->PS + (y + 1) * W + 1, src + ((size_t)i * n + y) * n, n);
-}
-
-/* The first n columns of each of the c W-wide planes of acc (stride NQ) into n x n planes. */
-static void unpad_planes(const geom *g, const float *acc, int c, float *dst) {
-    const int n = g->n;
-    for (int i = 0; i < c; i++)
-        for (int y = 0; y < n; y++)
-            copy_row(dst + ((size_t)i * n + y) * n, acc + (size_t)i * g->NQ + y * g->W, n);
+            memcpy(dst + (size_t)i * g->PS + (y + 1) * W + 1, src + ((size_t)i * n + y) * n, sizeof(float) * n);
 }
 
 /* The (ky, kx) offsets of a 3x3 correlation: "shift" reads the cell at (y+ky-1, x+kx-1) (a
@@ -200,7 +172,7 @@ int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, 
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
     float *wt = malloc(sizeof(float) * A * 144);
-    float *pad = pad_alloc(4 * g.PS);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
     if (!wt || !pad || !acc) { free(wt); free(pad); free(acc); return -1; }
     filter_weights(K, A, wt);
@@ -220,7 +192,9 @@ int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, 
                 const int64_t a = act[(size_t)b * L + t];
                 pad_planes(&g, cur, 4, pad);
                 conv_gather(&g, pad, 4, wt + (size_t)a * 144, 4, off, acc);
-                unpad_planes(&g, acc, 4, pr);
+                for (int c = 0; c < 4; c++)
+                    for (int y = 0; y < n; y++)
+                        memcpy(pr + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
             }
             for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
             const float total = dot_or_sum(nxt, NULL, S);
@@ -253,6 +227,7 @@ static void correct_backward(int S, const float *gb, const float *nxt, float d, 
  * not wanted), gb[θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] gp[θ'](y+ky-1, x+kx-1). */
 static void predict_backward(const geom *g, const float *gp, const float *bt, const float *Ka, v16 *gKa,
                              float *gb, float *padg, float *padb, float *acc, const int *off_shift) {
+    const int n = g->n;
     pad_planes(g, gp, 4, padg);
     if (gKa) {
         pad_planes(g, bt, 4, padb);
@@ -260,7 +235,9 @@ static void predict_backward(const geom *g, const float *gp, const float *bt, co
     }
     if (gb) {
         conv_gather(g, padg, 4, Ka, 4, off_shift, acc);
-        unpad_planes(g, acc, 4, gb);
+        for (int c = 0; c < 4; c++)
+            for (int y = 0; y < n; y++)
+                memcpy(gb + (c * n + y) * n, acc + (size_t)c * g->NQ + y * g->W, sizeof(float) * n);
     }
 }
 
@@ -275,8 +252,8 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
     const int S = 4 * n * n;
     float *gb = malloc(sizeof(float) * S);
     float *gp = malloc(sizeof(float) * S);
-    float *padg = pad_alloc(4 * g.PS);
-    float *padb = pad_alloc(4 * g.PS);
+    float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
     v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
     if (!gb || !gp || !padg || !padb || !acc || (gK && !gKv)) {
@@ -329,7 +306,7 @@ int dan_hfq_forward(int B, int T, int n, int A, const float *b0, const float *K,
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
     float *wt = malloc(sizeof(float) * A * 144);
-    float *pad = pad_alloc(4 * g.PS);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
     if (!wt || !pad || !acc) { free(wt); free(pad); free(acc); return -1; }
     filter_weights(K, A, wt);
@@ -353,7 +330,9 @@ int dan_hfq_forward(int B, int T, int n, int A, const float *b0, const float *K,
             } else {
                 pad_planes(&g, cur, 4, pad);
                 conv_gather(&g, pad, 4, wt + (size_t)act[bt] * 144, 4, off, acc);
-                unpad_planes(&g, acc, 4, pr);
+                for (int c = 0; c < 4; c++)
+                    for (int y = 0; y < n; y++)
+                        memcpy(pr + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
             }
             for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
             const float total = dot_or_sum(nxt, NULL, S);
@@ -384,8 +363,8 @@ int dan_hfq_backward(int B, int T, int n, int A, int cut, const float *K, const 
     const int S = 4 * n * n;
     float *gb = malloc(sizeof(float) * S);
     float *gp = malloc(sizeof(float) * S);
-    float *padg = pad_alloc(4 * g.PS);
-    float *padb = pad_alloc(4 * g.PS);
+    float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
+    float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
     v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
     if (!gb || !gp || !padg || !padb || !acc || (gK && !gKv)) {
@@ -526,7 +505,7 @@ int dan_vi_forward(int U, int S, int n, int A, /* A must be 4 */ const float *R,
     const geom g = mkgeom(n);
     const int C = n * n, P4 = 4 * C, PA = A * P4;
     float *wt = malloc(sizeof(float) * (size_t)A * 144);
-    float *pad = pad_alloc(4 * g.PS);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *E = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * g.NQ);
     float *V = malloc(sizeof(float) * P4);
     if (!wt || !pad || !E || !V) { free(wt); free(pad); free(E); free(V); return -1; }
@@ -567,14 +546,15 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
     const geom g = mkgeom(n);
     const int C = n * n, P4 = 4 * C, PA = A * P4;
     float *wt = malloc(sizeof(float) * (size_t)A * 144);
-    float *padE = pad_alloc((size_t)A * 4 * g.PS);
-    float *padV = pad_alloc(4 * g.PS);
+    float *padE = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * g.PS);
+    float *padV = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *gV = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
     float *gq = malloc(sizeof(float) * PA);
+    float *gE = malloc(sizeof(float) * PA);
     float *gv = malloc(sizeof(float) * P4);
     v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
-    if (!wt || !padE || !padV || !gV || !gq || !gv || (gK && !gKv)) {
-        free(wt); free(padE); free(padV); free(gV); free(gq); free(gv); free(gKv);
+    if (!wt || !padE || !padV || !gV || !gq || !gE || !gv || (gK && !gKv)) {
+        free(wt); free(padE); free(padV); free(gV); free(gq); free(gE); free(gv); free(gKv);
         return -1;
     }
     /* [θ'][a·4+θ][k] = K[a][θ][θ'][k] */
@@ -592,12 +572,11 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
         memcpy(gRu, gq, sizeof(float) * PA);
         for (int h = S - 1; h >= 0; h--) {
             const float *Vh = Vs + ((size_t)u * S + h) * P4, *Dh = Ds + ((size_t)u * S + h) * PA;
-            for (int c = 0; c < A * 4; c++) { /* gE = γ live g, straight into padE's interiors */
-                const float *lc = lv + (size_t)(c % 4) * C, *gc = gq + (size_t)c * C;
-                float *pe = padE + (size_t)c * g.PS + g.W + 1;
-                for (int y = 0; y < n; y++)
-                    for (int x = 0; x < n; x++) pe[y * g.W + x] = gc[y * n + x] * (gamma * lc[y * n + x]);
+            for (int c = 0; c < A * 4; c++) {
+                const float *lc = lv + (size_t)(c % 4) * C;
+                for (int i = 0; i < C; i++) gE[(size_t)c * C + i] = gq[(size_t)c * C + i] * (gamma * lc[i]);
             }
+            pad_planes(&g, gE, A * 4, padE);
             if (gK) {
                 pad_planes(&g, Vh, 4, padV);
                 weight_grad(&g, padE + g.W + 1, g.PS, A * 4, padV, 4, off_shift, gKv);
@@ -624,6 +603,7 @@ int dan_vi_backward(int U, int S, int n, int A, const float *K, const float *liv
     if (gK) flush_grad(gKv, A * 144, gK);
     free(gKv);
     free(gq);
+    free(gE);
     free(gv);
     return 0;
 }
@@ -649,7 +629,7 @@ int dan_vi_het_forward(int U, int S, int n, const float *R, const float *K, cons
     const geom g = mkgeom(n);
     const int A = 4, C = n * n, P4 = 4 * C, PA = A * P4, NQ = g.NQ;
     float *KW = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * 36 * NQ);
-    float *pad = pad_alloc(4 * g.PS);
+    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *E = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * NQ);
     float *V = malloc(sizeof(float) * P4);
     if (!KW || !pad || !E || !V) { free(KW); free(pad); free(E); free(V); return -1; }
@@ -705,7 +685,7 @@ int dan_vi_het_backward(int U, int S, int n, const float *K, const float *live, 
     float *gKW = gK ? aligned_alloc(64, sizeof(float) * (size_t)A * 4 * 36 * NQ) : NULL;
     float *gEW = aligned_alloc(64, sizeof(float) * (size_t)A * 4 * NQ);
     float *Mp = aligned_alloc(64, sizeof(float) * 36 * g.PS);
-    float *padV = pad_alloc(4 * g.PS);
+    float *padV = aligned_alloc(64, sizeof(float) * 4 * g.PS);
     float *gV = aligned_alloc(64, sizeof(float) * 4 * NQ);
     float *gq = malloc(sizeof(float) * PA);
     float *gv = malloc(sizeof(float) * P4);
