@@ -22,6 +22,9 @@ Two update schedules (``update``):
 
 Rows run longest first and each segment computes only the trajectories still running
 (``longest_first``, ``DANState.head``): the same loss and gradient, about a third of the work.
+Under ``trajectory``, a row with a fused whole-batch path (``DAN.trajectory_values``: B4's filter
+and QMDP read-out in one C call) takes it instead of the segment loop, in training and in
+validation: the same loss and gradient (tested against the loop).
 """
 
 from __future__ import annotations

@@ -209,6 +209,32 @@ int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, 
     return 0;
 }
 
+/* The scratch of a filter backward: gradient planes gb, gp (S floats), padded planes padg, padb,
+ * the convolution's output acc, and (want_gK) the kernels' gradient lanes gKv, zeroed. */
+typedef struct {
+    float *gb, *gp, *padg, *padb, *acc;
+    v16 *gKv;
+} hf_scratch;
+
+static void hf_scratch_free(hf_scratch *w) {
+    free(w->gb); free(w->gp); free(w->padg); free(w->padb); free(w->acc); free(w->gKv);
+}
+
+static int hf_scratch_alloc(hf_scratch *w, const geom *g, int A, int want_gK) {
+    const int S = 4 * g->n * g->n;
+    w->gb = malloc(sizeof(float) * S);
+    w->gp = malloc(sizeof(float) * S);
+    w->padg = aligned_alloc(64, sizeof(float) * 4 * g->PS);
+    w->padb = aligned_alloc(64, sizeof(float) * 4 * g->PS);
+    w->acc = aligned_alloc(64, sizeof(float) * 4 * g->NQ);
+    w->gKv = want_gK ? zero_vectors(A * 144) : NULL;
+    if (!w->gb || !w->gp || !w->padg || !w->padb || !w->acc || (want_gK && !w->gKv)) {
+        hf_scratch_free(w);
+        return -1;
+    }
+    return 0;
+}
+
 /* One filter step's backward through the normalisation and the correction: from gb = d/d b_{t+1}
  * (b_{t+1} = nxt = prior * z / d), gu = (gb - <gb, nxt>) / d; gz = gu * prior (written, or added
  * into when add; NULL: not wanted); gp = gu * z, the gradient of the prior. */
@@ -250,16 +276,10 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
                     const float *gout, float *gb0, float *gZ, double *gK) {
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
-    float *gb = malloc(sizeof(float) * S);
-    float *gp = malloc(sizeof(float) * S);
-    float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
-    float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
-    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
-    v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
-    if (!gb || !gp || !padg || !padb || !acc || (gK && !gKv)) {
-        free(gb); free(gp); free(padg); free(padb); free(acc); free(gKv);
-        return -1;
-    }
+    hf_scratch w;
+    if (hf_scratch_alloc(&w, &g, A, gK != NULL)) return -1;
+    float *gb = w.gb, *gp = w.gp, *padg = w.padg, *padb = w.padb, *acc = w.acc;
+    v16 *gKv = w.gKv;
     int off_shift[9];
     offsets(&g, 0, off_shift);
     for (int b = 0; b < B; b++) {
@@ -281,12 +301,7 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
         if (gb0) memcpy(gb0 + (size_t)b * S, gb, sizeof(float) * S);
     }
     if (gK) flush_grad(gKv, A * 144, gK);
-    free(gKv);
-    free(gb);
-    free(gp);
-    free(padg);
-    free(padb);
-    free(acc);
+    hf_scratch_free(&w);
     return 0;
 }
 
@@ -361,16 +376,10 @@ int dan_hfq_backward(int B, int T, int n, int A, int cut, const float *K, const 
                      const float *gv, float *gP, float *gQ, double *gK) {
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
-    float *gb = malloc(sizeof(float) * S);
-    float *gp = malloc(sizeof(float) * S);
-    float *padg = aligned_alloc(64, sizeof(float) * 4 * g.PS);
-    float *padb = aligned_alloc(64, sizeof(float) * 4 * g.PS);
-    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
-    v16 *gKv = gK ? zero_vectors(A * 144) : NULL;
-    if (!gb || !gp || !padg || !padb || !acc || (gK && !gKv)) {
-        free(gb); free(gp); free(padg); free(padb); free(acc); free(gKv);
-        return -1;
-    }
+    hf_scratch w;
+    if (hf_scratch_alloc(&w, &g, A, gK != NULL)) return -1;
+    float *gb = w.gb, *gp = w.gp, *padg = w.padg, *padb = w.padb, *acc = w.acc;
+    v16 *gKv = w.gKv;
     int off_shift[9];
     offsets(&g, 0, off_shift);
     for (int b = 0; b < B; b++) {
@@ -401,12 +410,7 @@ int dan_hfq_backward(int B, int T, int n, int A, int cut, const float *K, const 
         }
     }
     if (gK) flush_grad(gKv, A * 144, gK);
-    free(gKv);
-    free(gb);
-    free(gp);
-    free(padg);
-    free(padb);
-    free(acc);
+    hf_scratch_free(&w);
     return 0;
 }
 
