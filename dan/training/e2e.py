@@ -104,9 +104,9 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist
         loss_sum, n, ok = imitation(values, batch, w)
         return loss_sum, int(n), int(ok)
 
-    use_fused = cfg.update == "trajectory" and getattr(net, "trajectory_values", None) is not None
+    # run_schedule calls ``fused`` under the trajectory schedule only
     return run_schedule(net, rollout, len(segs), n_all, None, opt, params, cfg, dist, call,
-                        fused if use_fused else None)
+                        fused if getattr(net, "trajectory_values", None) is not None else None)
 
 
 def run_schedule(net, rollout, n_segs: int, n_all: list[float], state, opt, params, cfg, dist: Dist, call,

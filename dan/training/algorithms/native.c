@@ -76,6 +76,14 @@ static void pad_planes(const geom *g, const float *src, int c, float *dst) {
             memcpy(dst + (size_t)i * g->PS + (y + 1) * W + 1, src + ((size_t)i * n + y) * n, sizeof(float) * n);
 }
 
+/* The first n columns of the c W-wide planes of acc (stride NQ: conv_gather's output) as n x n planes. */
+static void unpad_planes(const geom *g, const float *acc, int c, float *dst) {
+    const int n = g->n;
+    for (int i = 0; i < c; i++)
+        for (int y = 0; y < n; y++)
+            memcpy(dst + ((size_t)i * n + y) * n, acc + (size_t)i * g->NQ + y * g->W, sizeof(float) * n);
+}
+
 /* The (ky, kx) offsets of a 3x3 correlation: "shift" reads the cell at (y+ky-1, x+kx-1) (a
  * convolution with padding 1), "flip" the one at (y-ky+1, x-kx+1) (its transpose). */
 static void offsets(const geom *g, int flip, int *off) {
@@ -167,45 +175,66 @@ static void filter_weights(const float *K, int A, float *wt) {
                     wt[(((size_t)a * 4 + t2) * 4 + t) * 9 + k] = K[(((size_t)a * 4 + t) * 4 + t2) * 9 + k];
 }
 
+/* The scratch of a filter forward: the transposed kernels wt (filter_weights), a padded belief,
+ * the convolution's output, and the prediction's offsets. */
+typedef struct {
+    float *wt, *pad, *acc;
+    int off[9];
+} hf_fwd;
+
+static void hf_fwd_free(hf_fwd *w) {
+    free(w->wt); free(w->pad); free(w->acc);
+}
+
+static int hf_fwd_alloc(hf_fwd *w, const geom *g, const float *K, int A) {
+    w->wt = malloc(sizeof(float) * A * 144);
+    w->pad = aligned_alloc(64, sizeof(float) * 4 * g->PS);
+    w->acc = aligned_alloc(64, sizeof(float) * 4 * g->NQ);
+    if (!w->wt || !w->pad || !w->acc) {
+        hf_fwd_free(w);
+        return -1;
+    }
+    filter_weights(K, A, w->wt);
+    offsets(g, 1, w->off);
+    return 0;
+}
+
+/* One filter step: pr = cur (a < 0: no prediction, the robot observes first) or the prediction of
+ * cur with action a's kernel; nxt = pr * z / d with d = sum(pr * z), or +inf where that is below
+ * tiny (a vanished belief becomes 0). Returns d. */
+static float filter_step(const geom *g, hf_fwd *w, const float *cur, int64_t a, const float *z, float tiny,
+                         float *pr, float *nxt) {
+    const int S = 4 * g->n * g->n;
+    if (a < 0) {
+        memcpy(pr, cur, sizeof(float) * S);
+    } else {
+        pad_planes(g, cur, 4, w->pad);
+        conv_gather(g, w->pad, 4, w->wt + (size_t)a * 144, 4, w->off, w->acc);
+        unpad_planes(g, w->acc, 4, pr);
+    }
+    for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
+    const float total = dot_or_sum(nxt, NULL, S);
+    const float d = total >= tiny ? total : INFINITY;
+    for (int i = 0; i < S; i++) nxt[i] /= d;
+    return d;
+}
+
 int dan_hf_forward(int B, int L, int n, int A, const float *b0, const float *K, const float *Z,
                    const int64_t *act, const uint8_t *skip0, float tiny, float *bel, float *prior, float *dens) {
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
-    float *wt = malloc(sizeof(float) * A * 144);
-    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
-    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
-    if (!wt || !pad || !acc) { free(wt); free(pad); free(acc); return -1; }
-    filter_weights(K, A, wt);
-    int off[9];
-    offsets(&g, 1, off);
+    hf_fwd w;
+    if (hf_fwd_alloc(&w, &g, K, A)) return -1;
     for (int b = 0; b < B; b++) {
         float *bb = bel + (size_t)b * (L + 1) * S;
         memcpy(bb, b0 + (size_t)b * S, sizeof(float) * S);
         for (int t = 0; t < L; t++) {
-            float *pr = prior + ((size_t)b * L + t) * S;
-            const float *z = Z + ((size_t)b * L + t) * S;
-            const float *cur = bb + (size_t)t * S;
-            float *nxt = bb + (size_t)(t + 1) * S;
-            if (t == 0 && skip0[b]) {
-                memcpy(pr, cur, sizeof(float) * S);
-            } else {
-                const int64_t a = act[(size_t)b * L + t];
-                pad_planes(&g, cur, 4, pad);
-                conv_gather(&g, pad, 4, wt + (size_t)a * 144, 4, off, acc);
-                for (int c = 0; c < 4; c++)
-                    for (int y = 0; y < n; y++)
-                        memcpy(pr + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
-            }
-            for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
-            const float total = dot_or_sum(nxt, NULL, S);
-            const float d = total >= tiny ? total : INFINITY;
-            dens[(size_t)b * L + t] = d;
-            for (int i = 0; i < S; i++) nxt[i] /= d;
+            const size_t bt = (size_t)b * L + t;
+            dens[bt] = filter_step(&g, &w, bb + (size_t)t * S, t == 0 && skip0[b] ? -1 : act[bt], Z + bt * S, tiny,
+                                   prior + bt * S, bb + (size_t)(t + 1) * S);
         }
     }
-    free(wt);
-    free(pad);
-    free(acc);
+    hf_fwd_free(&w);
     return 0;
 }
 
@@ -253,7 +282,6 @@ static void correct_backward(int S, const float *gb, const float *nxt, float d, 
  * not wanted), gb[θ](y, x) = sum_{θ', k} K[a][θ][θ'][k] gp[θ'](y+ky-1, x+kx-1). */
 static void predict_backward(const geom *g, const float *gp, const float *bt, const float *Ka, v16 *gKa,
                              float *gb, float *padg, float *padb, float *acc, const int *off_shift) {
-    const int n = g->n;
     pad_planes(g, gp, 4, padg);
     if (gKa) {
         pad_planes(g, bt, 4, padb);
@@ -261,9 +289,7 @@ static void predict_backward(const geom *g, const float *gp, const float *bt, co
     }
     if (gb) {
         conv_gather(g, padg, 4, Ka, 4, off_shift, acc);
-        for (int c = 0; c < 4; c++)
-            for (int y = 0; y < n; y++)
-                memcpy(gb + (c * n + y) * n, acc + (size_t)c * g->NQ + y * g->W, sizeof(float) * n);
+        unpad_planes(g, acc, 4, gb);
     }
 }
 
@@ -307,7 +333,7 @@ int dan_hf_backward(int B, int L, int n, int A, const float *K, const float *Z, 
 
 /* ---------------------------------------------------------------------------------------------
  * Whole trajectories of the homogeneous filter with the QMDP read-out (fused.py's
- * _HfQmdpTrajectories): what one update of the "trajectory" schedule computes segment by segment
+ * _HfQmdp): what one update of the "trajectory" schedule computes segment by segment
  * (hf_rollout, then qmdp over each row's Q), in one call. Per row b and step t < len[b]: the
  * prior is b0 at t = 0 (the robot observes before it acts), else the prediction of b_t with
  * K[act[b, t]]; b_{t+1} = prior * Z / dens with Z = P[zidx[b, t]] (the plane of the observation
@@ -320,13 +346,8 @@ int dan_hfq_forward(int B, int T, int n, int A, const float *b0, const float *K,
                     float *values) {
     const geom g = mkgeom(n);
     const int S = 4 * n * n;
-    float *wt = malloc(sizeof(float) * A * 144);
-    float *pad = aligned_alloc(64, sizeof(float) * 4 * g.PS);
-    float *acc = aligned_alloc(64, sizeof(float) * 4 * g.NQ);
-    if (!wt || !pad || !acc) { free(wt); free(pad); free(acc); return -1; }
-    filter_weights(K, A, wt);
-    int off[9];
-    offsets(&g, 1, off);
+    hf_fwd w;
+    if (hf_fwd_alloc(&w, &g, K, A)) return -1;
     memset(values, 0, sizeof(float) * (size_t)B * T * A);
     for (int b = 0; b < B; b++) {
         const size_t row = keep ? (size_t)b : 0;
@@ -340,26 +361,11 @@ int dan_hfq_forward(int B, int T, int n, int A, const float *b0, const float *K,
             float *pr = keep ? pb + (size_t)t * S : pb;
             const float *z = P + (size_t)zidx[bt] * S, *cur = bb + (size_t)(keep ? t : t & 1) * S;
             float *nxt = bb + (size_t)(keep ? t + 1 : (t + 1) & 1) * S;
-            if (t == 0) {
-                memcpy(pr, cur, sizeof(float) * S);
-            } else {
-                pad_planes(&g, cur, 4, pad);
-                conv_gather(&g, pad, 4, wt + (size_t)act[bt] * 144, 4, off, acc);
-                for (int c = 0; c < 4; c++)
-                    for (int y = 0; y < n; y++)
-                        memcpy(pr + (c * n + y) * n, acc + (size_t)c * g.NQ + y * g.W, sizeof(float) * n);
-            }
-            for (int i = 0; i < S; i++) nxt[i] = pr[i] * z[i];
-            const float total = dot_or_sum(nxt, NULL, S);
-            const float d = total >= tiny ? total : INFINITY;
-            dens[bt] = d;
-            for (int i = 0; i < S; i++) nxt[i] /= d;
+            dens[bt] = filter_step(&g, &w, cur, t == 0 ? -1 : act[bt], z, tiny, pr, nxt);
             for (int a = 0; a < A; a++) values[bt * A + a] = dot_or_sum(nxt, Qb + (size_t)a * S, S);
         }
     }
-    free(wt);
-    free(pad);
-    free(acc);
+    hf_fwd_free(&w);
     return 0;
 }
 
