@@ -74,7 +74,7 @@ import sys, torch
 from pathlib import Path
 from dan.training.config import TrainConfig
 from dan.training.train import train
-train(TrainConfig(arch="B4", regime="e2e", data=Path(sys.argv[1]), out=Path(sys.argv[2]), max_epochs=2,
+train(TrainConfig(arch="B4", regime="e2e", data=Path(sys.argv[1]), out=Path(sys.argv[2]), max_epochs=3,
                   epoch_batches=2, batch_size=10, progress=False, update="segment", resume=sys.argv[3] == "1"))
 """
 
@@ -93,22 +93,23 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(toy_noimg_dataset, tmp_p
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     p = _run(toy_noimg_dataset, ref)
     q = _run(toy_noimg_dataset, cut)
-    # Kill the second run mid-way: after stage 1 (two epochs), inside stage 2's first epoch.
+    # Kill the second run mid-way: once stage 1 (three epochs) is on disk, i.e. inside stage 2's first
+    # epoch. Poll often and kill at once: a toy epoch takes ~0.1-0.4 s, and a later kill (the old 0.5 s
+    # wait) could land after the last epoch on a fast machine.
     deadline = time.time() + 600
     while time.time() < deadline and q.poll() is None:
-        if (cut / "metrics.csv").is_file() and len(read_metrics(cut)) >= 2:
-            time.sleep(0.5)
+        if (cut / "metrics.csv").is_file() and len(read_metrics(cut)) >= 3:
             break
-        time.sleep(0.2)
+        time.sleep(0.01)
     assert q.poll() is None, "the run ended before it could be killed; make it longer"
     q.send_signal(signal.SIGKILL)
     q.wait()
     killed_at = len(read_metrics(cut))
-    assert 2 <= killed_at < 4
+    assert 3 <= killed_at < 6, killed_at
     assert p.wait() == 0, p.stderr.read().decode()[-2000:]
     r = _run(toy_noimg_dataset, cut, resume=True)
     assert r.wait() == 0, r.stderr.read().decode()[-2000:]
-    assert _rows(ref) == _rows(cut) and len(_rows(ref)) == 4
+    assert _rows(ref) == _rows(cut) and len(_rows(ref)) == 6
     a, b = (load_checkpoint(d / "best.pt", arch="B4")["model"] for d in (ref, cut))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert "resume B4" in (cut / "train.log").read_text()
