@@ -33,6 +33,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -159,9 +160,33 @@ def _solver_at(rev: str):
     return mod.solve_pomdp
 
 
-def _sarsop(path: Path, seconds: float) -> dict | None:
-    """SARSOP's bounds at b0 after ``seconds`` if a ``pomdpsol`` binary is on PATH (never shipped
-    with danctl). Reads the last row of its progress table (time, trials, backups, LB, UB, ...)."""
+def sarsop_rows(text: str) -> np.ndarray:
+    """The rows of pomdpsol's progress table (Time, #Trial, #Backup, LBound, UBound, Precision,
+    #Alphas, #Beliefs) as an (n, 8) array; Time is its CPU clock (``std::clock``) since start."""
+    rows = []
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) != 8:
+            continue
+        try:
+            rows.append([float(x) for x in parts])
+        except ValueError:
+            continue
+    return np.array(rows, dtype=float).reshape(-1, 8)
+
+
+def sarsop_bounds_at(rows: np.ndarray, mark: float) -> tuple[float, float]:
+    """SARSOP's (lower, upper) at b0 as its table stood after ``mark`` CPU seconds: the last row
+    printed at or before the mark (it prints one every ~50 backups), else its first."""
+    k = max(int(np.searchsorted(rows[:, 0], mark, side="right")) - 1, 0)
+    return float(rows[k, 3]), float(rows[k, 4])
+
+
+def _sarsop(path: Path, seconds: float, marks: list[float]) -> dict | None:
+    """SARSOP's bounds at b0 after each of ``marks`` CPU seconds (one run of ``seconds``) if a
+    ``pomdpsol`` binary is on PATH (never shipped with danctl; README, Performance, says how to
+    build one for this comparison). Single-threaded by construction; its time limit and table
+    count CPU seconds, as ours do here."""
     import shutil
     import subprocess
     import tempfile
@@ -174,16 +199,13 @@ def _sarsop(path: Path, seconds: float) -> dict | None:
         r = subprocess.run([exe, str(path), "--timeout", str(seconds), "--precision", "1e-3", "-o",
                             str(Path(tmp) / "out.policy")], capture_output=True, text=True, timeout=seconds * 3 + 60)
         wall = time.perf_counter() - t0
-    rows = []
-    for line in r.stdout.splitlines():
-        parts = line.replace("|", " ").split()
-        try:
-            nums = [float(x) for x in parts]
-        except ValueError:
-            continue
-        if len(nums) >= 6:
-            rows.append(nums)
-    return {"lower": rows[-1][3], "upper": rows[-1][4], "cpu_s": rows[-1][0], "wall_s": wall} if rows else None
+    rows = sarsop_rows(r.stdout)
+    err = next((ln.strip() for ln in r.stdout.splitlines() + r.stderr.splitlines() if "ERROR" in ln), None)
+    if err is not None or r.returncode != 0 or not len(rows):
+        return {"error": err or f"exit {r.returncode}", "wall_s": wall}
+    return {"at": [sarsop_bounds_at(rows, x) for x in marks], "final": [rows[-1, 3], rows[-1, 4]],
+            "cpu_s": rows[-1, 0], "wall_s": wall, "trials": int(rows[-1, 1]), "backups": int(rows[-1, 2]),
+            "alphas": int(rows[-1, 6]), "beliefs": int(rows[-1, 7])}
 
 
 CLASSIC = Path(__file__).resolve().parents[1] / "tests" / "data" / "pomdp"
@@ -266,7 +288,16 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
                 o = old_solve(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=x, epsilon=1e-3)
                 rec["old"]["at"].append((o.lower_bound, o.upper_bound))
                 rec["old"].setdefault("cpu_s", []).append(time.process_time() - c0)
-        sar = _sarsop(path, limit) if path is not None else None
+        sar = _sarsop(path, limit, marks) if path is not None else None
+        if sar is not None and "error" in sar:
+            # SARSOP stops on rows it does not renormalise (4x4.95's start sums to 1.000005: "min_ratio > 1
+            # in upperBoundInternal"); give it the model as we read it, renormalised, and say so.
+            from dan.expert.pomdp_io import write_pomdp
+
+            with tempfile.TemporaryDirectory() as tmp:
+                write_pomdp(Path(tmp) / "renormalised.pomdp", m)
+                sar = {**(_sarsop(Path(tmp) / "renormalised.pomdp", limit, marks) or {}),
+                       "input": f"renormalised copy; on the file itself: {sar['error']}"}
         rec["sarsop"] = sar if sar is not None else "skipped: no pomdpsol on PATH"
         if nav:
             i, kind = int(name.split("/")[1].split()[0]), name.split()[-1]
@@ -289,10 +320,13 @@ def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = Tru
 
 def _classic_row(name: str, rec: dict) -> str:
     def fmt(pairs):
-        return " · ".join(f"{lo:.3f} / {hi:.3f}" for lo, hi in pairs)
+        return " · ".join(f"{lo:.4f} / {hi:.4f}" for lo, hi in pairs)
 
     old = fmt(rec["old"]["at"]) if "old" in rec else "-"
-    sar = rec["sarsop"] if isinstance(rec["sarsop"], str) else f"{rec['sarsop']['lower']:.3f} / {rec['sarsop']['upper']:.3f}"
+    sar = rec["sarsop"]
+    if not isinstance(sar, str):
+        sar = fmt(sar["at"]) if "at" in sar else f"failed: {sar.get('error')}"
+        sar += f" ({rec['sarsop']['input']})" if "input" in rec["sarsop"] else ""
     extra = ""
     if "nav" in rec:
         n = rec["nav"]

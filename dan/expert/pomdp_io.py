@@ -388,7 +388,9 @@ def write_pomdp(path: str | Path, model: PomdpModel, comment: str = "") -> None:
     O = model.Z.shape[2]
     lines = [f"# {c}" for c in comment.splitlines()] if comment else []
     def decl(names: tuple[str, ...], n: int) -> str:
-        return " ".join(names) if len(names) == n else str(n)
+        # A file that declared a count reads back with names "0", "1", ...: those are numbers, not
+        # Cassandra identifiers (other readers, e.g. SARSOP's, refuse "states: 0 1 2"), so write the count.
+        return " ".join(names) if len(names) == n and all(_NAME.fullmatch(x) for x in names) else str(n)
 
     lines += [f"discount: {model.gamma!r}", "values: reward", f"states: {decl(model.states, S)}",
               f"actions: {decl(model.actions, A)}", f"observations: {decl(model.observations, O)}",

@@ -3,6 +3,7 @@ item 11) and a property-based fuzz test (a valid model or one DanError line, bou
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import tracemalloc
 from pathlib import Path
@@ -27,6 +28,7 @@ def shared_pomdp() -> Path | None:
 
 
 SHARED = shared_pomdp()
+CLASSIC = Path(__file__).resolve().parents[1] / "data" / "pomdp"
 needs_shared = pytest.mark.skipif(SHARED is None, reason="the classic files (shared/pomdp beside the repo) are absent")
 
 # Tiger, written here from its definition (Kaelbling, Littman & Cassandra 1998) in the format's
@@ -100,6 +102,21 @@ def test_write_read_round_trip_is_exact(tmp_path):
         for f in ("T", "Z", "R", "b0"):
             np.testing.assert_array_equal(getattr(back, f), getattr(model, f))
         assert back.gamma == model.gamma
+
+
+def test_a_file_that_declared_counts_writes_counts_back(tmp_path):
+    """Read from ``states: 16`` the names are "0".."15": numbers, not identifiers. Writing them as
+    names ("states: 0 1 2 ...") gave a file other readers refuse (SARSOP: "Bad number of states"), so
+    the writer declares the count; real names are still written as names."""
+    m = read_pomdp(CLASSIC / "4x4.95.pomdp")
+    write_pomdp(tmp_path / "x.pomdp", m)
+    head = (tmp_path / "x.pomdp").read_text().splitlines()
+    assert "states: 16" in head and "actions: N0 S0 E0 W0" in head and "observations: nothing goal" in head
+    back = read_pomdp(tmp_path / "x.pomdp")
+    np.testing.assert_array_equal(back.T, m.T)
+    named = dataclasses.replace(tiger(), actions=("listen", "open-left", "open-right"))
+    write_pomdp(tmp_path / "t.pomdp", named)
+    assert "actions: listen open-left open-right" in (tmp_path / "t.pomdp").read_text().splitlines()
 
 
 @needs_shared
