@@ -43,6 +43,7 @@ one line per claim and tests assert the claims on that data.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -105,6 +106,17 @@ def mdp_true_model() -> tuple[Tensor, Tensor, Tensor]:
     terminal = torch.zeros(9, dtype=torch.bool)
     terminal[MDP_APPLE] = True
     return T, r, terminal
+
+
+def _fit(loss_fn: Callable[[], Tensor], opt: torch.optim.Optimizer, steps: int) -> float:
+    """``steps`` optimizer steps on ``loss_fn``; the loss after them."""
+    for _ in range(steps):
+        loss = loss_fn()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return float(loss_fn())
 
 
 def _arrival_reward(T: Tensor, r: Tensor) -> Tensor:
@@ -180,13 +192,8 @@ def puddle_mdp(seed: int = 0, steps: int = 300, lr: float = 0.05) -> PuddleMDPRe
         T0 = T_true
         loss_start = float(F.cross_entropy(value_iteration_tabular(R_true, T0, terminal, MDP_H, GAMMA, "softmax",
                                                                    MDP_SOFTMAX_TEMPERATURE)[demo_s], demo_a))
-    for _ in range(steps):
-        loss = loss_fn()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    loss_end = _fit(loss_fn, opt, steps)
     with torch.no_grad():
-        loss_end = float(loss_fn())
         T = logits.softmax(-1)
         Q = value_iteration_tabular(_arrival_reward(T, r), T, terminal, MDP_H, GAMMA, "softmax",
                                     MDP_SOFTMAX_TEMPERATURE)
@@ -368,13 +375,8 @@ def puddle_pomdp(seed: int = 0, demos: int = 200, episodes: int = 2000, steps: i
 
     with torch.no_grad():
         loss_start = float(loss_fn())
-    for _ in range(steps):
-        loss = loss_fn()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    loss_end = _fit(loss_fn, opt, steps)
     with torch.no_grad():
-        loss_end = float(loss_fn())
         p_fail = torch.sigmoid(fail_logit)
         T, R = pomdp_model(p_fail, r)
         dan_actions, dan_pA = ml_planner_actions(T, R)

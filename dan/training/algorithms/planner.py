@@ -33,6 +33,7 @@ from torch import Tensor
 
 from dan.sim import GAMMA
 from dan.training.algorithms import native
+from dan.training.algorithms.tabular import check_vi_args, iterate_q
 
 SOFTMAX_TEMPERATURE = 0.1
 VI_TOL = 1e-4          # H=None ("to convergence"): stop when max |V_h - V_{h-1}| < VI_TOL ...
@@ -84,37 +85,21 @@ def value_iteration(R: Tensor, K: Tensor, terminal: Tensor, H: int | None, gamma
     back-propagate by hand (:class:`_ValueIteration`): the same values and gradients as
     :func:`value_iteration_reference` (tested), with one weight-gradient op for all sweeps
     instead of one per sweep."""
-    _check(H, backup, temperature)
+    check_vi_args(H, backup, temperature)
     if K.ndim == 6:
         return value_iteration_reference(R, K, terminal, H, gamma, backup, temperature)
     return _ValueIteration.apply(R, K, (~terminal).to(R.dtype), H, gamma, backup, temperature)
-
-
-def _check(H, backup, temperature) -> None:
-    if H is not None and H < 1:
-        raise ValueError(f"H must be >= 1, got {H}")
-    if backup not in ("max", "softmax"):
-        raise ValueError(f"unknown backup {backup!r}; choose max or softmax")
-    if backup == "softmax" and not temperature > 0:
-        raise ValueError(f"softmax temperature must be > 0, got {temperature}")
 
 
 def value_iteration_reference(R: Tensor, K: Tensor, terminal: Tensor, H: int | None, gamma: float = GAMMA,
                               backup: Backup = "max", temperature: float = SOFTMAX_TEMPERATURE) -> Tensor:
     """:func:`value_iteration` written plainly (autograd through every sweep): the reference
     the fast form is tested against, and the naive form the benchmark times."""
-    _check(H, backup, temperature)
+    check_vi_args(H, backup, temperature)
     live = (~terminal).to(R.dtype)                                   # (B, 4, n, n)
     glive = gamma * live.unsqueeze(1)                                # γ folded into the mask
-    Q, V_old = R, None
-    for _ in range((H if H is not None else VI_MAX_SWEEPS) - 1):
-        V = backup_values(Q, backup, temperature) * live
-        if H is None:
-            if V_old is not None and (V - V_old).abs().max() < VI_TOL:
-                break
-            V_old = V.detach()
-        Q = R + glive * expected_next(V, K)
-    return Q
+    return iterate_q(R, live, glive, H, lambda Q: backup_values(Q, backup, temperature),
+                     lambda V: expected_next(V, K), VI_TOL, VI_MAX_SWEEPS)
 
 
 def _shifts(V: Tensor) -> Tensor:

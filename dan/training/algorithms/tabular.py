@@ -19,7 +19,7 @@ Boltzmann average V = Σ_a softmax(Q/τ)_a Q_a (never above the max, → max as 
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Callable, Literal
 
 import torch
 from torch import Tensor
@@ -53,24 +53,38 @@ def value_iteration_tabular(R: Tensor, T: Tensor, terminal: Tensor | None, H: in
     two sweeps differ by less than ``VI_TOL`` everywhere (at most ``VI_MAX_SWEEPS``; needs γ < 1
     or an absorbing terminal to converge). Differentiable in R and T (autograd through the
     sweeps: a handful of small matmuls each)."""
+    check_vi_args(H, backup, temperature)
+    if T.shape[-1] != T.shape[-2] or T.shape[-1] != R.shape[-2] or T.shape[-3] != R.shape[-1]:
+        raise ValueError(f"T must be (…, A, S, S) and R (…, S, A), got {tuple(T.shape)} and {tuple(R.shape)}")
+    live = torch.ones(R.shape[:-1], dtype=R.dtype) if terminal is None else (~terminal).to(R.dtype)
+    glive = gamma * live.unsqueeze(-1)                               # γ folded into the mask, per source state
+    return iterate_q(R, live, glive, H, lambda Q: backup_tabular(Q, backup, temperature),
+                     lambda V: expected_next_tabular(V, T), VI_TOL, VI_MAX_SWEEPS)
+
+
+def check_vi_args(H: int | None, backup: str, temperature: float) -> None:
+    """The horizon, backup and temperature checks every value-iteration form makes."""
     if H is not None and H < 1:
         raise ValueError(f"H must be >= 1, got {H}")
     if backup not in ("max", "softmax"):
         raise ValueError(f"unknown backup {backup!r}; choose max or softmax")
     if backup == "softmax" and not temperature > 0:
         raise ValueError(f"softmax temperature must be > 0, got {temperature}")
-    if T.shape[-1] != T.shape[-2] or T.shape[-1] != R.shape[-2] or T.shape[-3] != R.shape[-1]:
-        raise ValueError(f"T must be (…, A, S, S) and R (…, S, A), got {tuple(T.shape)} and {tuple(R.shape)}")
-    live = torch.ones(R.shape[:-1], dtype=R.dtype) if terminal is None else (~terminal).to(R.dtype)
-    glive = gamma * live.unsqueeze(-1)                               # γ folded into the mask, per source state
+
+
+def iterate_q(R: Tensor, live: Tensor, glive: Tensor, H: int | None, backup_v: Callable[[Tensor], Tensor],
+              expected: Callable[[Tensor], Tensor], tol: float, max_sweeps: int) -> Tensor:
+    """The value-iteration loop every plain (autograd) form shares, whatever its layout: Q_1 = R,
+    V_h = backup_v(Q_h)·live, Q_{h+1} = R + glive·expected(V_h). ``H=None`` stops when two sweeps'
+    V differ by less than ``tol`` everywhere, at most ``max_sweeps`` sweeps."""
     Q, V_old = R, None
-    for _ in range((H if H is not None else VI_MAX_SWEEPS) - 1):
-        V = backup_tabular(Q, backup, temperature) * live
+    for _ in range((H if H is not None else max_sweeps) - 1):
+        V = backup_v(Q) * live
         if H is None:
-            if V_old is not None and (V - V_old).abs().max() < VI_TOL:
+            if V_old is not None and (V - V_old).abs().max() < tol:
                 break
             V_old = V.detach()
-        Q = R + glive * expected_next_tabular(V, T)
+        Q = R + glive * expected(V)
     return Q
 
 
