@@ -370,6 +370,10 @@ MUTATIONS: list[Mutation] = [
       "                return r * pv[cols] + (BQ[rows] - r[:, None] * pq[cols]).min(-1)\n",
       "the sawtooth over the FIB planes stays an upper bound (Tiger's exact value in the bracket from every belief)",
       ("tests/expert/test_pointbased.py::test_the_sawtooth_over_fib_planes_stays_an_upper_bound",)),
+    M(13, "pointbased-native-support-unchecked", "dan/expert/sawtooth.c",
+      "        if (cnt != pnsup[j]) continue;\n", "        (void)cnt;\n",
+      "the C sawtooth kernel gives the numpy bound (a point whose support leaves the belief's states is skipped)",
+      ("tests/expert/test_pointbased.py::test_the_native_sawtooth_is_the_numpy_sawtooth",)),
     # --- issue 15: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
     M(15, "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
       "a Ray worker killed mid-shard is retried and the result is still identical",

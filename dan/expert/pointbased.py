@@ -64,6 +64,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from dan.errors import DanError
+from dan.expert.native import library as native_library
 from dan.expert.pomdp_io import validate_model
 
 
@@ -147,7 +148,7 @@ class _Node:
 
 class _Solver:
     def __init__(self, T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float,
-                 stop: Callable[[], bool] = lambda: False, tol: float = 1e-7):
+                 stop: Callable[[], bool] = lambda: False, tol: float = 1e-7, use_native: bool = True):
         self.A, self.S, _ = T.shape
         self.O = Z.shape[2]
         self.R, self.g = R, gamma
@@ -191,6 +192,9 @@ class _Solver:
             self.alpha_succ.add(np.full(O, a))
             self.alpha_node.add(-1)
         self.corner = self._fib(stop, tol)
+        self.lib = native_library() if use_native else None
+        self._qup_c = np.ascontiguousarray(self.Qup)         # (S, A) for the C kernel
+        self._col_of = np.full(self.S, -1, np.int64)         # its scratch: state -> column of Uc
         self.alive_at = A                   # α count after the last compaction
         self._aT, self._aT_n = np.empty((S, 64)), 0     # the α log transposed (see _alphas_t)
         # Sawtooth points: dense beliefs, their corner value, their value; ulog = point ids changed.
@@ -411,6 +415,12 @@ class _Solver:
         u0 = int(self.nuv.a[ids].min())
         if u0 < nlog:
             pid = np.unique(self.ulog.a[u0:nlog])
+            if self.lib is not None:
+                best = self.nU.a[ids]                  # a copy; nU <= base always (nodes start at min(base, FIB))
+                self._sawtooth_native(B, Uc, pid, best)
+                self.nU.a[ids] = best
+                self.nuv.a[ids] = nlog
+                return
             col = np.searchsorted(Uc, self.pmax.a[pid])
             col = np.minimum(col, len(Uc) - 1)
             pid = pid[Uc[col] == self.pmax.a[pid]]               # a point's top state must be in Uc
@@ -422,6 +432,18 @@ class _Solver:
             if len(pid):
                 self.nU.a[ids] = np.minimum(self.nU.a[ids], self._sawtooth(B, base, pid, sub, pos, Uc))
             self.nuv.a[ids] = nlog
+
+    def _sawtooth_native(self, B: np.ndarray, Uc: np.ndarray, pid: np.ndarray, best: np.ndarray) -> None:
+        """``_sawtooth`` in C (``sawtooth.c``; the same bound, without the numpy calls' overhead),
+        the points' usability checks (top state and support inside Uc) included; lowers ``best``."""
+        B = np.ascontiguousarray(B, float)
+        Uc = np.ascontiguousarray(Uc, np.int64)
+        if self.lib.dan_sawtooth(len(B), len(Uc), len(pid), self.A, self.S, B.ctypes.data, Uc.ctypes.data,
+                                 self._qup_c.ctypes.data, pid.ctypes.data, self.pts.a.ctypes.data,
+                                 self.pval.a.ctypes.data, self.pq.a.ctypes.data, self.pmax.a.ctypes.data,
+                                 self.pmaxv.a.ctypes.data, self.pnsup.a.ctypes.data, self._col_of.ctypes.data,
+                                 best.ctypes.data):
+            raise MemoryError("sawtooth kernel: out of memory")
 
     def _sawtooth(self, B, base, pid, sub, pos, Uc) -> np.ndarray:
         """The sawtooth bound over the FIB planes (ours; LP-free), for each row b of B: min over
@@ -785,7 +807,8 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9, trial_horizon: int = 30,
                 max_nodes: int = 300_000, setup_share: float = 0.5,
-                sweep_seconds: float = 0.5, graph: bool | None = None, graph_iterations: int = 50) -> PomdpSolution:
+                sweep_seconds: float = 0.5, graph: bool | None = None, graph_iterations: int = 50,
+                native: bool = True) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
@@ -831,7 +854,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     if graph is None:
         graph = 1.0 / (1.0 - gamma) > 200
     setup_end = setup_share * time_limit
-    sv = _Solver(T, Z, R, gamma, stop=lambda: now() >= setup_end)
+    sv = _Solver(T, Z, R, gamma, stop=lambda: now() >= setup_end, use_native=native)
     idx = np.flatnonzero(b0 > 0)
     p = b0[idx] / b0[idx].sum()
     root = sv.node(idx, p, 0)

@@ -427,3 +427,44 @@ def test_the_sawtooth_over_fib_planes_tightens_hallway2():
     # Measured (2026-12-17): 0.88770 after 40 trials, 0.89822 with the corners (73c9634).
     assert sol.upper_bound <= 0.892, sol.upper_bound
     assert sol.lower_bound >= 0.25, sol.lower_bound
+
+
+def test_the_native_sawtooth_is_the_numpy_sawtooth():
+    # The C kernel (dan/expert/sawtooth.c) computes the numpy reference's bound: on beliefs over
+    # random state subsets (so some points' top state or support falls outside them) of a
+    # Tiger-Grid solve's points, and along whole solves (the same bounds, backups and tree).
+    from dan.expert import native
+    from dan.expert.pointbased import _Solver
+
+    if native.library() is None:
+        pytest.skip(f"no sawtooth kernel: {native.reason()}")
+    m = read_pomdp(CLASSIC / "tiger-grid.pomdp.gz")
+    sv = _Solver(m.T, m.Z, m.R, m.gamma)
+    root = sv.node(np.flatnonzero(m.b0), m.b0[m.b0 > 0], 0)
+    sv.refresh_self(root)
+    for _ in range(15):
+        sv.trial(root, 0.9 * (sv.nU.a[root] - sv.nL.a[root]), 40)
+    assert sv.pts.n > 100
+    rng = np.random.default_rng(7)
+    S, pid = len(m.b0), np.arange(sv.pts.n)
+    for trial in range(40):
+        Uc = np.sort(rng.choice(S, size=int(rng.integers(2, S + 1)), replace=False))
+        B = rng.dirichlet(np.full(len(Uc), 0.3), size=int(rng.integers(1, 9)))
+        B[rng.random(B.shape) < 0.3] = 0.0
+        B = B[B.sum(1) > 0]
+        B /= B.sum(1, keepdims=True)
+        base = B @ sv.corner[Uc]
+        sub = sv.pts.a[pid][:, Uc]
+        pos = sub > 0
+        ok = (pos.sum(1) == sv.pnsup.a[pid]) & np.isin(sv.pmax.a[pid], Uc)
+        ref = sv._sawtooth(B, base, pid[ok], sub[ok], pos[ok], Uc) if ok.any() else \
+            np.minimum(base, (B @ sv.Qup[Uc]).max(1))
+        got = base.copy()
+        sv._sawtooth_native(B, Uc, pid, got)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    for name, k in (("network.pomdp", 60), ("hallway2.pomdp.gz", 15)):
+        m = read_pomdp(CLASSIC / name)
+        c, py = (solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=k, native=nat)
+                 for nat in (True, False))
+        assert (c.backups, c.nodes, c.trials) == (py.backups, py.nodes, py.trials)
+        assert abs(c.lower_bound - py.lower_bound) <= 1e-9 and abs(c.upper_bound - py.upper_bound) <= 1e-9
