@@ -33,6 +33,9 @@ Method (named techniques, in the SARSOP / HSVI2 / PBVI family):
   an upper bound of the fresh one; a trial step or backup refreshes (sawtooth) the successors of
   the action of largest Q until the largest is fresh, usually one action of A: the argmax and
   max are exact, the other actions keep valid, looser values.
+- **The sawtooth in C** (ours): ``sawtooth.c`` through ctypes (``dan.expert.native``; the numpy
+  ``_sawtooth`` is the fallback and the reference, the same bounds): on small models a trial step
+  was mostly the numpy calls' overhead.
 - **Incremental bounds**: α-vectors and sawtooth points are append-only logs; each node
   remembers how much of each log it has seen and folds in only what is new, batched over a
   node's successors with numpy (this, not the per-belief recomputation of the landed solver,
@@ -195,6 +198,7 @@ class _Solver:
         self.lib = native_library() if use_native else None
         self._qup_c = np.ascontiguousarray(self.Qup)         # (S, A) for the C kernel
         self._col_of = np.full(self.S, -1, np.int64)         # its scratch: state -> column of Uc
+        self._qup_ptr, self._col_ptr, self._ptr_of = self._qup_c.ctypes.data, self._col_of.ctypes.data, None
         self.alive_at = A                   # α count after the last compaction
         self._aT, self._aT_n = np.empty((S, 64)), 0     # the α log transposed (see _alphas_t)
         # Sawtooth points: dense beliefs, their corner value, their value; ulog = point ids changed.
@@ -438,10 +442,13 @@ class _Solver:
         the points' usability checks (top state and support inside Uc) included; lowers ``best``."""
         B = np.ascontiguousarray(B, float)
         Uc = np.ascontiguousarray(Uc, np.int64)
+        logs = (self.pts.a, self.pval.a, self.pq.a, self.pmax.a, self.pmaxv.a, self.pnsup.a)
+        if self._ptr_of is None or any(x is not y for x, y in zip(logs, self._ptr_of[0])):
+            # the point logs' addresses, looked up again only when one has grown (~1 us each a call)
+            self._ptr_of = (logs, [x.ctypes.data for x in logs])
+        pts, pval, pq, pmax, pmaxv, pnsup = self._ptr_of[1]
         if self.lib.dan_sawtooth(len(B), len(Uc), len(pid), self.A, self.S, B.ctypes.data, Uc.ctypes.data,
-                                 self._qup_c.ctypes.data, pid.ctypes.data, self.pts.a.ctypes.data,
-                                 self.pval.a.ctypes.data, self.pq.a.ctypes.data, self.pmax.a.ctypes.data,
-                                 self.pmaxv.a.ctypes.data, self.pnsup.a.ctypes.data, self._col_of.ctypes.data,
+                                 self._qup_ptr, pid.ctypes.data, pts, pval, pq, pmax, pmaxv, pnsup, self._col_ptr,
                                  best.ctypes.data):
             raise MemoryError("sawtooth kernel: out of memory")
 
