@@ -91,6 +91,7 @@ class PomdpSolution:
     # the initial bounds: how far each got before the deadline ("upper": rmax / mdp / mdp
     # converged / fib / fib converged; iteration counts) and when the setup ended (wall_s, cpu_s)
     setup: dict = field(default_factory=dict)
+    sweeps: int = 0                  # PBVI sweeps run (a sweep cut by the clock and resumed counts twice)
     graph_rounds: int = 0            # policy-graph rounds run (improve_graph) and their value iterations
     graph_iterations: int = 0
 
@@ -875,6 +876,8 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     setup = dict(sv.setup, wall_s=trace[0][0], cpu_s=trace[0][1])
     trials, trial_time = 0, 0.0
     graph_skip = graph_wait = 0
+    sweeps = sweep_skip = sweep_wait = 0
+    pass_low = sv.nL.a[root]
     # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta); at
     # γ ~ 1 by less, so that it ends within ~trial_horizon steps where the gap stays as wide
     # as at b0 (aloha.10 at 5 s of CPU: 535.2 / 545.4 with ζ = 0.97, 534.6 / 545.9 with 0.9).
@@ -891,11 +894,25 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
             # (ours) Sweeps get at most the time the trials since the last one took, so on a
             # large tree they never starve the trials (a cut sweep resumes next time); under a
             # time limit they also come every ``sweep_seconds`` of trials (long trials, γ ~ 1).
-            if max_trials is None:
-                sv.sweep(min(time_limit, now() + trial_time), now)
+            if sweep_wait > 0:
+                sweep_wait -= 1
             else:
-                while not sv.sweep(np.inf, now):
-                    pass
+                # (ours) Sweeps back off (1, 3, 7, 15 occasions skipped) while the bound at b0 rose
+                # by under 0.1 % of the gap since the last whole pass: where the lower bound has
+                # converged (network) they only took time from the trials that lower the upper one.
+                if max_trials is None:
+                    done = sv.sweep(min(time_limit, now() + trial_time), now)
+                else:
+                    while not sv.sweep(np.inf, now):
+                        pass
+                    done = True
+                sweeps += 1
+                if done:
+                    sv.refresh_self(root, upper=False)
+                    low = sv.nL.a[root]
+                    stalled = low - pass_low < 1e-3 * (sv.nU.a[root] - low)
+                    sweep_skip = min(2 * sweep_skip + 1, 15) if stalled else 0
+                    sweep_wait, pass_low = sweep_skip, low
             if graph and graph_wait <= 0:
                 # (ours) Policy-graph rounds get the trials' time too, and back off (1, 3, 7, ...
                 # rounds skipped) while they raise the bound at b0 by under 2 % of the gap.
@@ -920,4 +937,4 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                          solve_time=time.perf_counter() - w0, trials=trials, backups=sv.backups,
                          cpu_time=time.process_time() - c0, nodes=len(sv.nodes), trace=np.array(trace),
                          time_limit=float(time_limit), clock=clock, setup=setup,
-                         graph_rounds=sv.pg_rounds, graph_iterations=sv.pg_iterations)
+                         graph_rounds=sv.pg_rounds, graph_iterations=sv.pg_iterations, sweeps=sweeps)

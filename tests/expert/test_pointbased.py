@@ -468,3 +468,17 @@ def test_the_native_sawtooth_is_the_numpy_sawtooth():
                  for nat in (True, False))
         assert (c.backups, c.nodes, c.trials) == (py.backups, py.nodes, py.trials)
         assert abs(c.lower_bound - py.lower_bound) <= 1e-9 and abs(c.upper_bound - py.upper_bound) <= 1e-9
+
+
+def test_sweeps_back_off_while_the_lower_bound_stalls():
+    # network's lower bound is converged within ~100 trials (293.185) while its upper bound is far
+    # off: sweeps (lower-bound backups of the whole tree) back off there, and the trials get the
+    # time; on Hallway2, whose lower bound keeps rising, every 25th trial still sweeps.
+    m = read_pomdp(CLASSIC / "network.pomdp")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=400)
+    # Measured (2026-12-17): 9 sweeps, [293.1850, 302.4355]; 16 sweeps without the back-off.
+    assert sol.sweeps <= 10, sol.sweeps
+    assert sol.lower_bound >= 293.18 and sol.upper_bound <= 302.5, (sol.lower_bound, sol.upper_bound)
+    m = read_pomdp(CLASSIC / "hallway2.pomdp.gz")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=100)
+    assert sol.sweeps == 4, sol.sweeps
