@@ -898,7 +898,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 sweep_wait -= 1
             else:
                 # (ours) Sweeps back off (1, 3, 7, 15 occasions skipped) while the bound at b0 rose
-                # by under 0.1 % of the gap since the last whole pass: where the lower bound has
+                # by under 0.01 % of the gap since the last whole pass: where the lower bound has
                 # converged (network) they only took time from the trials that lower the upper one.
                 if max_trials is None:
                     done = sv.sweep(min(time_limit, now() + trial_time), now)
@@ -910,7 +910,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 if done:
                     sv.refresh_self(root, upper=False)
                     low = sv.nL.a[root]
-                    stalled = low - pass_low < 1e-3 * (sv.nU.a[root] - low)
+                    stalled = low - pass_low < 1e-4 * (sv.nU.a[root] - low)
                     sweep_skip = min(2 * sweep_skip + 1, 15) if stalled else 0
                     sweep_wait, pass_low = sweep_skip, low
             if graph and graph_wait <= 0:
