@@ -816,7 +816,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9, trial_horizon: int = 30,
                 max_nodes: int = 300_000, setup_share: float = 0.5,
                 sweep_seconds: float = 0.5, graph: bool | None = None, graph_iterations: int = 50,
-                native: bool = True, deep_every: int = 32, deep_zeta: float = 0.5) -> PomdpSolution:
+                native: bool = True, deep_every: int = 0, deep_zeta: float = 0.5) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
@@ -838,6 +838,9 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     (None) they run where the horizon 1 / (1 - γ) exceeds 200 steps (aloha.10, γ = 0.999);
     elsewhere they cost more trials than they gained (MIT, Pentagon at γ = 0.99: 0.804 / 0.667
     with them at 10 s of CPU, 0.832 / 0.689 without, trials then up to 200 deep).
+    ``deep_every`` > 0 makes every ``deep_every``-th trial aim at ζ = ``deep_zeta`` (off by
+    default: 32 lowers Tiger-Grid's upper bound at 10 s of CPU from 2.533 to 2.513 and Hallway2's
+    from 0.858 to 0.855, but raises network's by ~0.04).
     ``max_depth`` (40; ours) caps a trial: at γ = 0.99 trials ran ~50-90 steps deep on MIT and
     Pentagon, expanding ~100 successors a step, and the sweeps carry values back over the tree
     anyway (10 s of CPU: MIT 0.847, Pentagon 0.747 with the cap, 0.811, 0.669 without)."""
@@ -886,9 +889,9 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
         t0 = now()
-        # (ours) Every ``deep_every``-th trial aims deeper (ζ = ``deep_zeta``): the short trials
-        # leave the bounds of beliefs far from b0 where they are, which is where Tiger-Grid's and
-        # Hallway2's upper bounds stalled; one deep trial in 32 costs the short ones little.
+        # (ours, off by default) Every ``deep_every``-th trial aims deeper (ζ = ``deep_zeta``):
+        # the short trials leave the bounds of beliefs far from b0 where they are, where
+        # Tiger-Grid's and Hallway2's upper bounds stall; it costs network's upper bound (README).
         z = deep_zeta if deep_every and trials % deep_every == deep_every - 1 else zeta
         sv.trial(root, max(epsilon, z * (sv.nU.a[root] - sv.nL.a[root])), max_depth,
                  time_limit if max_trials is None else np.inf, now)
