@@ -7,75 +7,28 @@ step or VI sweep is a dozen small ops. ``native.c`` does a whole segment of the 
 sweeps of a VI) in one call, row by row with the row's planes in L1, vectorised by the C
 compiler. The same values and gradients as the torch code up to float32 rounding (tested).
 
-Built on first use with the system's C compiler (``$CC``, else ``cc`` / ``gcc``; ~1 s), cached in
-``$DANCTL_CACHE`` (default ``~/.cache/danctl``) under a hash of the source, the flags and the
-CPU, and loaded with ctypes: no torch headers, no Python build step. No compiler, a failed build
-or ``DANCTL_NATIVE=0``: :func:`library` is None and every caller takes its torch path.
+Built on first use (``dan.cbuild``: the system's C compiler, ~1 s, cached under a hash of the
+source, the flags and the CPU) and loaded with ctypes: no torch headers, no Python build step.
+No compiler, a failed build or ``DANCTL_NATIVE=0``: :func:`library` is None and every caller
+takes its torch path.
 Float32 CPU tensors only (float64 — gradcheck — and other devices take the torch path).
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-import threading
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from dan.cbuild import NativeLibrary
+
 SOURCE = Path(__file__).with_name("native.c")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-shared", "-fPIC")
 
-_lock = threading.Lock()
-_state: dict = {}          # "lib": the loaded library or None, "reason": why not
 
-
-def _cpu_key() -> bytes:
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        return "\n".join(sorted({ln for ln in lines if ln.startswith(("flags", "model name"))})).encode()
-    except OSError:
-        return os.uname().machine.encode()
-
-
-def _build() -> tuple[ctypes.CDLL | None, str]:
-    if os.environ.get("DANCTL_NATIVE", "1") == "0":
-        return None, "disabled by DANCTL_NATIVE=0"
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc or not shutil.which(cc):
-        return None, "no C compiler ($CC, cc or gcc) on PATH"
-    try:
-        src = SOURCE.read_bytes()
-    except OSError as e:
-        return None, f"no kernel source: {e}"
-    try:
-        version = subprocess.run([cc, "--version"], capture_output=True, timeout=30).stdout
-    except (OSError, subprocess.SubprocessError) as e:
-        return None, f"{cc} --version failed: {e}"
-    key = hashlib.sha256(src + " ".join(FLAGS).encode() + version + _cpu_key()).hexdigest()[:16]
-    cache = Path(os.environ.get("DANCTL_CACHE") or Path.home() / ".cache" / "danctl") / "native"
-    so = cache / f"native-{key}.so"
-    if not so.exists():
-        try:
-            cache.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=cache) as tmp:   # built aside, renamed: ranks may race
-                out = Path(tmp) / so.name
-                res = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", str(out), "-lm"], capture_output=True,
-                                     text=True, timeout=300)
-                if res.returncode != 0:
-                    return None, f"{cc} failed: {res.stderr.strip().splitlines()[-1:] or res.returncode}"
-                os.replace(out, so)
-        except (OSError, subprocess.SubprocessError) as e:
-            return None, f"build failed: {e}"
-    try:
-        lib = ctypes.CDLL(str(so))
-    except OSError as e:
-        return None, f"load failed: {e}"
+def _declare(lib: ctypes.CDLL) -> None:
     P, I, F = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
     lib.dan_hf_forward.argtypes = [I, I, I, I, P, P, P, P, P, F, P, P, P]
     lib.dan_hf_backward.argtypes = [I, I, I, I, P, P, P, P, P, P, P, P, P, P, P]
@@ -88,20 +41,11 @@ def _build() -> tuple[ctypes.CDLL | None, str]:
     for f in (lib.dan_hf_forward, lib.dan_hf_backward, lib.dan_vi_forward, lib.dan_vi_backward,
               lib.dan_vi_het_forward, lib.dan_vi_het_backward, lib.dan_hfq_forward, lib.dan_hfq_backward):
         f.restype = I
-    return lib, "ok"
 
 
-def library() -> ctypes.CDLL | None:
-    """The loaded kernels, or None (then :func:`reason` says why). Built once per process."""
-    with _lock:
-        if "lib" not in _state:
-            _state["lib"], _state["reason"] = _build()
-        return _state["lib"]
-
-
-def reason() -> str:
-    library()
-    return _state["reason"]
+_LIB = NativeLibrary(SOURCE, "native", FLAGS, _declare, libs=("-lm",), cpu_specific=True)
+library = _LIB.library      # the loaded kernels, or None (then reason() says why); built once per process
+reason = _LIB.reason
 
 
 def usable(*tensors: Tensor) -> bool:
