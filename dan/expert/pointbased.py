@@ -150,7 +150,11 @@ class _Node:
         self.ka = self.ko = self.kP = self.CB = self.Uc = self.cbase = self.kst = None
 
 
-class _Solver:
+class PointBasedSolver:
+    """The solver's state: the belief tree, both bounds' logs (α-vectors, sawtooth points) and
+    the trial, sweep and backup steps on them. :func:`solve_pomdp` drives one; it is public for
+    tests that check a step against its reference (e.g. the C sawtooth against numpy's)."""
+
     def __init__(self, T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float,
                  stop: Callable[[], bool] = lambda: False, tol: float = 1e-7, use_native: bool = True):
         self.A, self.S, _ = T.shape
@@ -865,7 +869,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     if graph is None:
         graph = 1.0 / (1.0 - gamma) > 200
     setup_end = setup_share * time_limit
-    sv = _Solver(T, Z, R, gamma, stop=lambda: now() >= setup_end, use_native=native)
+    sv = PointBasedSolver(T, Z, R, gamma, stop=lambda: now() >= setup_end, use_native=native)
     idx = np.flatnonzero(b0 > 0)
     p = b0[idx] / b0[idx].sum()
     root = sv.node(idx, p, 0)

@@ -434,12 +434,12 @@ def test_the_native_sawtooth_is_the_numpy_sawtooth():
     # random state subsets (so some points' top state or support falls outside them) of a
     # Tiger-Grid solve's points, and along whole solves (the same bounds, backups and tree).
     from dan.expert import native
-    from dan.expert.pointbased import _Solver
+    from dan.expert.pointbased import PointBasedSolver
 
     if native.library() is None:
         pytest.skip(f"no sawtooth kernel: {native.reason()}")
     m = read_pomdp(CLASSIC / "tiger-grid.pomdp.gz")
-    sv = _Solver(m.T, m.Z, m.R, m.gamma)
+    sv = PointBasedSolver(m.T, m.Z, m.R, m.gamma)
     root = sv.node(np.flatnonzero(m.b0), m.b0[m.b0 > 0], 0)
     sv.refresh_self(root)
     for _ in range(15):
