@@ -820,7 +820,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9, trial_horizon: int = 30,
                 max_nodes: int = 300_000, setup_share: float = 0.5,
                 sweep_seconds: float = 0.5, graph: bool | None = None, graph_iterations: int = 50,
-                native: bool = True, deep_every: int = 0, deep_zeta: float = 0.5) -> PomdpSolution:
+                native: bool = True, deep_every: int = 32, deep_zeta: float = 0.5) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
