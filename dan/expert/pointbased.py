@@ -842,9 +842,9 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     (None) they run where the horizon 1 / (1 - γ) exceeds 200 steps (aloha.10, γ = 0.999);
     elsewhere they cost more trials than they gained (MIT, Pentagon at γ = 0.99: 0.804 / 0.667
     with them at 10 s of CPU, 0.832 / 0.689 without, trials then up to 200 deep).
-    ``deep_every`` > 0 makes every ``deep_every``-th trial aim at ζ = ``deep_zeta`` (off by
-    default: 32 lowers Tiger-Grid's upper bound at 10 s of CPU from 2.533 to 2.513 and Hallway2's
-    from 0.858 to 0.855, but raises network's by ~0.04).
+    ``deep_every`` (32; 0 turns it off) makes every ``deep_every``-th trial aim at ζ = ``deep_zeta``:
+    at 60 s of CPU it lowers Tiger-Grid's upper bound from 2.532 to 2.512 and Hallway2's from 0.848
+    to 0.843, and costs network's upper bound ~1 at 1 s (README, Performance).
     ``max_depth`` (40; ours) caps a trial: at γ = 0.99 trials ran ~50-90 steps deep on MIT and
     Pentagon, expanding ~100 successors a step, and the sweeps carry values back over the tree
     anyway (10 s of CPU: MIT 0.847, Pentagon 0.747 with the cap, 0.811, 0.669 without)."""
@@ -893,7 +893,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
         if sv.nU.a[root] - sv.nL.a[root] <= epsilon:
             break
         t0 = now()
-        # (ours, off by default) Every ``deep_every``-th trial aims deeper (ζ = ``deep_zeta``):
+        # (ours) Every ``deep_every``-th trial aims deeper (ζ = ``deep_zeta``):
         # the short trials leave the bounds of beliefs far from b0 where they are, where
         # Tiger-Grid's and Hallway2's upper bounds stall; it costs network's upper bound (README).
         z = deep_zeta if deep_every and trials % deep_every == deep_every - 1 else zeta

@@ -487,9 +487,9 @@ def test_sweeps_back_off_while_the_lower_bound_stalls():
 def test_every_32nd_trial_aims_deeper():
     # Short trials (ζ = 0.9: each aims to shrink the gap at b0 by a tenth) leave the bounds of
     # beliefs far from b0 where they are; Tiger-Grid's upper bound stalled there. One trial in 32
-    # at ζ = 0.5 (deep_every, deep_zeta; off by default) reaches them.
+    # at ζ = 0.5 (deep_every, deep_zeta; on by default) reaches them.
     m = read_pomdp(CLASSIC / "tiger-grid.pomdp.gz")
-    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40, deep_every=32)
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40)
     # Measured (2026-12-17): [1.6611, 2.5413] in 729 backups; [1.6259, 2.5558] in 726 with
     # deep_every=0 (every trial at ζ = 0.9).
     assert sol.upper_bound <= 2.548 and sol.lower_bound >= 1.64, (sol.lower_bound, sol.upper_bound)
