@@ -141,6 +141,24 @@ class _Grow:
         return self.a[:self.n]
 
 
+class _BackOff:
+    """Skip 1, 3, 7, ... occasions (at most ``cap``) after each step that gained too little, none
+    after one that gained: for the solver's optional steps (sweeps, policy-graph rounds)."""
+
+    def __init__(self, cap: int):
+        self.cap, self.skip, self.wait = cap, 0, 0
+
+    def due(self) -> bool:
+        if self.wait > 0:
+            self.wait -= 1
+            return False
+        return True
+
+    def record(self, gained: bool) -> None:
+        self.skip = 0 if gained else min(2 * self.skip + 1, self.cap)
+        self.wait = self.skip
+
+
 class _Node:
     __slots__ = ("id", "idx", "p", "Rb", "depth", "kids", "ka", "ko", "kP", "CB", "Uc", "cbase", "kst")
 
@@ -882,8 +900,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     record()
     setup = dict(sv.setup, wall_s=trace[0][0], cpu_s=trace[0][1])
     trials, trial_time = 0, 0.0
-    graph_skip = graph_wait = 0
-    sweeps = sweep_skip = sweep_wait = 0
+    graph_backoff, sweep_backoff, sweeps = _BackOff(31), _BackOff(15), 0
     pass_low = sv.nL.a[root]
     # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta); at
     # γ ~ 1 by less, so that it ends within ~trial_horizon steps where the gap stays as wide
@@ -905,9 +922,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
             # (ours) Sweeps get at most the time the trials since the last one took, so on a
             # large tree they never starve the trials (a cut sweep resumes next time); under a
             # time limit they also come every ``sweep_seconds`` of trials (long trials, γ ~ 1).
-            if sweep_wait > 0:
-                sweep_wait -= 1
-            else:
+            if sweep_backoff.due():
                 # (ours) Sweeps back off (1, 3, 7, 15 occasions skipped) while the bound at b0 rose
                 # by under 0.01 % of the gap since the last whole pass: where the lower bound has
                 # converged (network) they only took time from the trials that lower the upper one.
@@ -921,20 +936,16 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 if done:
                     sv.refresh_self(root, upper=False)
                     low = sv.nL.a[root]
-                    stalled = low - pass_low < 1e-4 * (sv.nU.a[root] - low)
-                    sweep_skip = min(2 * sweep_skip + 1, 15) if stalled else 0
-                    sweep_wait, pass_low = sweep_skip, low
-            if graph and graph_wait <= 0:
+                    sweep_backoff.record(low - pass_low >= 1e-4 * (sv.nU.a[root] - low))
+                    pass_low = low
+            if graph and graph_backoff.due():
                 # (ours) Policy-graph rounds get the trials' time too, and back off (1, 3, 7, ...
                 # rounds skipped) while they raise the bound at b0 by under 2 % of the gap.
                 before, gap = sv.nL.a[root], sv.nU.a[root] - sv.nL.a[root]
                 lim, clk, cap = (min(time_limit, now() + trial_time), now, 100_000) if max_trials is None else \
                     (np.inf, lambda: 0.0, graph_iterations)
                 sv.improve_graph(root, lim, clk, cap)
-                graph_skip = 0 if sv.nL.a[root] - before >= 0.02 * gap else min(2 * graph_skip + 1, 31)
-                graph_wait = graph_skip
-            else:
-                graph_wait -= 1
+                graph_backoff.record(sv.nL.a[root] - before >= 0.02 * gap)
             sv.refresh_self(root)
             trial_time = 0.0
         if trace[-1][0] + 0.05 <= time.perf_counter() - w0:

@@ -11,16 +11,41 @@
  * version: bound_ij >= fib_i + min(v_j - max_a q_j(a), 0) b(m_j) / b_j(m_j) at b_j's top state m_j,
  * so a pair whose screen cannot beat best_i is not computed. Returns 0, or 1 when out of memory.
  */
+#include <math.h>
 #include <stdlib.h>
+
+/* bound_ij for row b (over Uc) with its plane values bq, point j; +inf when r_ij = 0. */
+static double point_bound(const double *b, const double *bq, int u, int A, int S, const long *Uc, long j,
+                          const double *pts, const double *pval, const double *pq) {
+    const double *p = pts + (size_t)j * S;
+    double r = -1.0;
+    for (int c = 0; c < u; c++) {
+        double pc = p[Uc[c]];
+        if (pc > 0.0) {
+            double x = b[c] / pc;
+            if (r < 0.0 || x < r) r = x;
+        }
+    }
+    if (r <= 0.0) return INFINITY;
+    const double *qj = pq + (size_t)j * A;
+    double mx = bq[0] - r * qj[0];
+    for (int a = 1; a < A; a++) {
+        double x = bq[a] - r * qj[a];
+        if (x > mx) mx = x;
+    }
+    return r * pval[j] + mx;
+}
 
 int dan_sawtooth(int n, int u, int k, int A, int S, const double *B, const long *Uc, const double *Qup,
                  const long *pid, const double *pts, const double *pval, const double *pq, const long *pmax,
                  const double *pmaxv, const long *pnsup, long *col_of, double *best) {
+    size_t kk = (size_t)(k > 0 ? k : 1);
     double *BQ = malloc(sizeof(double) * (size_t)n * (A + 1));
-    int *keep = malloc(sizeof(int) * (size_t)(k > 0 ? k : 1));
-    double *coef = malloc(sizeof(double) * (size_t)(k > 0 ? k : 1));
-    if (!BQ || !keep || !coef) {
-        free(BQ); free(keep); free(coef);
+    long *keep = malloc(sizeof(long) * kk);
+    double *coef = malloc(sizeof(double) * kk);
+    double *screen = malloc(sizeof(double) * kk);
+    if (!BQ || !keep || !coef || !screen) {
+        free(BQ); free(keep); free(coef); free(screen);
         return 1;
     }
     double *fib = BQ + (size_t)n * A;
@@ -51,7 +76,7 @@ int dan_sawtooth(int n, int u, int k, int A, int S, const double *B, const long 
         double qm = pq[(size_t)j * A];
         for (int a = 1; a < A; a++) if (pq[(size_t)j * A + a] > qm) qm = pq[(size_t)j * A + a];
         coef[m] = pval[j] - qm < 0.0 ? pval[j] - qm : 0.0;
-        keep[m++] = t;
+        keep[m++] = j;
     }
     for (int i = 0; i < n; i++) {
         const double *b = B + (size_t)i * u;
@@ -59,40 +84,21 @@ int dan_sawtooth(int n, int u, int k, int A, int S, const double *B, const long 
         double bi = best[i];
         /* The most promising point first (smallest screen), so the screen prunes the rest early. */
         int first = -1;
-        double lo = 0.0;
         for (int t = 0; t < m; t++) {
-            long j = pid[keep[t]];
-            double s = fib[i] + coef[t] * b[col_of[pmax[j]]] / pmaxv[j];
-            if (first < 0 || s < lo) { first = t; lo = s; }
+            screen[t] = fib[i] + coef[t] * b[col_of[pmax[keep[t]]]] / pmaxv[keep[t]];
+            if (first < 0 || screen[t] < screen[first]) first = t;
         }
-        for (int pass = 0; pass < 2 && first >= 0; pass++) {
-            for (int t = pass ? 0 : first; t < (pass ? m : first + 1); t++) {
-                if (pass && t == first) continue;
-                long j = pid[keep[t]];
-                if (pass && fib[i] + coef[t] * b[col_of[pmax[j]]] / pmaxv[j] >= bi - 1e-12) continue;
-                const double *p = pts + (size_t)j * S;
-                double r = -1.0;
-                for (int c = 0; c < u; c++) {
-                    double pc = p[Uc[c]];
-                    if (pc > 0.0) {
-                        double x = b[c] / pc;
-                        if (r < 0.0 || x < r) r = x;
-                    }
-                }
-                if (r <= 0.0) continue;
-                const double *qj = pq + (size_t)j * A;
-                double mx = bq[0] - r * qj[0];
-                for (int a = 1; a < A; a++) {
-                    double x = bq[a] - r * qj[a];
-                    if (x > mx) mx = x;
-                }
-                double v = r * pval[j] + mx;
-                if (v < bi) bi = v;
-            }
+        if (first < 0) continue;
+        double v = point_bound(b, bq, u, A, S, Uc, keep[first], pts, pval, pq);
+        if (v < bi) bi = v;
+        for (int t = 0; t < m; t++) {
+            if (t == first || screen[t] >= bi - 1e-12) continue;
+            v = point_bound(b, bq, u, A, S, Uc, keep[t], pts, pval, pq);
+            if (v < bi) bi = v;
         }
         best[i] = bi;
     }
     for (int c = 0; c < u; c++) col_of[Uc[c]] = -1;
-    free(BQ); free(keep); free(coef);
+    free(BQ); free(keep); free(coef); free(screen);
     return 0;
 }
