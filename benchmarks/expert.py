@@ -143,7 +143,6 @@ def _solver_at(rev: str):
     measure a change against the code before it in the same run, on the same models and limits)."""
     import importlib.util
     import subprocess
-    import tempfile
 
     root = Path(__file__).resolve().parents[1]
     try:
@@ -189,7 +188,6 @@ def _sarsop(path: Path, seconds: float, marks: list[float]) -> dict | None:
     count CPU seconds, as ours do here."""
     import shutil
     import subprocess
-    import tempfile
 
     exe = shutil.which("pomdpsol")
     if exe is None:
@@ -221,7 +219,6 @@ def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES,
     POMDP exported from the first ``nav_worlds`` test500 worlds with full and subset b0 (what
     ``export-pomdp`` writes)."""
     import gzip
-    import tempfile
 
     from dan.expert.pomdp_io import read_pomdp, write_pomdp
     from dan.expert.solve import nav_pomdp_model
@@ -323,10 +320,9 @@ def _classic_row(name: str, rec: dict) -> str:
         return " · ".join(f"{lo:.4f} / {hi:.4f}" for lo, hi in pairs)
 
     old = fmt(rec["old"]["at"]) if "old" in rec else "-"
-    sar = rec["sarsop"]
-    if not isinstance(sar, str):
-        sar = fmt(sar["at"]) if "at" in sar else f"failed: {sar.get('error')}"
-        sar += f" ({rec['sarsop']['input']})" if "input" in rec["sarsop"] else ""
+    sar = s = rec["sarsop"]
+    if not isinstance(s, str):
+        sar = (fmt(s["at"]) if "at" in s else f"failed: {s.get('error')}") + (f" ({s['input']})" if "input" in s else "")
     extra = ""
     if "nav" in rec:
         n = rec["nav"]
