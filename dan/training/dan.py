@@ -473,7 +473,7 @@ def _add_structured(spec: ArchSpec, add, stage_obs: set[str]) -> None:
     if spec.filter == "f_hf":
         add("z_f", ObservationModel("features", FEATURES), "F")
     make_T = ((lambda: HomogeneousTransition(init=spec.transition_init)) if spec.transition == "hom"
-              else HeterogeneousTransition)
+              else (lambda: HeterogeneousTransition(init=spec.transition_init)))
     shared = spec.filter is not None and spec.share_transition
     add("transition", make_T(), "FP" if shared else "P")
     if spec.filter is not None and not spec.share_transition:

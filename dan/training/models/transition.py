@@ -75,14 +75,31 @@ class HomogeneousTransition(nn.Module):
         return self.kernels()
 
 
+def commanded_world() -> Tensor:
+    """(A, 4) long: for action a and source heading θ, the world-frame flat successor index
+    ``θ'·9 + (dy+1)·3 + (dx+1)`` of the motion a commands (the inverse of :func:`_rotation_index`)."""
+    rot = _rotation_index().flatten(1)                          # (4, 36): world index -> ego index
+    return torch.stack([(rot == int(COMMANDED[a])).int().argmax(1) for a in range(N_ACTIONS)])
+
+
 class HeterogeneousTransition(nn.Module):
     """``forward(map (B, n, n)) -> (B, A, 4, n, n, 4, 3, 3)`` ``[b, a, θ, y, x, θ', dy+1, dx+1]``."""
 
-    def __init__(self, map_channels: int = 1, hidden: int = 64):
+    def __init__(self, map_channels: int = 1, hidden: int = 64, init: str = "uniform"):
         super().__init__()
         self.map_channels = map_channels
         self.net = nn.Sequential(nn.Conv2d(map_channels, hidden, 3), nn.ReLU(),
                                  nn.Conv2d(hidden, N_ACTIONS * 4 * 36, 1))
+        # "uniform": PyTorch's default conv start, every kernel near uniform over its 36 successors.
+        # "motion" (ours): the output bias puts MOTION_PRIOR on the commanded successor in every cell
+        # (walls are left for the map features to learn), as HomogeneousTransition's "motion" start.
+        if init == "motion":
+            with torch.no_grad():
+                bias = self.net[2].bias.view(N_ACTIONS, 4, 36)
+                a, t = torch.meshgrid(torch.arange(N_ACTIONS), torch.arange(4), indexing="ij")
+                bias[a, t, commanded_world()] += MOTION_LOGIT
+        elif init != "uniform":
+            raise ValueError(f"init must be 'uniform' or 'motion', got {init!r}")
 
     def forward(self, map_: Tensor) -> Tensor:
         x = map_input(map_) if map_.dim() == 3 else map_
