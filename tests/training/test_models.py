@@ -278,3 +278,32 @@ def test_the_motion_start_of_a_homogeneous_T_is_the_simulators_free_space_motion
             checked += 1
     assert checked > 400
     assert HomogeneousTransition().kernels().detach().numpy() == pytest.approx(1 / 36)   # the uniform start
+
+
+def test_the_motion_start_of_a_heterogeneous_T_is_the_free_space_motion_in_every_cell():
+    """HeterogeneousTransition(init="motion") puts ~0.9 on the simulator's successor of every
+    unblocked move, in every cell of a real map (the kernel net's output bias; its weights still
+    add small map-dependent noise)."""
+    import numpy as np
+
+    from dan.sim import NavPOMDP, episode
+    from dan.sim.kernels import true_kernels
+    from dan.training.models.transition import HeterogeneousTransition
+
+    p = NavPOMDP.from_world(episode("test500", 0, 0).world)
+    torch.manual_seed(0)
+    K = HeterogeneousTransition(init="motion")(torch.as_tensor(p.occ_all, dtype=torch.float32)[None])
+    K = K[0].detach().numpy()                                                # (A, 4, n, n, 4, 3, 3)
+    true = true_kernels(p)
+    checked = 0
+    for s in np.flatnonzero(p.valid & ~p.is_goal):
+        if p.collision[s].any():
+            continue
+        t, y, x = np.unravel_index(s, (4, p.n, p.n))
+        for a in range(4):
+            got, want = K[a, t, y, x].reshape(-1), true[a, t, y, x].reshape(-1)
+            assert got.argmax() == want.argmax() and got.max() == pytest.approx(0.9, abs=0.06)
+            checked += 1
+    assert checked > 400
+    uniform = HeterogeneousTransition()(torch.as_tensor(p.occ_all, dtype=torch.float32)[None])
+    assert float(uniform.max()) < 0.1                                        # the default start
