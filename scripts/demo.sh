@@ -38,7 +38,8 @@ step "train B4, its DAN twin, end to end (toy: $TRAIN_B4)"
 step "evaluate both in closed loop in the first $EVAL_ENVS test500 envs (B4 with a video of its own belief)"
 "$DANCTL" eval --run "$OUT/runs/B3__independent__s0" --envs $EVAL_ENVS
 "$DANCTL" eval --run "$OUT/runs/B4__e2e__s0" --envs $EVAL_ENVS --video 1
-step "the B4 shipped in zoo/ (trained on 10,000 envs), in the same envs"
+step "the A4 and B4 shipped in zoo/ (trained on 10,000 envs), in the same envs"
+"$DANCTL" eval --run zoo/A4 --envs $EVAL_ENVS -o "$OUT/runs/zoo_A4/eval_test500"
 "$DANCTL" eval --run zoo/B4 --envs $EVAL_ENVS -o "$OUT/runs/zoo_B4/eval_test500"
 step "the reference rows in the same envs (and the Task D expert with the camera, one video)"
 for p in expert optimal qmdp stay random; do
@@ -48,7 +49,7 @@ done
 step "the results table"
 echo "TOY SCALE: trained on 20 envs for a few dozen updates (the paper: 10,000 envs to early stop),"
 echo "evaluated in $EVAL_ENVS of the 500 test envs; the numbers show the pipeline runs, not the paper's results."
-echo "The B4 row trained on 10,000 envs is zoo/B4's (its own test500 result: zoo/B4/eval_test500/summary.json)."
+echo "The A4 and B4 rows trained on 10,000 envs are zoo/'s (their own test500 results: zoo/*/eval_test500/summary.json)."
 "$DANCTL" table "$OUT"/runs/* --csv "$OUT/table.csv"
 echo
 echo "demo done in $SECONDS s: dataset $OUT/data, pictures $OUT/*.png, runs and eval results $OUT/runs/,"

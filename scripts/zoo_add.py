@@ -1,0 +1,86 @@
+"""Copy a trained, evaluated run into zoo/<row>: the files `danctl eval --run` needs and its
+test500 result, with the machine's absolute paths made relative (data/<dataset>, runs/<run>).
+
+    python scripts/zoo_add.py runs/A4__e2e__s0            # -> zoo/A4
+    python scripts/zoo_add.py runs/A4__e2e__s0 --row A4
+
+Refuses a run without eval_test500/ over all 500 test envs, and an existing zoo/<row> unless
+--replace is given (the old one is then removed only after the new one is complete).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+ZOO = Path(__file__).resolve().parents[1] / "zoo"
+FILES = ("config.json", "best.pt", "metrics.csv")
+EVAL = ("episodes.csv", "summary.json")
+
+
+def _rel(path: str, under: str) -> str:
+    return f"{under}/{Path(path).name}" if path else path
+
+
+def _relative(node, roots: dict[str, str], exact: bool = False):
+    """Every absolute path in a JSON tree made relative: a dataset to data/<name>, the run to
+    runs/<name>, anything else (an arch file, a vision run) to its file name."""
+    if isinstance(node, dict):
+        return {k: _relative(v, roots, exact) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_relative(v, roots, exact) for v in node]
+    if exact:
+        return roots.get(node, node) if isinstance(node, str) else node
+    if isinstance(node, str) and node.startswith("/"):
+        under = roots.get(node)
+        return _rel(node, under) if under else Path(node).name
+    return node
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--row", help="zoo folder name (default: the run's arch id)")
+    ap.add_argument("--replace", action="store_true", help="replace an existing zoo/<row>")
+    a = ap.parse_args(argv)
+    cfg = json.loads((a.run / "config.json").read_text())
+    summary = json.loads((a.run / "eval_test500" / "summary.json").read_text())
+    if summary.get("split") != "test500" or summary.get("scale", {}).get("eval_envs") != 500:
+        sys.exit(f"zoo_add: error: {a.run}/eval_test500 is not an evaluation on all 500 test envs")
+    row = a.row or cfg["spec"]["id"]
+    dest = ZOO / row
+    if dest.exists() and not a.replace:
+        sys.exit(f"zoo_add: error: {dest} exists (pass --replace)")
+    ZOO.mkdir(exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{row}.", dir=ZOO))
+    try:
+        for f in FILES:
+            shutil.copyfile(a.run / f, tmp / f)
+        (tmp / "eval_test500").mkdir()
+        for f in EVAL:
+            shutil.copyfile(a.run / "eval_test500" / f, tmp / "eval_test500" / f)
+        cfg = _relative(cfg, {cfg["config"]["data"]: "data", cfg["config"]["out"]: "runs"})
+        name = cfg.get("derived", {}).get("run_name")        # the default name, however it was spelled
+        if name:
+            cfg = _relative(cfg, {f"runs/{Path(cfg['config']['out']).name}": f"runs/{name}"}, exact=True)
+        (tmp / "config.json").write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+        summary["run"] = f"runs/{name}" if name else _rel(summary.get("run", ""), "runs")
+        (tmp / "eval_test500" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if dest.exists():
+            shutil.rmtree(dest)
+        tmp.rename(dest)
+        dest.chmod(0o755)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    size = sum(p.stat().st_size for p in dest.rglob("*") if p.is_file())
+    print(f"wrote {dest.relative_to(ZOO.parent)}: {size / 1024:.0f} kB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
