@@ -1,11 +1,11 @@
-"""Imports inside dan only go one way: worldgen -> sim -> {render, expert} -> datasets -> training -> {eval, demos} -> cli."""
+"""Imports inside dan only go one way: worldgen -> sim -> {render, expert} -> datasets -> training -> {eval, demos} -> reproduce -> cli."""
 
 import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "dan"
 RANK = {"errors": 0, "rng": 0, "cbuild": 0, "safeio": 0, "procs": 0, "worldgen": 1, "sim": 2, "render": 3, "expert": 3, "datasets": 4,
-        "training": 5, "eval": 6, "demos": 6, "cli": 7}
+        "training": 5, "eval": 6, "demos": 6, "reproduce": 7, "cli": 8}
 
 
 def _layer(module: str) -> str | None:

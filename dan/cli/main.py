@@ -48,6 +48,8 @@ def _register() -> None:
     app.command("eval")(eval_cli.eval_cmd)
     from dan.cli import table as table_cli
     app.command("table")(table_cli.table)
+    from dan.cli import reproduce as reproduce_cli
+    app.command("reproduce")(reproduce_cli.reproduce)
     from dan.cli import demo as demo_cli
     app.add_typer(demo_cli.app, name="demo")
 
