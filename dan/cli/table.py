@@ -11,7 +11,10 @@ from dan.errors import DanError
 
 
 def table(paths: Annotated[list[Path], typer.Argument(help="run dirs, eval dirs or summary.json files (e.g. runs/*)")],
-          csv: Annotated[Path | None, typer.Option("--csv", help="also write the table as CSV here")] = None) -> None:
+          csv: Annotated[Path | None, typer.Option("--csv", help="also write the table as CSV here")] = None,
+          contrasts: Annotated[bool, typer.Option("--contrasts", help="also each DAN row against its independent "
+                                                                     "twin: intervals over seeds that resample whole "
+                                                                     "test environments")] = False) -> None:
     """Print the results table (paper layout) as Markdown; seeds of one row merged (mean ± sd)."""
     from dan.cli.common import check_writable
     from dan.eval.table import results_table, to_csv, to_markdown
@@ -28,3 +31,6 @@ def table(paths: Annotated[list[Path], typer.Argument(help="run dirs, eval dirs 
             tmp.unlink(missing_ok=True)
             raise DanError(f"cannot write {csv}: {e.strerror}") from None
     print(to_markdown(rows), end="")
+    if contrasts:
+        from dan.eval import contrasts as con
+        print("\n" + con.to_markdown(con.contrasts(paths)), end="")

@@ -9,6 +9,7 @@ itself is the policy (``dan.training.policy``).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,6 +127,29 @@ def table_row(info: RunInfo) -> dict:
     train = (f"{train_envs} envs × {scale.get('traj_per_env', '?')}" if train_envs else "?")
     if cfg.get("max_epochs") is not None:
         train += f", ≤ {cfg['max_epochs']} epochs"
+    if isinstance(scale.get("epoch_batches"), int) and scale["epoch_batches"] != 100:  # 100: the default epoch
+        train += f" of {scale['epoch_batches']} batches" if scale["epoch_batches"] else " of one pass"
+    device = rec.get("device") if isinstance(rec.get("device"), str) else None
+    if device is not None and isinstance(rec.get("world_size"), int) and rec["world_size"] > 1:
+        device += f" × {rec['world_size']}"
     return {"task": task, "map": t.map, "observation": t.observation, "id": rid, "architecture": arch, "V": v,
             "F": f, "P": p, "C": c, "regime": cfg.get("regime", ""), "seed": cfg.get("seed"), "train_scale": train,
-            "reference": False}
+            "reference": False, "device": device, "train_wall_s": train_wall_s(info.path)}
+
+
+def train_wall_s(path: Path) -> float | None:
+    """Wall seconds a run trained: its metrics.csv's last ``wall_s``, plus the unstructured
+    search's points (``search/*/``); None where nothing is recorded."""
+    from dan.training.rundir import read_metrics
+
+    total, seen = 0.0, False
+    points = sorted(p for p in (path / "search").iterdir() if p.is_dir()) if (path / "search").is_dir() else []
+    for d in [path, *points]:
+        try:
+            rows = read_metrics(d) if (d / "metrics.csv").is_file() else []
+            last = float(rows[-1]["wall_s"]) if rows else None
+        except (DanError, KeyError, TypeError, ValueError):
+            last = None
+        if last is not None and math.isfinite(last) and last >= 0:
+            total, seen = total + last, True
+    return round(total, 1) if seen else None

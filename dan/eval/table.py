@@ -86,6 +86,10 @@ def _malformed(s) -> str | None:
         v = row.get(k)
         if v is not None and (not isinstance(v, str) or len(v) > MAX_FIELD_CHARS):
             return f"row.{k} is not a short string"
+    if row.get("device") is not None and (not isinstance(row["device"], str) or len(row["device"]) > MAX_FIELD_CHARS):
+        return "row.device is not a short string"
+    if row.get("train_wall_s") is not None and not (_number(row["train_wall_s"]) and row["train_wall_s"] >= 0):
+        return "row.train_wall_s is not a duration"
     seed = row.get("seed")
     if seed is not None and (type(seed) is not int or abs(seed) > 2**63):
         return "row.seed is not an integer"
@@ -132,7 +136,9 @@ def aggregate(summaries: list[dict]) -> list[dict]:
         row = dict(zip(ROW_KEYS, vals))
         seeds = sorted({s["row"].get("seed") for s in ss}, key=lambda x: (x is None, x or 0))
         row.update(regime=regime or "", train_scale=train, eval_scale=ev, seeds=len(ss),
-                   reference=bool(ss[0]["row"].get("reference")), seed_list=seeds)
+                   reference=bool(ss[0]["row"].get("reference")), seed_list=seeds,
+                   device=", ".join(sorted({s["row"]["device"] for s in ss if s["row"].get("device")})),
+                   train_wall_s=_mean([s["row"].get("train_wall_s") for s in ss]))
         for key, _, mult in METRICS:
             v = [s[key]["value"] for s in ss]
             v = [x * mult for x in v if x is not None]
@@ -143,6 +149,19 @@ def aggregate(summaries: list[dict]) -> list[dict]:
         out.append(row)
     out.sort(key=lambda r: (r["task"] or "", r["reference"], _natural(r["id"] or ""), r["train_scale"], r["eval_scale"]))
     return out
+
+
+def _mean(v: list) -> float | None:
+    v = [x for x in v if x is not None]
+    return float(np.mean(v)) if v else None
+
+
+def _training(r: dict) -> str:
+    """The training cell: regime and scale, then (where recorded) device and wall time (mean over seeds)."""
+    text = f"{r['regime']} {r['train_scale']}".strip()
+    extra = [x for x in (r.get("device"), None if r.get("train_wall_s") is None
+                         else f"{r['train_wall_s'] / 60:.1f} min") if x]
+    return text + (f", {', '.join(extra)}" if extra else "")
 
 
 def _fmt(row: dict, key: str, digits: int) -> str:
@@ -166,7 +185,7 @@ def _cells(r: dict) -> list[str]:
     return [r["task"] or "", r["map"] or "", r["observation"] or "", r["id"] or "", r["architecture"] or "",
             r["V"] or "", r["F"] or "", r["P"] or "", r["C"] or "", _fmt(r, "success_rate", 1), _fmt(r, "mean_steps", 1),
             _fmt(r, "collision_rate", 1), _fmt(r, "mean_discounted_return", 2),
-            f"{r['regime']} {r['train_scale']}".strip(), r["eval_scale"], str(r["seeds"])]
+            _training(r), r["eval_scale"], str(r["seeds"])]
 
 
 def _cell(text: str) -> str:
@@ -184,14 +203,14 @@ def to_markdown(rows: list[dict]) -> str:
 
 
 def to_csv(rows: list[dict]) -> str:
-    cols = list(ROW_KEYS) + ["regime", "train_scale", "eval_scale", "seeds"]
+    cols = list(ROW_KEYS) + ["regime", "train_scale", "eval_scale", "seeds", "device", "train_wall_s"]
     for key, _, _ in METRICS:
         cols += [key, key + "_sd", key + "_ci_lo", key + "_ci_hi"]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(cols)
     for r in rows:
-        vals = [r[k] for k in cols[:len(ROW_KEYS) + 4]]
+        vals = [r[k] for k in cols[:len(ROW_KEYS) + 6]]
         for key, _, _ in METRICS:
             ci = r[key + "_ci"] or [None, None]
             vals += [r[key], r[key + "_sd"], ci[0], ci[1]]
