@@ -84,7 +84,7 @@ def contrast(dan: str, twin: str, by_row: dict[str, list[dict[int, list[bool]]]]
     ma, mb = np.empty(resamples), np.empty(resamples)
     for lo in range(0, resamples, 1000):            # chunks keep memory small
         hi = min(resamples, lo + 1000)
-        idx = rng.integers(len(envs), size=(hi - lo, len(envs)))
+        idx = rng.integers(len(a), size=(hi - lo, len(a)))
         ma[lo:hi], mb[lo:hi] = a[idx].mean(1), b[idx].mean(1)
 
     def ci(x: np.ndarray) -> tuple[float, float]:

@@ -106,6 +106,9 @@ def test_contrast_intervals_resample_environments_not_seeds():
     # three identical seeds in the same 200 worlds hold no more evidence than one
     assert three.dan_ci == pytest.approx(one.dan_ci) and three.twin_ci == pytest.approx(one.twin_ci)
     assert one.holds and one.diff_ci[0] > 0 and not one.enough_seeds and three.enough_seeds
+    close = contrast("B4", "B3", {"B4": [_envs([1] * 52 + [0] * 48)], "B3": [_envs([1] * 50 + [0] * 50)]},
+                     resamples=2000)
+    assert close.dan_success > close.twin_success and not close.holds   # better, but within the intervals
     same = contrast("B4", "B3", {"B4": [dan], "B3": [dan]}, resamples=2000)
     assert not same.holds and same.diff_ci == (0.0, 0.0)
     assert one.envs == 200 and one.dan_success == pytest.approx(100 * np.mean([v[0] for v in dan.values()]))
