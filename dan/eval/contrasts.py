@@ -24,7 +24,7 @@ from dan.eval.table import find_summaries, load
 from dan.rng import make_rng
 from dan.safeio import read_regular
 
-# (DAN, its independent twin): the paper's "DAN beats its twin" claims (SPEC §6).
+# (DAN, its independent twin): the pairs behind the paper's claim that a DAN beats its independently trained twin.
 CONTRASTS = (("A4", "A3"), ("A6", "A5"), ("A8", "A7"), ("B4", "B3"), ("C5", "C3"), ("D10", "D4"))
 MIN_SEEDS = 3                   # seeds per row a claim needs
 MAX_EPISODES_BYTES = 64 << 20
