@@ -466,7 +466,7 @@ MUTATIONS: list[Mutation] = [
     M("reproduce", "half-trained-row-not-resumed", "dan/reproduce/run.py",
       'resume=(step.out / "config.json").is_file(),', "resume=False,",
       "after a kill mid-plan the row that was training resumes from its run directory",
-      ("tests/cli/test_reproduce.py::test_kill_9_mid_plan_then_rerun_resumes_the_row_it_was_training",), marks=""),
+      ("tests/reproduce/test_plan.py::test_a_run_directory_with_a_config_resumes_and_an_empty_place_starts_fresh",)),
     M("reproduce", "estimate-ignores-measurements", "dan/reproduce/estimate.py",
       "rate = rates.get((spec.task, ph.name))", "rate = None",
       "the dry run's estimates come from the throughput measured in run directories",

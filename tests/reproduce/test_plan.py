@@ -112,3 +112,15 @@ def test_contrast_intervals_resample_environments_not_seeds():
     same = contrast("B4", "B3", {"B4": [dan], "B3": [dan]}, resamples=2000)
     assert not same.holds and same.diff_ci == (0.0, 0.0)
     assert one.envs == 200 and one.dan_success == pytest.approx(100 * np.mean([v[0] for v in dan.values()]))
+
+
+def test_a_run_directory_with_a_config_resumes_and_an_empty_place_starts_fresh(tmp_path):
+    from dan.reproduce.run import ReproduceConfig, train_config
+
+    cfg = ReproduceConfig(rows="B4", data=tmp_path / "data", out=tmp_path)
+    step = build_plan(["B4"], 1, tmp_path)[0]
+    assert train_config(cfg, step).resume is False
+    step.out.mkdir()
+    (step.out / "config.json").write_text("{}")
+    tc = train_config(cfg, step)
+    assert tc.resume is True and tc.out == step.out and tc.seed == 0 and tc.progress is False
