@@ -88,7 +88,9 @@ def test_estimates_use_the_throughput_measured_in_run_directories(tmp_path):
     assert ("B", "subsets") in rates and 0 < rates[("B", "subsets")] < 10
     steps = {s.row: s for s in build_plan(["A4", "B4"], 1, tmp_path, overrides={"max_epochs": 2})}
     b4, a4 = estimate(steps["B4"], rates, 500), estimate(steps["A4"], rates, 500)
-    assert b4.basis == "measured" and a4.basis == "benchmark"
+    assert b4.basis == "measured" and a4.basis == "measured"            # zoo/ holds both
+    without_a = {k: v for k, v in rates.items() if k[0] != "A"}
+    assert estimate(steps["A4"], without_a, 500).basis == "benchmark"  # no A run measured: the benchmark's
     per_epoch = sum(rates[("B", st)] for st in ("observed", "certain", "subsets")) * 100
     assert b4.train_cpu_s == pytest.approx(2 * per_epoch)
     assert estimate(build_plan(["B1"], 1, tmp_path)[0], rates, 500).eval_cpu_s >= 500 * 60  # SARSOP's minute a world
