@@ -4,15 +4,23 @@ robomimic layout (https://robomimic.github.io/docs/datasets/overview.html)::
 
     data                      attrs: total (steps), env_args (JSON: the Gym env dan/Maze-v0), danctl_source (JSON)
     data/demo_N               attrs: num_samples, + ours: split, env, traj, task, success
-    data/demo_N/obs/<key>     (T, ...) observations at s_t: state (T, 1), state_xyt (T, 3),
-                              bits_all (T, 3), bits_walls (T, 3), image (T, 40, 80, 3) for C/D
-    data/demo_N/next_obs/<key>  the same at s_{t+1} (image: the next step's, last one repeated)
+    data/demo_N/obs/<key>     (T, ...) observations at s_t. First the env's own keys, exactly what
+                              dan/Maze-v0 observes (so a policy trained on them runs in the env):
+                              map (T, n, n) int8, goal (T, 2) int64, belief (T, 4, n, n) float32, and
+                              the task's state (T, 1) int64 (A) | bits (T, 3) int8 (B) | image
+                              (T, H, W, 3) uint8 (C, D). Then extras the env keeps in info:
+                              state, state_xyt (T, 3), bits_all (T, 3), bits_walls (T, 3)
+    data/demo_N/next_obs/<key>  the same at s_{t+1} (image and bits: the next step's, last one repeated)
     data/demo_N/actions       (T, 4) float32, one-hot of the discrete action (robomimic wants floats)
     data/demo_N/rewards       (T,) float32
     data/demo_N/dones         (T,) uint8, 1 where s_{t+1} is the goal
     data/demo_N/states        (T, 1) int64 true state (the simulator state robomimic resets to)
     data/demo_N/env/...       ours: occupied, walls, goal, init_belief (robomimic ignores it)
-    mask/<split>              names of the demos of that split
+    mask/<name>               names of the demos of each split: train, valid (robomimic's name for
+                              the validation split; also written as val), test500
+
+``env_args`` builds the env the demos were recorded in: the task, ``env_split`` (default: the
+first exported split), the dataset's seed, camera and scene, and its env and episode counts.
 """
 
 from __future__ import annotations
@@ -31,7 +39,33 @@ from dan.errors import DanError
 from dan.sim import state_xyt
 from dan.sim.tasks import task_spec
 
-FORMATS = ("hdf5",)
+FORMATS = ("hdf5", "lerobot")
+MASK_NAMES = {"val": ("valid", "val")}   # robomimic's configs filter validation demos by "valid"
+
+
+def env_observation(task: str, occupied: np.ndarray, walls: np.ndarray, goal: np.ndarray,
+                    init_belief: np.ndarray, n: int) -> dict[str, np.ndarray]:
+    """The constant part of dan/Maze-v0's observation in an episode: map, goal, belief, computed
+    as the env computes them (dan.eval.env), so exported and live observations are equal."""
+    spec = task_spec(task)
+    bel = np.asarray(init_belief).reshape(1, -1).astype(np.float32)
+    bel = (bel / bel.sum(1, keepdims=True)).reshape(4, n, n)
+    return {"map": spec.robot_map(occupied, walls).astype(np.int8), "goal": np.asarray(goal, np.int64),
+            "belief": bel}
+
+
+def env_args(ds: DatasetReader, task: str, split: str) -> dict:
+    """robomimic's ``env_args``: its gym env type (EnvType.GYM_TYPE = 2) calls
+    ``make(env_name, **env_kwargs)``; the "module:" prefix makes Gymnasium import dan.eval, which
+    registers the env. The kwargs rebuild the dataset's worlds of ``split`` and its camera."""
+    rs = render_settings(ds.info)
+    n_envs = int(ds.info["splits"][split]["n_envs"]) if split in ds.info.get("splits", {}) else None
+    kwargs = {"task": task, "split": split, "root_seed": int(ds.info["config"]["seed"]),
+              "camera": rs.camera.as_dict(), "scene": rs.scene.as_dict(),
+              "episodes_per_env": int(ds.info["traj_per_env"])}
+    if n_envs and split != "test500":
+        kwargs["n_envs"] = n_envs
+    return {"env_name": "dan.eval:dan/Maze-v0", "type": 2, "env_kwargs": kwargs}
 
 
 def _load_block(ds: DatasetReader, split: str, shard: int, kind: str, with_image: bool) -> dict[str, np.ndarray]:
@@ -68,8 +102,9 @@ def _load_block(ds: DatasetReader, split: str, shard: int, kind: str, with_image
 
 
 def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tuple[str, ...] = ("train", "val"),
-                limit: int | None = None, progress: bool = True) -> dict:
-    """Write ``out`` (atomically); returns {"demos", "steps"}."""
+                limit: int | None = None, progress: bool = True, env_split: str | None = None) -> dict:
+    """Write ``out`` (atomically); returns {"demos", "steps"}. ``env_split``: the split whose
+    worlds ``env_args`` builds (default the first of ``splits``)."""
     ds = DatasetReader(root)
     out = Path(out)
     if out.is_dir():
@@ -86,6 +121,7 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
     if spec.needs_images and not with_image:
         raise DanError(f"{ds.root} has no images (generated with --no-images); export task B or A instead")
     ep = ds.episodes
+    args = env_args(ds, task, env_split or splits[0])
     tmp = out.with_name(f"{TMP_PREFIX}{out.name}.{os.getpid()}")
     total = 0
     masks: dict[str, list[bytes]] = {}
@@ -103,23 +139,31 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                 sl = slice(a, a + T)
                 s, s1 = b["state"][sl].astype(np.int64), b["next_state"][sl].astype(np.int64)
                 n_grid = ds.info["grid"]
+                local = int(ep["local"][r])
+                goal = b["env_goal"][local]
                 demo = data.create_group(f"demo_{n}")
                 obs, nobs = demo.create_group("obs"), demo.create_group("next_obs")
+                const = env_observation(task, b["env_occupied"][local], b["env_walls"][local], goal,
+                                        b["env_init_belief"][local, int(ep["traj"][r])], n_grid)
+                for g in (obs, nobs):
+                    for k, v in const.items():   # constant in an episode, stored per step as robomimic reads obs
+                        g.create_dataset(k, data=np.broadcast_to(v, (T, *v.shape)),
+                                         compression="gzip" if v.ndim > 1 else None)
                 for g, st in ((obs, s), (nobs, s1)):
                     g["state"] = st[:, None]
                     g["state_xyt"] = np.stack(state_xyt(st, n_grid), 1)
                 # Bits and images exist at stored steps; the next step's are the following row's.
                 for k in ("bits_all", "bits_walls") + (("image",) if with_image else ()):
                     v = b[k][sl]
-                    obs.create_dataset(k, data=v, compression="gzip" if k == "image" else None)
                     nxt = np.concatenate([v[1:], v[-1:]])
+                    obs.create_dataset(k, data=v, compression="gzip" if k == "image" else None)
                     nobs.create_dataset(k, data=nxt, compression="gzip" if k == "image" else None)
+                    if spec.observation == "bits" and k == f"bits_{spec.bits_variant}":
+                        obs["bits"], nobs["bits"] = v.astype(np.int8), nxt.astype(np.int8)
                 acts = np.zeros((T, 4), np.float32)
                 acts[np.arange(T), b["action"][sl].astype(np.int64)] = 1
                 demo["actions"] = acts
                 demo["rewards"] = b["reward"][sl].astype(np.float32)
-                local = int(ep["local"][r])
-                goal = b["env_goal"][local]
                 x1, y1, _ = state_xyt(s1, n_grid)
                 demo["dones"] = ((x1 == goal[0]) & (y1 == goal[1])).astype(np.uint8)
                 demo["states"] = s[:, None]
@@ -130,14 +174,11 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
                 env["init_belief"] = b["env_init_belief"][local, int(ep["traj"][r])]
                 demo.attrs.update({"num_samples": T, "split": split, "env": int(ep["env"][r]),
                                    "traj": int(ep["traj"][r]), "task": task, "success": bool(ep["success"][r])})
-                masks.setdefault(split, []).append(f"demo_{n}".encode())
+                for name in MASK_NAMES.get(split, (split,)):
+                    masks.setdefault(name, []).append(f"demo_{n}".encode())
                 total += T
             data.attrs["total"] = total
-            # robomimic builds the env from env_args: its gym env type (EnvType.GYM_TYPE = 2) calls
-            # make(env_name, **env_kwargs), so env_kwargs holds only dan/Maze-v0's own arguments; the
-            # "module:" prefix makes Gymnasium import dan.eval, which registers the env (dan.eval.env).
-            data.attrs["env_args"] = json.dumps({"env_name": "dan.eval:dan/Maze-v0", "type": 2,
-                                                 "env_kwargs": {"task": task, "split": "test500"}})
+            data.attrs["env_args"] = json.dumps(args)
             data.attrs["danctl_source"] = json.dumps({
                 "grid": ds.info["grid"], "task": task, "expert": ds.info["config"]["expert"],
                 "seed": ds.info["config"]["seed"], "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay",

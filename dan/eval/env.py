@@ -20,7 +20,14 @@ The observation is what the task gives the robot (``dan.sim.tasks``), a ``Dict``
 
 ``info`` holds ground truth the robot must not use, for reference policies and metrics:
 ``state``, ``bits_all``, ``collided``, ``revealed`` (obstacle cells missing from the robot's map
-seen for the first time in this observation; only Task D has any), ``env``, ``episode``, ``t``.
+seen for the first time in this observation; only Task D has any), ``env_index``,
+``episode_index``, ``t``, and ``is_success`` (the goal was reached: what SB3's and LeRobot's
+evaluation loops read). No key is one a standard wrapper writes (``RecordEpisodeStatistics``
+adds ``episode``), so Gymnasium's wrappers and vector forms apply unchanged.
+
+Registered with ``max_episode_steps=238`` (``gymnasium.make`` adds its ``TimeLimit``, which
+agrees with the env's own truncation). ``split`` defaults to ``train``: the test worlds are
+asked for by name (``split="test500"``).
 
 ``MazeVectorEnv`` steps E such episodes in lockstep over one ``dan.sim.NavBatch`` (numpy) and
 renders their images in one pass per step, grouped by world, each world's scene compiled once
@@ -237,7 +244,8 @@ class _Engine:
         E = len(self.state)
         return {"state": self.state.copy(), "bits_all": self.batch.bits(self.state, "all").astype(np.int8),
                 "collided": np.zeros(E, bool) if collided is None else collided, "revealed": self.revealed.copy(),
-                "env": self.index.copy(), "episode": self.episode.copy(), "t": self.t.copy()}
+                "env_index": self.index.copy(), "episode_index": self.episode.copy(), "t": self.t.copy(),
+                "is_success": self.terminated.copy()}
 
     def close(self) -> None:
         if self.images is not None:
@@ -254,7 +262,7 @@ class MazeEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(self, task: str = "B", split: str = "test500", root_seed: int = 0, max_steps: int = MAX_STEPS,
+    def __init__(self, task: str = "B", split: str = "train", root_seed: int = 0, max_steps: int = MAX_STEPS,
                  n_envs: int | None = None, episodes_per_env: int = DEFAULT_EPISODES_PER_ENV,
                  render_mode: str | None = None, camera: CameraSpec | dict | None = None,
                  scene: SceneOptions | dict | None = None):
@@ -330,10 +338,14 @@ class MazeVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.DISABLED, "render_modes": []}
 
-    def __init__(self, num_envs: int, task: str = "B", split: str = "test500", root_seed: int = 0,
+    def __init__(self, num_envs: int, task: str = "B", split: str = "train", root_seed: int = 0,
                  max_steps: int = MAX_STEPS, n_envs: int | None = None,
                  episodes_per_env: int = DEFAULT_EPISODES_PER_ENV, camera: CameraSpec | dict | None = None,
-                 scene: SceneOptions | dict | None = None):
+                 scene: SceneOptions | dict | None = None, max_episode_steps: int | None = None):
+        """``max_episode_steps``: what ``make_vec`` passes from the registration (there is no
+        TimeLimit wrapper around a vector entry point); when given it is the step limit."""
+        if max_episode_steps is not None:
+            max_steps = max_episode_steps
         if num_envs < 1:
             raise DanError(f"num_envs must be >= 1, got {num_envs}")
         cam, sc = render_options(camera, scene)
@@ -424,5 +436,5 @@ def _integers(name: str, v) -> np.ndarray:
 def register() -> None:
     """Register ``dan/Maze-v0`` with Gymnasium (done on ``import dan.eval``; idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="dan.eval.env:MazeEnv",
+        gym.register(id=ENV_ID, entry_point="dan.eval.env:MazeEnv", max_episode_steps=MAX_STEPS,
                      vector_entry_point="dan.eval.env:MazeVectorEnv", disable_env_checker=False)

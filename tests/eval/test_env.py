@@ -22,7 +22,7 @@ def test_check_env_passes(task):
 
 @pytest.mark.parametrize("task,key", [("A", "state"), ("B", "bits"), ("C", "image"), ("D", "image")])
 def test_observation_carries_what_the_task_gives(task, key):
-    env = MazeEnv(task=task)
+    env = MazeEnv(split="test500", task=task)
     obs, info = env.reset(options={"index": 4, "episode": 1})
     ep = episode("test500", 4, 1)
     assert set(obs) == {"map", "goal", "belief", key}
@@ -57,18 +57,18 @@ def test_images_come_from_the_camera_given():
     want = render_views(ep.world, np.array([info["state"], info2["state"]]), cam)
     assert np.array_equal(obs["image"], want[0]) and np.array_equal(obs2["image"], want[1])
     env.close()
-    vec = MazeVectorEnv(2, task="C", camera=cam)
+    vec = MazeVectorEnv(2, split="test500", task="C", camera=cam)
     o, _ = vec.reset(options={"index": np.array([2, 3]), "episode": np.array([0, 0])})
     assert o["image"].shape == (2, 24, 48, 3) and vec.single_observation_space["image"].shape == (24, 48, 3)
     vec.close()
     with pytest.raises(DanError, match="camera"):
-        MazeEnv(task="C", camera={"width": 0})
+        MazeEnv(split="test500", task="C", camera={"width": 0})
     with pytest.raises(DanError, match="camera or scene"):
-        MazeEnv(task="C", camera={"lens": 1})
+        MazeEnv(split="test500", task="C", camera={"lens": 1})
 
 
 def test_stay_is_truncated_at_238_with_the_step_penalty():
-    env = MazeEnv(task="B")
+    env = MazeEnv(split="test500", task="B")
     env.reset(options={"index": 0, "episode": 0})
     total, n = 0.0, 0
     while True:
@@ -87,9 +87,9 @@ def test_vector_form_equals_single_envs_step_by_step():
     pairs = [(0, 0), (1, 0), (1, 1), (5, 2)]
     rng = np.random.default_rng(3)
     actions = rng.integers(4, size=(60, len(pairs)))
-    vec = MazeVectorEnv(len(pairs), task="C")
+    vec = MazeVectorEnv(len(pairs), split="test500", task="C")
     vobs, vinfo = vec.reset(options={"index": [p[0] for p in pairs], "episode": [p[1] for p in pairs]})
-    singles = [MazeEnv(task="C") for _ in pairs]
+    singles = [MazeEnv(split="test500", task="C") for _ in pairs]
     sobs = [e.reset(options={"index": i, "episode": k})[0] for e, (i, k) in zip(singles, pairs)]
     done = np.zeros(len(pairs), bool)
     for t in range(len(actions)):
@@ -111,7 +111,7 @@ def test_vector_form_equals_single_envs_step_by_step():
 
 
 def test_collisions_follow_the_tables():
-    env = MazeEnv(task="B")
+    env = MazeEnv(split="test500", task="B")
     env.reset(options={"index": 2, "episode": 0})
     p = env.episode.pomdp
     s = env.episode.start
@@ -126,20 +126,20 @@ def test_collisions_follow_the_tables():
 
 
 def test_reset_without_options_is_seeded():
-    env = MazeEnv(task="B")
+    env = MazeEnv(split="test500", task="B")
     a = env.reset(seed=11)[1]
     b = env.reset(seed=11)[1]
     c = env.reset(seed=12)[1]
-    assert (a["env"], a["episode"]) == (b["env"], b["episode"])
-    assert (a["env"], a["episode"], a["state"]) != (c["env"], c["episode"], c["state"])
+    assert (a["env_index"], a["episode_index"]) == (b["env_index"], b["episode_index"])
+    assert (a["env_index"], a["episode_index"], a["state"]) != (c["env_index"], c["episode_index"], c["state"])
 
 
 def test_bad_arguments_are_one_line_errors():
     with pytest.raises(DanError, match="unknown split"):
         MazeEnv(task="B", split="nope")
     with pytest.raises(DanError, match="unknown task"):
-        MazeEnv(task="E")
-    env = MazeEnv(task="B")
+        MazeEnv(split="test500", task="E")
+    env = MazeEnv(split="test500", task="B")
     with pytest.raises(DanError, match="out of range"):
         env.reset(options={"index": 500})
     with pytest.raises(DanError, match="episode"):
@@ -151,7 +151,7 @@ def test_task_d_counts_revealed_furniture():
     from dan.expert import ExpertCache, expert_trajectory
     seen_any = False
     for i in range(6):
-        env = MazeEnv(task="D")
+        env = MazeEnv(split="test500", task="D")
         _, info = env.reset(options={"index": i, "episode": 0})
         ep = env.episode
         tr = expert_trajectory(ep.world, "D", ep.belief, ep.start, bounds=False, cache=ExpertCache(ep.world))
@@ -183,7 +183,8 @@ def test_hdf5_export_names_an_env_gymnasium_can_build(gen_dataset, tmp_path):
         env_args = json.loads(f["data"].attrs["env_args"])
         first = f["data/demo_0"]
         start, env_index, traj = int(first["states"][0, 0]), int(first.attrs["env"]), int(first.attrs["traj"])
-    assert env_args["type"] == 2 and env_args["env_kwargs"] == {"task": "B", "split": "test500"}
+    kw = env_args["env_kwargs"]
+    assert env_args["type"] == 2 and (kw["task"], kw["split"]) == ("B", "test500")
     code = ("import json, sys, gymnasium as gym\n"
             "a = json.loads(sys.argv[1])\n"
             "assert 'dan.eval' not in sys.modules\n"

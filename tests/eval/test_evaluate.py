@@ -46,7 +46,7 @@ def test_episode_source_reproduces_the_datasets_beliefs_and_starts(gen_dataset):
     beliefs = r.read("test500", shard, "envs/init_belief")
     starts = r.read("test500", shard, "envs/start")
     env_index = r.read("test500", shard, "envs/env_index")
-    vec = MazeVectorEnv(len(env_index) * N_TRAJ, task="B")
+    vec = MazeVectorEnv(len(env_index) * N_TRAJ, split="test500", task="B")
     vec.reset(options={"index": np.repeat(env_index, N_TRAJ), "episode": np.tile(np.arange(N_TRAJ), len(env_index))})
     for row, ep in enumerate(vec.episodes):
         local, k = divmod(row, N_TRAJ)
