@@ -44,7 +44,7 @@ def test_demo_train_and_eval_commands_at_its_settings(toy_noimg_dataset, tmp_pat
         code, printed, err = danctl("eval", "--run", out, "--envs", "2", *video)
         assert code == 0, err[-2000:]
         assert printed.startswith(f"wrote {out / 'eval_test500'}: 2 episodes")
-    assert (runs / "B4__e2e__s0" / "eval_test500" / "videos" / "env000_ep0.mp4").stat().st_size > 0
+    assert (runs / "B4__e2e__s0" / "eval_test500" / "videos" / "env000_ep0.webm").stat().st_size > 0
     code, printed, err = danctl("table", *sorted(runs.iterdir()))
     assert code == 0, err
     rows = [ln for ln in printed.splitlines() if ln.startswith("| B ")]

@@ -21,7 +21,7 @@ def eval_cmd(
     episodes_per_env: Annotated[int, typer.Option(help="fixed episodes 0..K-1 of each env")] = _D.episodes_per_env,
     workers: Annotated[int, typer.Option(help="worker processes")] = _D.workers,
     batch: Annotated[int, typer.Option(help="envs stepped in lockstep per process")] = _D.batch,
-    video: Annotated[int, typer.Option(help="write the first K episodes as MP4 (camera, belief map, action)")] = _D.video,
+    video: Annotated[int, typer.Option(help="write the first K episodes as VP9 WebM videos (camera, belief map, action)")] = _D.video,
     out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
                                              help="output directory (default <run>/eval_<split> or "
                                                   "runs/ref_<policy>_<task>/eval_<split>)")] = _D.out,

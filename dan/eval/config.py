@@ -29,7 +29,7 @@ class EvalConfig:
     episodes_per_env: int = 1         # fixed episodes 0..K-1 of each env (gen stores 5)
     workers: int = 1                  # processes
     batch: int = 50                   # envs stepped in lockstep per process (memory: ~5 MB per env with images)
-    video: int = 0                    # write the first K episodes as MP4
+    video: int = 0                    # write the first K episodes as VP9 WebM
     out: Path | None = None           # output dir (default: <run>/eval_<split>, or runs/ref_<policy>_<task>/eval_<split>)
     seed: int = 0                     # the random policy's seed
     max_steps: int = MAX_STEPS        # step limit (the paper's 238)

@@ -10,7 +10,7 @@ into ``out`` (a temp dir renamed at the end; nothing is left on failure):
     summary.json    success rate, mean steps (successful only), collision rate (% episodes with
                     >= 1 collision), mean discounted return, each with its 95 % CI (dan.eval.metrics)
     config.json     the resolved EvalConfig
-    videos/         --video K: the first K episodes as MP4 (+ one PNG frame each)
+    videos/         --video K: the first K episodes as VP9 WebM (+ one PNG frame each)
 
 ``unexpected_steps``: steps whose observation showed an obstacle cell missing from the robot's
 map for the first time (only Task D's walls-only map has any). The dataset's ``n_unexpected``
@@ -153,11 +153,11 @@ def _record(frames, exact, recording, eng, state, actions) -> None:
 
 def _write_videos(video_dir, pairs, frames) -> None:
     import cv2
-    from dan.eval.video import write_mp4
+    from dan.eval.video import VIDEO_SUFFIX, write_video
     for r, fr in frames.items():
         i, k = pairs[r]
         name = Path(video_dir) / f"env{i:03d}_ep{k}"
-        write_mp4(name.with_suffix(".mp4"), fr)
+        write_video(name.with_suffix(VIDEO_SUFFIX), fr)
         cv2.imwrite(str(name.with_suffix(".png")), fr[len(fr) // 2][..., ::-1])
 
 

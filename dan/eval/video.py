@@ -1,5 +1,7 @@
 """Frames and videos of evaluated episodes: the robot's camera, the top-down map with the belief
-as a heat map, and the action taken (MP4 through opencv's bundled FFmpeg)."""
+as a heat map, and the action taken. Videos are VP9 in WebM, which browsers, GitHub and notebooks
+play: opencv's bundled FFmpeg encodes VP9 but not H.264 (no x264 in its wheels), and its default
+MP4 codec, MPEG-4 Part 2, plays almost nowhere."""
 
 from __future__ import annotations
 
@@ -62,21 +64,44 @@ def frame(world: World, state: int, image: np.ndarray | None, belief: np.ndarray
     return np.ascontiguousarray(np.concatenate([top, panel], axis=1)[..., ::-1])
 
 
-def write_mp4(path: Path, frames: Sequence[np.ndarray], fps: int = FPS) -> None:
-    """Encode RGB frames as MP4 (mp4v) and publish atomically (temp file + rename)."""
+VIDEO_SUFFIX = ".webm"
+FOURCC = "vp09"   # VP9 (lower case: the tag FFmpeg's WebM muxer accepts without a warning)
+
+
+def write_video(path: Path, frames: Sequence[np.ndarray], fps: int = FPS) -> None:
+    """Encode RGB frames as VP9 WebM and publish atomically (temp file + rename)."""
     if not frames:
         raise DanError("no frames to write")
     path = Path(path)
+    if path.suffix != VIDEO_SUFFIX:
+        raise DanError(f"video path {path} must end in {VIDEO_SUFFIX} (VP9 in WebM)")
     h, w = frames[0].shape[:2]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".mp4")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=VIDEO_SUFFIX)
     os.close(fd)
     try:
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*FOURCC), fps, (w, h))
         if not writer.isOpened():
-            raise DanError("opencv cannot write MP4 here (no FFmpeg backend)")
+            raise DanError("opencv cannot write VP9 WebM here (its FFmpeg backend is missing)")
         for f in frames:
             writer.write(np.ascontiguousarray(f[..., ::-1]))
         writer.release()
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def video_codec(path: Path) -> str | None:
+    """The codec ID of a WebM/Matroska file's first video track (e.g. ``V_VP9``), read from its
+    header; None if the file is not Matroska. (No ffprobe needed.)"""
+    head = Path(path).read_bytes()[:65536]
+    if head[:4] != b"\x1a\x45\xdf\xa3":                 # the EBML magic of Matroska/WebM
+        return None
+    at = head.find(b"\x86")                               # CodecID element id
+    while at != -1:
+        size = head[at + 1]
+        if size & 0x80:                                   # a one-byte EBML length
+            name = head[at + 2:at + 2 + (size & 0x7F)]
+            if name.startswith((b"V_", b"A_")):
+                return name.decode("ascii", "replace")
+        at = head.find(b"\x86", at + 1)
+    return None

@@ -113,14 +113,19 @@ def test_deterministic_and_independent_of_workers_and_batch(tmp_path):
 
 
 def test_video_is_written(tmp_path):
+    """A VP9 WebM (what browsers, GitHub and notebooks play), one frame per state."""
     import cv2
+
+    from dan.eval.video import video_codec
     evaluate(EvalConfig(policy="optimal", task="D", envs=2, video=1, out=tmp_path / "ev"))
-    v = cv2.VideoCapture(str(tmp_path / "ev" / "videos" / "env000_ep0.mp4"))
+    path = tmp_path / "ev" / "videos" / "env000_ep0.webm"
+    assert video_codec(path) == "V_VP9"
+    v = cv2.VideoCapture(str(path))
     ok, frame = v.read()
     rows = list(csv.DictReader(open(tmp_path / "ev" / "episodes.csv")))
     assert ok and frame.shape[1] > frame.shape[0] > 300
     assert int(v.get(cv2.CAP_PROP_FRAME_COUNT)) == int(rows[0]["steps"]) + 1
-    assert sorted(p.name for p in (tmp_path / "ev" / "videos").iterdir()) == ["env000_ep0.mp4", "env000_ep0.png"]
+    assert sorted(p.name for p in (tmp_path / "ev" / "videos").iterdir()) == ["env000_ep0.png", "env000_ep0.webm"]
 
 
 def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
