@@ -5,7 +5,8 @@ robomimic layout (https://robomimic.github.io/docs/datasets/overview.html)::
     data                      attrs: total (steps), env_args (JSON: the Gym env dan/Maze-v0), danctl_source (JSON)
     data/demo_N               attrs: num_samples, + ours: split, env, traj, task, success
     data/demo_N/obs/<key>     (T, ...) observations at s_t. First the env's own keys, exactly what
-                              dan/Maze-v0 observes (so a policy trained on them runs in the env):
+                              dan/Maze-v0 observes (so a policy trained on them runs in the env;
+                              danctl_source's env_obs_keys lists them):
                               map (T, n, n) int8, goal (T, 2) int64, belief (T, 4, n, n) float32, and
                               the task's state (T, 1) int64 (A) | bits (T, 3) int8 (B) | image
                               (T, H, W, 3) uint8 (C, D). Then extras the env keeps in info:
@@ -52,6 +53,11 @@ def env_observation(task: str, occupied: np.ndarray, walls: np.ndarray, goal: np
     bel = (bel / bel.sum(1, keepdims=True)).reshape(4, n, n)
     return {"map": spec.robot_map(occupied, walls).astype(np.int8), "goal": np.asarray(goal, np.int64),
             "belief": bel}
+
+
+def env_obs_keys(task: str) -> list[str]:
+    """The keys of dan/Maze-v0's observation in ``task``, in the export's obs/ (the rest are extras)."""
+    return ["map", "goal", "belief", task_spec(task).observation]
 
 
 def env_args(ds: DatasetReader, task: str, split: str) -> dict:
@@ -180,7 +186,7 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
             data.attrs["total"] = total
             data.attrs["env_args"] = json.dumps(args)
             data.attrs["danctl_source"] = json.dumps({
-                "grid": ds.info["grid"], "task": task, "expert": ds.info["config"]["expert"],
+                "grid": ds.info["grid"], "task": task, "env_obs_keys": env_obs_keys(task), "expert": ds.info["config"]["expert"],
                 "seed": ds.info["config"]["seed"], "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay",
                 "source": str(ds.root), "schema_version": ds.info["schema_version"]})
             mask = f.create_group("mask")

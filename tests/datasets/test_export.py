@@ -24,14 +24,17 @@ def test_hdf5_export_robomimic_layout(sim_dataset, tmp_path):
         data = f["data"]
         assert data.attrs["total"] == ep["length"][rows].sum() == res["steps"]
         assert json.loads(data.attrs["env_args"])["env_kwargs"]["task"] == "B"
-        assert sorted(f["mask"]) == ["train", "val"]
+        assert sorted(f["mask"]) == ["train", "val", "valid"]   # valid: robomimic's name; val kept
+        assert list(f["mask/valid"]) == list(f["mask/val"])
         assert len(f["mask/train"]) == (ep["split"][rows] == "train").sum()
         for n, r in enumerate(rows):
             demo = data[f"demo_{n}"]
             T = int(ep["length"][r])
             assert demo.attrs["num_samples"] == T and demo.attrs["env"] == ep["env"][r]
             assert demo["actions"].shape == (T, 4) and demo["rewards"].shape == (T,) and demo["dones"].shape == (T,)
-            assert set(demo["obs"]) == {"state", "state_xyt", "bits_all", "bits_walls"} == set(demo["next_obs"])
+            assert set(demo["obs"]) == {"map", "goal", "belief", "bits",                  # the env's keys
+                                        "state", "state_xyt", "bits_all", "bits_walls"} == set(demo["next_obs"])
+            assert np.array_equal(demo["obs/bits"], demo["obs/bits_all"])                 # task B's variant
             acts = ds.read(str(ep["split"][r]), int(ep["shard"][r]), "BC/data/action")[ep["offset"][r]:ep["offset"][r] + T]
             assert np.array_equal(demo["actions"][...].argmax(1), acts)
             assert np.array_equal(demo["next_obs/state"][:-1], demo["obs/state"][1:])
