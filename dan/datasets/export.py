@@ -107,6 +107,71 @@ def _load_block(ds: DatasetReader, split: str, shard: int, kind: str, with_image
     return block
 
 
+def select_rows(ds: DatasetReader, task: str, splits: tuple[str, ...], limit: int | None) -> tuple[np.ndarray, bool]:
+    """The episode rows to export (storage order) and whether they carry images; DanError on a
+    bad task, split or limit, or an image task of a dataset made with --no-images."""
+    if limit is not None and limit < 1:
+        raise DanError(f"--limit must be a positive integer, got {limit}")
+    rows = np.concatenate([ds.episode_rows(s, task) for s in splits])  # validates task and splits
+    spec = task_spec(task)
+    if limit is not None:
+        rows = rows[:limit]
+    with_image = spec.needs_images and ds.has_images(spec.traj_kind)
+    if spec.needs_images and not with_image:
+        raise DanError(f"{ds.root} has no images (generated with --no-images); export task B or A instead")
+    return rows, with_image
+
+
+def iter_demos(ds: DatasetReader, rows: np.ndarray, task: str, with_image: bool):
+    """Each row's demo: obs and next_obs (the env's keys, then extras; see the module docstring),
+    actions (T,) int64, rewards, dones, states, its env's arrays and attributes."""
+    spec = task_spec(task)
+    ep = ds.episodes
+    n_grid = ds.info["grid"]
+    cache: dict[tuple[str, int], dict[str, np.ndarray]] = {}
+    for r in rows:
+        split, shard = str(ep["split"][r]), int(ep["shard"][r])
+        if (split, shard) not in cache:
+            cache.clear()  # rows come shard by shard: keep one decoded shard
+            cache[(split, shard)] = _load_block(ds, split, shard, spec.traj_kind, with_image)
+        b = cache[(split, shard)]
+        a, T = int(ep["offset"][r]), int(ep["length"][r])
+        sl = slice(a, a + T)
+        s, s1 = b["state"][sl].astype(np.int64), b["next_state"][sl].astype(np.int64)
+        local, traj = int(ep["local"][r]), int(ep["traj"][r])
+        goal = b["env_goal"][local]
+        const = env_observation(task, b["env_occupied"][local], b["env_walls"][local], goal,
+                                b["env_init_belief"][local, traj], n_grid)
+        obs = {k: np.broadcast_to(v, (T, *v.shape)) for k, v in const.items()}
+        nobs = dict(obs)
+        # Bits and images exist at stored steps; the next step's are the following row's.
+        stepped = {k: b[k][sl] for k in ("bits_all", "bits_walls") + (("image",) if with_image else ())}
+        if spec.observation == "bits":
+            stepped["bits"] = stepped[f"bits_{spec.bits_variant}"].astype(np.int8)
+        for g, st in ((obs, s), (nobs, s1)):
+            g["state"] = st[:, None]
+        for k, v in stepped.items():
+            obs[k], nobs[k] = v, np.concatenate([v[1:], v[-1:]])
+        for g, st in ((obs, s), (nobs, s1)):
+            g["state_xyt"] = np.stack(state_xyt(st, n_grid), 1)
+        x1, y1, _ = state_xyt(s1, n_grid)
+        yield {"obs": obs, "next_obs": nobs, "actions": b["action"][sl].astype(np.int64),
+               "rewards": b["reward"][sl].astype(np.float32),
+               "dones": ((x1 == goal[0]) & (y1 == goal[1])).astype(np.uint8), "states": s[:, None],
+               "env": {"occupied": b["env_occupied"][local], "walls": b["env_walls"][local], "goal": goal,
+                       "init_belief": b["env_init_belief"][local, traj]},
+               "attrs": {"num_samples": T, "split": split, "env": int(ep["env"][r]), "traj": traj, "task": task,
+                         "success": bool(ep["success"][r])}}
+
+
+def source_info(ds: DatasetReader, task: str) -> dict:
+    """Where an export came from and how to read it (written beside the data by every format)."""
+    return {"grid": ds.info["grid"], "task": task, "env_obs_keys": env_obs_keys(task),
+            "expert": ds.info["config"]["expert"], "seed": ds.info["config"]["seed"],
+            "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay", "source": str(ds.root),
+            "schema_version": ds.info["schema_version"]}
+
+
 def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tuple[str, ...] = ("train", "val"),
                 limit: int | None = None, progress: bool = True, env_split: str | None = None) -> dict:
     """Write ``out`` (atomically); returns {"demos", "steps"}. ``env_split``: the split whose
@@ -117,16 +182,7 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
         raise DanError(f"output path {out} is a directory; give a file name like out.hdf5")
     if not out.parent.is_dir():
         raise DanError(f"output directory {out.parent} does not exist")
-    if limit is not None and limit < 1:
-        raise DanError(f"--limit must be a positive integer, got {limit}")
-    rows = np.concatenate([ds.episode_rows(s, task) for s in splits])  # validates task and splits
-    spec = task_spec(task)
-    if limit is not None:
-        rows = rows[:limit]
-    with_image = spec.needs_images and ds.has_images(spec.traj_kind)
-    if spec.needs_images and not with_image:
-        raise DanError(f"{ds.root} has no images (generated with --no-images); export task B or A instead")
-    ep = ds.episodes
+    rows, with_image = select_rows(ds, task, splits, limit)
     args = env_args(ds, task, env_split or splits[0])
     tmp = out.with_name(f"{TMP_PREFIX}{out.name}.{os.getpid()}")
     total = 0
@@ -134,61 +190,29 @@ def export_hdf5(root: str | Path, out: str | Path, task: str = "B", splits: tupl
     try:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
-            cache: dict[tuple[str, int], dict[str, np.ndarray]] = {}
-            for n, r in enumerate(tqdm(rows, desc="export", unit="demo", disable=not progress)):
-                split, shard = str(ep["split"][r]), int(ep["shard"][r])
-                if (split, shard) not in cache:
-                    cache.clear()  # rows come shard by shard: keep one decoded shard
-                    cache[(split, shard)] = _load_block(ds, split, shard, spec.traj_kind, with_image)
-                b = cache[(split, shard)]
-                a, T = int(ep["offset"][r]), int(ep["length"][r])
-                sl = slice(a, a + T)
-                s, s1 = b["state"][sl].astype(np.int64), b["next_state"][sl].astype(np.int64)
-                n_grid = ds.info["grid"]
-                local = int(ep["local"][r])
-                goal = b["env_goal"][local]
+            demos = iter_demos(ds, rows, task, with_image)
+            for n, d in enumerate(tqdm(demos, total=len(rows), desc="export", unit="demo", disable=not progress)):
                 demo = data.create_group(f"demo_{n}")
-                obs, nobs = demo.create_group("obs"), demo.create_group("next_obs")
-                const = env_observation(task, b["env_occupied"][local], b["env_walls"][local], goal,
-                                        b["env_init_belief"][local, int(ep["traj"][r])], n_grid)
-                for g in (obs, nobs):
-                    for k, v in const.items():   # constant in an episode, stored per step as robomimic reads obs
-                        g.create_dataset(k, data=np.broadcast_to(v, (T, *v.shape)),
-                                         compression="gzip" if v.ndim > 1 else None)
-                for g, st in ((obs, s), (nobs, s1)):
-                    g["state"] = st[:, None]
-                    g["state_xyt"] = np.stack(state_xyt(st, n_grid), 1)
-                # Bits and images exist at stored steps; the next step's are the following row's.
-                for k in ("bits_all", "bits_walls") + (("image",) if with_image else ()):
-                    v = b[k][sl]
-                    nxt = np.concatenate([v[1:], v[-1:]])
-                    obs.create_dataset(k, data=v, compression="gzip" if k == "image" else None)
-                    nobs.create_dataset(k, data=nxt, compression="gzip" if k == "image" else None)
-                    if spec.observation == "bits" and k == f"bits_{spec.bits_variant}":
-                        obs["bits"], nobs["bits"] = v.astype(np.int8), nxt.astype(np.int8)
+                for group in ("obs", "next_obs"):
+                    g = demo.create_group(group)
+                    for k, v in d[group].items():
+                        g.create_dataset(k, data=v, compression="gzip" if v.ndim > 2 else None)
+                T = len(d["actions"])
                 acts = np.zeros((T, 4), np.float32)
-                acts[np.arange(T), b["action"][sl].astype(np.int64)] = 1
+                acts[np.arange(T), d["actions"]] = 1
                 demo["actions"] = acts
-                demo["rewards"] = b["reward"][sl].astype(np.float32)
-                x1, y1, _ = state_xyt(s1, n_grid)
-                demo["dones"] = ((x1 == goal[0]) & (y1 == goal[1])).astype(np.uint8)
-                demo["states"] = s[:, None]
+                for k in ("rewards", "dones", "states"):
+                    demo[k] = d[k]
                 env = demo.create_group("env")
-                env["occupied"] = b["env_occupied"][local]
-                env["walls"] = b["env_walls"][local]
-                env["goal"] = goal
-                env["init_belief"] = b["env_init_belief"][local, int(ep["traj"][r])]
-                demo.attrs.update({"num_samples": T, "split": split, "env": int(ep["env"][r]),
-                                   "traj": int(ep["traj"][r]), "task": task, "success": bool(ep["success"][r])})
-                for name in MASK_NAMES.get(split, (split,)):
+                for k, v in d["env"].items():
+                    env[k] = v
+                demo.attrs.update(d["attrs"])
+                for name in MASK_NAMES.get(d["attrs"]["split"], (d["attrs"]["split"],)):
                     masks.setdefault(name, []).append(f"demo_{n}".encode())
                 total += T
             data.attrs["total"] = total
             data.attrs["env_args"] = json.dumps(args)
-            data.attrs["danctl_source"] = json.dumps({
-                "grid": ds.info["grid"], "task": task, "env_obs_keys": env_obs_keys(task), "expert": ds.info["config"]["expert"],
-                "seed": ds.info["config"]["seed"], "action_encoding": "one-hot of 0 fwd, 1 left, 2 right, 3 stay",
-                "source": str(ds.root), "schema_version": ds.info["schema_version"]})
+            data.attrs["danctl_source"] = json.dumps(source_info(ds, task))
             mask = f.create_group("mask")
             for split, names in masks.items():
                 mask.create_dataset(split, data=np.array(names, dtype="S"))

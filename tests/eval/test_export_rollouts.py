@@ -68,9 +68,9 @@ ROBOMIMIC_SCRIPT = """
 import json, sys
 import h5py, numpy as np
 import robomimic.utils.env_utils as EnvUtils
-import robomimic.utils.file_utils as FileUtils
 path = sys.argv[1]
-meta = FileUtils.get_env_metadata_from_dataset(path)
+with h5py.File(path, "r") as f:                  # what robomimic's get_env_metadata_from_dataset reads
+    meta = json.loads(f["data"].attrs["env_args"])
 assert "dan.eval" not in sys.modules
 env = EnvUtils.create_env_from_metadata(meta)
 assert env.action_dimension == 4 and env.name == meta["env_name"]
