@@ -13,13 +13,23 @@ from dan.errors import DanError
 from dan.worldgen import HEADINGS
 
 
-def plain_flags_in_help() -> None:
+TYPER_TESTED = ((0, 12), (0, 30))   # typer versions whose help hook this patches [from, to)
+
+
+def plain_flags_in_help() -> bool:
     """Show boolean flags (``--json``, ``--help``, ``--images/--no-images``) without typer's
-    ``<bool>`` value placeholder: they take no value. Idempotent."""
+    ``<bool>`` value placeholder: they take no value. Idempotent; True if applied.
+
+    It replaces ``TyperOption.display_type_rich``, an internal hook of typer's rich help, so only
+    on the typer versions it was tested with; elsewhere help keeps typer's own placeholder."""
+    import typer
     from typer.core import TyperOption
 
+    v = tuple(int(p) for p in typer.__version__.split(".")[:2] if p.isdigit())
+    if not (TYPER_TESTED[0] <= v < TYPER_TESTED[1]) or not hasattr(TyperOption, "display_type_rich"):
+        return False
     if getattr(TyperOption.display_type_rich, "_dan_plain_flags", False):
-        return
+        return True
     original = TyperOption.display_type_rich
 
     def display_type_rich(self, ctx):
@@ -27,6 +37,7 @@ def plain_flags_in_help() -> None:
 
     display_type_rich._dan_plain_flags = True
     TyperOption.display_type_rich = display_type_rich
+    return True
 
 
 def check_writable(path: Path) -> Path:

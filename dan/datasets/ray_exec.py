@@ -125,15 +125,51 @@ def cluster(cfg: GenConfig) -> Iterator[Cluster]:
         ray.shutdown()
 
 
+RAY_TESTED = (2, 61)   # the Ray whose private address helper is used (resolve_address)
+
+
+def resolve_address(address: str) -> str:
+    """HOST:PORT of ``address`` (``auto``: ``RAY_ADDRESS``, else the cluster ``ray start`` left in
+    /tmp/ray/ray_current_cluster). On the tested Ray this is Ray's own resolver, a private
+    function; on another version, or where it is gone, the documented rules above."""
+    import ray
+
+    if _version(ray.__version__)[:2] == RAY_TESTED:
+        try:
+            from ray._private.services import canonicalize_bootstrap_address_or_die
+            return canonicalize_bootstrap_address_or_die(address)
+        except ImportError:
+            pass
+    if address == "auto":
+        address = os.environ.get("RAY_ADDRESS", "")
+        if not address:
+            try:
+                address = Path("/tmp/ray/ray_current_cluster").read_text().strip()
+            except OSError:
+                raise ConnectionError("no running Ray cluster found (RAY_ADDRESS unset, none started here)") from None
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"address {address!r} is not HOST:PORT")
+    return f"{host}:{port}"
+
+
+def _version(text: str) -> tuple[int, ...]:
+    parts = []
+    for p in text.split("."):
+        digits = "".join(ch for ch in p if ch.isdigit())
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
 def _join(ray, address: str, timeout: float) -> None:
     """Connect to a running cluster. Ray itself tries a dead address for minutes (20 attempts of
     ~40 s each: 14 min measured for a refused port), so its GCS port is probed first (TCP, at most
     10 s) and Ray's attempts (RAY_gcs_server_port_wait_time_s) are bounded by ``timeout``."""
-    from ray._private.services import canonicalize_bootstrap_address_or_die  # resolves auto / RAY_ADDRESS
-
     hint = "start one with `ray start --head` or check the address"
     try:
-        host, _, port = canonicalize_bootstrap_address_or_die(address).rpartition(":")
+        host, _, port = resolve_address(address).rpartition(":")
         socket.create_connection((host.strip("[]"), int(port)), timeout=min(timeout, PROBE_S)).close()
     except (ConnectionError, ValueError, OSError) as e:
         why = e.strerror if isinstance(e, OSError) and e.strerror else _one_line(e)

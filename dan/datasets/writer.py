@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
-from zarr.core.sync import _get_loop as _zarr_loop
 from zarr.core.sync import sync as _zarr_sync
 
 from dan.datasets.schema import (EPISODE_META, IMAGE_FEATURE, SCHEMA_VERSION, TMP_PREFIX, Feature, chunk_rows,
@@ -40,6 +39,16 @@ def _quiet_unretrieved_oserrors(loop: asyncio.AbstractEventLoop, context: dict) 
     if isinstance(context.get("exception"), OSError) and "never retrieved" in context.get("message", ""):
         return
     loop.default_exception_handler(context)
+
+
+async def _running_loop() -> asyncio.AbstractEventLoop:
+    return asyncio.get_running_loop()
+
+
+def zarr_loop() -> asyncio.AbstractEventLoop:
+    """zarr's event loop (the one its store calls run on), found by running a coroutine there
+    through ``zarr.core.sync.sync`` rather than through a private helper."""
+    return _zarr_sync(_running_loop())
 
 
 def _settle_zarr_io() -> None:
@@ -170,7 +179,7 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
     # Host and pid: on a cluster (Ray) two attempts at one shard may run on two nodes at once.
     tmp = final.with_name(f"{TMP_PREFIX}{final.stem}-{socket.gethostname()}-{os.getpid()}.zarr")
     n = int(attrs["grid"])
-    loop = _zarr_loop()
+    loop = zarr_loop()
     if loop.get_exception_handler() is None:
         loop.set_exception_handler(_quiet_unretrieved_oserrors)
     try:
