@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up a bare machine: system GL libraries for off-screen MuJoCo, a virtual environment,
-# and the package with its test and ray extras. Safe to rerun: each step is skipped when done.
+# and the package with its test, ray and tensorboard extras (EXTRAS=... to choose others). Safe to rerun: each step is skipped when done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -58,15 +58,25 @@ if [ ! -x .venv/bin/python ]; then
     run_with_heartbeat "creating .venv" "$PY" -m venv .venv
 fi
 stamp=.venv/.danctl-installed
-want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+want=$( (cat pyproject.toml; echo "${EXTRAS:-}") | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     echo "setup: installing danctl and its dependencies into .venv (a few minutes on a fresh machine;" \
          "pip's progress follows)" >&2
-    # torch is pinned to 2.13.0 in pyproject.toml: the CPU wheel, not a multi-GB CUDA build.
+    # torch's CPU wheel, not PyPI's multi-GB CUDA build: PyTorch's CPU index as an index option,
+    # when it answers within 5 s (TORCH_INDEX= to skip it; a machine without it uses pip's own sources).
+    TORCH_INDEX=${TORCH_INDEX-https://download.pytorch.org/whl/cpu}
+    index_opt=()
+    if [ -n "$TORCH_INDEX" ] && "$PY" -c 'import sys, urllib.request; urllib.request.urlopen(sys.argv[1] + "/torch/", timeout=5)' \
+            "$TORCH_INDEX" >/dev/null 2>&1; then
+        index_opt=(--extra-index-url "$TORCH_INDEX")
+    else
+        echo "setup: PyTorch's CPU index is not reachable; torch comes from pip's configured sources" >&2
+    fi
     # Not -q: a silent install of torch, mujoco and the rest looked hung for minutes.
     # The ray extra too, so the tests of `danctl gen --executor ray` run (in CI as well).
     run_with_heartbeat "installing (pip is silent while it unpacks packages)" \
-        .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on -e ".[test,ray]" >&2 || true
+        .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on "${index_opt[@]}" \
+        -e ".[${EXTRAS:-test,ray,tensorboard}]" >&2 || true
     .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium, ray" \
         || { echo "setup: installation failed" >&2; exit 1; }
     echo "$want" > "$stamp"

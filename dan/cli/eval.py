@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
@@ -13,10 +13,10 @@ _D = EvalConfig()  # every flag's default is the config's (stated once, in dan/e
 
 
 def eval_cmd(
-    split: Annotated[str, typer.Option(help="split whose fixed episodes are evaluated")] = _D.split,
+    split: Annotated[Literal["test500", "val", "train"], typer.Option(help="split whose fixed episodes are evaluated")] = _D.split,
     run: Annotated[Path | None, typer.Option(help="training run directory (runs/<arch>__<regime>__s<seed>)")] = _D.run,
-    policy: Annotated[str | None, typer.Option(help="reference policy: expert | optimal | qmdp (exact belief, true model) | stay | random")] = _D.policy,
-    task: Annotated[str | None, typer.Option(help="A | B | C | D (with --run: the run's own task)")] = _D.task,
+    policy: Annotated[Literal["expert", "optimal", "qmdp", "stay", "random"] | None, typer.Option(help="reference policy (qmdp: exact belief, true model)")] = _D.policy,
+    task: Annotated[Literal["A", "B", "C", "D"] | None, typer.Option(help="the task (with --run: the run's own task)")] = _D.task,
     envs: Annotated[int, typer.Option(help="evaluate envs 0..N-1 of the split")] = _D.envs,
     episodes_per_env: Annotated[int, typer.Option(help="fixed episodes 0..K-1 of each env")] = _D.episodes_per_env,
     workers: Annotated[int, typer.Option(help="worker processes")] = _D.workers,
@@ -27,6 +27,7 @@ def eval_cmd(
                                                   "runs/ref_<policy>_<task>/eval_<split>)")] = _D.out,
     seed: Annotated[int, typer.Option(help="seed of the random policy")] = _D.seed,
     threads: Annotated[int, typer.Option(help="torch threads per process")] = _D.threads,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="a progress bar on stderr")] = True,
 ) -> None:
     """Evaluate a trained run or a reference policy in closed loop; per-episode CSV + summary JSON."""
     from dan.eval.evaluate import evaluate
@@ -34,7 +35,7 @@ def eval_cmd(
     cfg = EvalConfig(split=split, task=task, policy=policy, run=run, envs=envs, episodes_per_env=episodes_per_env,
                      workers=workers, batch=batch, video=video, out=out, seed=seed,
                      threads=threads)
-    res = evaluate(cfg, progress=True)
+    res = evaluate(cfg, progress=progress)
     s = res.summary
 
     def pct(m):

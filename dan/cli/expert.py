@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Literal
 
 import typer
 
@@ -14,7 +15,7 @@ from dan.expert.trajectory import SolverConfig
 
 _D = SolverConfig()  # the flags' defaults are the config's
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="The clairvoyant expert: solve, export.")
+app = typer.Typer(no_args_is_help=True, help="The clairvoyant expert: solve, export.")
 
 
 def _episode(split: str, index: int, episode: int, belief: str | None, seed: int):
@@ -31,20 +32,21 @@ def _episode(split: str, index: int, episode: int, belief: str | None, seed: int
 
 
 EpisodeOpt = typer.Option(0, help="dataset episode k of the env (what `danctl gen` stores as trajectory k)")
-BeliefOpt = typer.Option(None, help="instead of --episode: the expert benchmark's episode of this belief kind, "
-                                    "full (all free states) | subset")
+BeliefOpt = typer.Option(None, help="instead of --episode: the expert benchmark's episode of this belief kind "
+                                    "(full: all free states)")
 SeedOpt = typer.Option(0, help="root seed of the train/val worlds and episodes, as in gen (test500 is fixed)")
 
 
 @app.command()
-def solve(split: str = typer.Option("test500", help="train | val | test500"),
+def solve(split: Literal["test500", "train", "val"] = typer.Option("test500", help="the world's split"),
           index: int = typer.Option(0, help="world index in the split"),
           episode: int = EpisodeOpt,
-          belief: str | None = BeliefOpt,
+          belief: Literal["full", "subset"] | None = BeliefOpt,
           seed: int = SeedOpt,
-          expert: str = typer.Option("pomdp", help="pomdp (set-belief expert) | qmdp (weak baseline)"),
-          solver: str = typer.Option(_D.solver, help="search (bounded AO*, gap <= epsilon) | rollout (fast)"),
-          epsilon: float = typer.Option(_D.epsilon, help="search: stop at this relative bound gap"),
+          expert: Literal["pomdp", "qmdp"] = typer.Option("pomdp", help="pomdp (set-belief expert) or qmdp (weak baseline)"),
+          solver: Literal["search", "rollout"] = typer.Option(_D.solver, help="search (bounded AO*, to the --gap) or rollout (fast)"),
+          gap: float = typer.Option(_D.epsilon, help="search: stop when the bound gap at b0 is this fraction of |lower|"),
+          epsilon: float | None = typer.Option(None, "--epsilon", hidden=True, help="old name of --gap"),
           max_nodes: int = typer.Option(_D.max_nodes, help="search: node budget"),
           as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """Solve the Task B/C expert at the episode's initial belief and roll it out."""
@@ -52,7 +54,7 @@ def solve(split: str = typer.Option("test500", help="train | val | test500"),
 
     if expert not in ("pomdp", "qmdp"):
         raise DanError(f"unknown expert {expert!r}; choose pomdp or qmdp")
-    cfg = replace(_D, solver=solver, epsilon=epsilon, max_nodes=max_nodes)  # type: ignore[arg-type]
+    cfg = replace(_D, solver=solver, epsilon=gap if epsilon is None else epsilon, max_nodes=max_nodes)
     cfg.validate()
     r = solve_env(_episode(split, index, episode, belief, seed), expert, cfg)  # type: ignore[arg-type]
     if as_json:
@@ -66,10 +68,10 @@ def solve(split: str = typer.Option("test500", help="train | val | test500"),
 
 
 @app.command("export-pomdp")
-def export_pomdp(split: str = typer.Option("test500", help="train | val | test500"),
+def export_pomdp(split: Literal["test500", "train", "val"] = typer.Option("test500", help="the world's split"),
                  index: int = typer.Option(0, help="world index in the split"),
                  episode: int = EpisodeOpt,
-                 belief: str | None = BeliefOpt,
+                 belief: Literal["full", "subset"] | None = BeliefOpt,
                  seed: int = SeedOpt,
                  output: Path = typer.Option(..., "-o", "--output", "--out", help="output .pomdp file")) -> None:
     """Write the POMDP and initial belief that `danctl expert solve` uses, in Cassandra's .pomdp format."""

@@ -12,7 +12,8 @@ from dan.errors import DanError
 from dan.procs import exit_on_sigterm
 
 plain_flags_in_help()
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+# Shell completion: `danctl --install-completion` (choices typed as Literal complete too).
+app = typer.Typer(no_args_is_help=True, add_completion=True, pretty_exceptions_enable=False,
                   help="Differentiable Algorithm Networks: generate datasets, train, evaluate.")
 
 
@@ -28,6 +29,28 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
     """Differentiable Algorithm Networks: generate datasets, train, evaluate."""
 
 
+EXAMPLES = {
+    "gen": ["danctl gen --envs 20 --val 2 --test 10 -o data/toy",
+            "danctl gen --envs 10000 -o data/dan10k --no-progress"],
+    "check": ["danctl check data/toy"],
+    "info": ["danctl info data/toy --json"],
+    "export": ["danctl export data/toy --task B -o toy_b.hdf5",
+               "danctl export data/toy --format lerobot --task D -o toy_d_lerobot"],
+    "train": ["danctl train --list",
+              "danctl train --regime e2e --arch B4 --data data/toy --max-epochs 3 --no-progress"],
+    "eval": ["danctl eval --run runs/B4__e2e__s0 --envs 10 --video 1",
+             "danctl eval --policy expert --task B --envs 10 -o runs/ref_expert_B/eval_test500"],
+    "table": ["danctl table runs/*"],
+    "reproduce": ["danctl reproduce --dry-run --rows all --seeds 1 --contrast-seeds 3",
+                  "danctl reproduce --rows A,B --data data/dan10k-noimg -o runs"],
+}
+
+
+def epilog(name: str) -> str:
+    """The command's example lines, shown at the end of its --help (one paragraph each)."""
+    return "Examples:\n\n" + "\n\n".join(f"  $ {e}" for e in EXAMPLES[name])
+
+
 def _register() -> None:
     # Each stage module owns a typer sub-app or commands; registering here keeps main thin.
     from dan.cli import show
@@ -38,18 +61,18 @@ def _register() -> None:
     app.add_typer(expert_cli.app, name="expert")
     from dan.cli import data as data_cli
     from dan.cli import gen as gen_cli
-    app.command("gen")(gen_cli.gen)
-    app.command("check")(data_cli.check)
-    app.command("info")(data_cli.info)
-    app.command("export")(data_cli.export)
+    app.command("gen", epilog=epilog("gen"))(gen_cli.gen)
+    app.command("check", epilog=epilog("check"))(data_cli.check)
+    app.command("info", epilog=epilog("info"))(data_cli.info)
+    app.command("export", epilog=epilog("export"))(data_cli.export)
     from dan.cli import train as train_cli
-    app.command("train")(train_cli.train)
+    app.command("train", epilog=epilog("train"))(train_cli.train)
     from dan.cli import eval as eval_cli
-    app.command("eval")(eval_cli.eval_cmd)
+    app.command("eval", epilog=epilog("eval"))(eval_cli.eval_cmd)
     from dan.cli import table as table_cli
-    app.command("table")(table_cli.table)
+    app.command("table", epilog=epilog("table"))(table_cli.table)
     from dan.cli import reproduce as reproduce_cli
-    app.command("reproduce")(reproduce_cli.reproduce)
+    app.command("reproduce", epilog=epilog("reproduce"))(reproduce_cli.reproduce)
     from dan.cli import demo as demo_cli
     app.add_typer(demo_cli.app, name="demo")
 

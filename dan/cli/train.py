@@ -7,7 +7,7 @@ Thin (STYLE.md pattern 8): flags -> :class:`~dan.training.config.TrainConfig` ->
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
@@ -20,13 +20,13 @@ _D = TrainConfig()  # flag defaults are the config's, never retyped
 def train(ctx: typer.Context,
           list_: Annotated[bool, typer.Option("--list", help="print the architectures (id, task, architecture, V, F, P, C)")]
           = False,
-          regime: Annotated[str, typer.Option(help="e2e | independent")] = _D.regime,
+          regime: Annotated[Literal["e2e", "independent"], typer.Option(help="end to end, or each model on its own")] = _D.regime,
           arch: Annotated[str | None, typer.Option(help="architecture id of the table (see --list)")] = _D.arch,
           arch_file: Annotated[Path | None, typer.Option(help="or a JSON/TOML architecture file")] = _D.arch_file,
           data: Annotated[Path | None, typer.Option(help="dataset directory (danctl gen); required")] = None,
           out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
                                                    help="run directory (default runs/<arch>__<regime>__s<seed>)")] = _D.out,
-          device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = _D.device,
+          device: Annotated[Literal["auto", "cpu", "cuda"], typer.Option(help="where to train (auto: cuda if present)")] = _D.device,
           max_epochs: Annotated[int | None, typer.Option(help="cap on epochs per stage / model (default: early stop)")]
           = _D.max_epochs,
           envs: Annotated[int | None, typer.Option(help="train on the first N train environments")] = _D.envs,
@@ -38,8 +38,8 @@ def train(ctx: typer.Context,
           workers: Annotated[int, typer.Option(help="loader worker processes (fixed per run: part of the data order; "
                                                           "at most 4 per core, 64)")]
           = _D.workers,
-          update: Annotated[str, typer.Option(help="e2e updates: trajectory (one per batch, ours) | segment "
-                                                   "(per BPTT segment, the paper's)")] = _D.update,
+          update: Annotated[Literal["trajectory", "segment"], typer.Option(help="e2e updates: trajectory (one per batch, ours) or "
+                                                   "segment (per BPTT segment, the paper's)")] = _D.update,
           group_envs: Annotated[bool, typer.Option("--group-envs/--no-group-envs",
                                                    help="e2e batches of whole environments (Q once per map)")] = _D.group_envs,
           epoch_batches: Annotated[int, typer.Option(help="training batches per epoch (0: one pass)")] = _D.epoch_batches,
@@ -54,7 +54,10 @@ def train(ctx: typer.Context,
           flush_denormal: Annotated[bool, typer.Option("--flush-denormal/--no-flush-denormal",
                                                        help="flush denormal floats to zero while training "
                                                             "(about 1.8x faster trained steps on x86)")] = _D.flush_denormal,
-          progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch")] = _D.progress,
+          progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm bar per epoch (each epoch's "
+                                                                                   "line is printed either way)")] = _D.progress,
+          wandb: Annotated[bool, typer.Option("--wandb", help="also log to Weights & Biases (pip install "
+                                                              "'danctl\\[wandb]'; offline unless WANDB_MODE=online)")] = _D.wandb,
           reuse: Annotated[list[str] | None, typer.Option(help="ROW=DIR: the run of a row whose trained part this row "
                                                              "reuses (D7: D5, D8: D6; default: beside --out)")] = _D.reuse,
           search_epochs: Annotated[int, typer.Option(help="unstructured rows: epoch cap of each N x L x D search "
@@ -82,7 +85,7 @@ def train(ctx: typer.Context,
     cfg = TrainConfig(arch=arch, arch_file=arch_file, regime=regime, data=data, out=out, device=device,
                       max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update,
                       group_envs=group_envs, epoch_batches=epoch_batches, batch_size=batch_size, lr=lr, bptt=bptt,
-                      val_envs=val_envs, threads=threads, progress=progress,
+                      val_envs=val_envs, threads=threads, progress=progress, wandb=wandb,
                       flush_denormal=flush_denormal, reuse=tuple(reuse or ()), search_epochs=search_epochs, search_envs=search_envs,
                       search_grid=search_grid, ddp=ddp)
     s = run(cfg)

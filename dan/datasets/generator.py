@@ -316,17 +316,18 @@ def _run(cfg: GenConfig, root: Path, todo, on_env, on_done, where=None) -> None:
             raise
 
 
-def generate(cfg: GenConfig) -> dict:
-    """Build (or resume) the dataset of ``cfg`` under ``cfg.out``; returns the manifest."""
+def generate(cfg: GenConfig, progress: bool = True) -> dict:
+    """Build (or resume) the dataset of ``cfg`` under ``cfg.out``; returns the manifest.
+    ``progress``: a bar on stderr (not part of the config: it changes no byte written)."""
     cfg.validate()
     if cfg.executor == "ray":  # the cluster first: one that cannot be started or reached writes nothing
         from dan.datasets.ray_exec import cluster
         with cluster(cfg) as where:
-            return _generate(cfg, where)
-    return _generate(cfg)
+            return _generate(cfg, where, progress)
+    return _generate(cfg, progress=progress)
 
 
-def _generate(cfg: GenConfig, where=None) -> dict:
+def _generate(cfg: GenConfig, where=None, progress: bool = True) -> dict:
     root = prepare_dir(cfg)
     lock = open(root / LOCK_PATH, "w")
     try:
@@ -334,7 +335,7 @@ def _generate(cfg: GenConfig, where=None) -> dict:
     except BlockingIOError:
         raise DanError(f"another `danctl gen` is writing {root}; wait for it to finish") from None
     try:
-        return _generate_locked(cfg, root, where)
+        return _generate_locked(cfg, root, where, progress)
     except KeyboardInterrupt:
         raise DanError(f"interrupted; finished shards are kept, rerun the same command to resume {root}") from None
     except OSError as e:
@@ -345,7 +346,7 @@ def _generate(cfg: GenConfig, where=None) -> dict:
         lock.close()
 
 
-def _generate_locked(cfg: GenConfig, root: Path, where=None) -> dict:
+def _generate_locked(cfg: GenConfig, root: Path, where=None, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     plan = shard_plan(cfg)
     _no_live_workers(root)  # before touching temp shards: none may still be written into
@@ -357,7 +358,8 @@ def _generate_locked(cfg: GenConfig, root: Path, where=None) -> dict:
     total_envs = sum(b - a for _, _, a, b in plan)
     resumed = sum(b - a for s, i, a, b in plan if (s, i) in done)
     frames = 0
-    bar = tqdm(total=total_envs, initial=resumed, unit="env", desc=f"gen {root.name}", dynamic_ncols=True)
+    bar = tqdm(total=total_envs, initial=resumed, unit="env", desc=f"gen {root.name}", dynamic_ncols=True,
+               disable=not progress)
     stats = []
 
     def on_env(n_frames: int, n_envs: int = 1) -> None:

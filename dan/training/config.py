@@ -58,6 +58,7 @@ class TrainConfig:
     threads: int | None = 1                # torch intra-op threads (ours 1: more oversubscribe a shared CPU; None: torch's)
     deterministic: bool = False            # torch deterministic kernels (CPU is deterministic already)
     progress: bool = True                  # tqdm bars per epoch (off in tests and background runs' logs)
+    wandb: bool = False                    # also log each epoch to Weights & Biases (offline unless WANDB_MODE is set)
     ddp: bool = False                      # data parallel over torchrun's processes (on by itself when torchrun starts > 1)
     # --- e2e optimisation -------------------------------------------------------
     batch_size: int | None = None          # trajectories per batch; None: 100 (unstructured 64)
@@ -208,9 +209,9 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     # reuse: where a reused run lives is bookkeeping; what it holds enters the identity as its
     # fingerprint. search_*: the unstructured search's scale enters as the identity's "search"
     # (train.prepare); other rows ignore these fields, and runs started before they existed resume.
-    for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "reuse", "search_epochs",
+    for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "wandb", "reuse", "search_epochs",
               "search_envs", "search_grid", "ddp"):
-        d.pop(k)
+        d.pop(k, None)
     return json.loads(json.dumps(d))
 
 

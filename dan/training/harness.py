@@ -164,6 +164,8 @@ class Run:
         row.update({f"val/{k}": v for k, v in val.items()})
         self.rows.append(row)
         self.rd.info(" ".join(f"{k}={_short(v)}" for k, v in row.items()))
+        if self.writer:
+            self.rd.epoch_line(row)
         self.rd.scalars(row, self.steps)
         if event == "improved" and self.writer:
             save_checkpoint(self.rd.path / BEST, {"model": phase.best_state, "stage": phase.name,

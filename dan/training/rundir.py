@@ -8,7 +8,7 @@
     best.pt       the best-validation model of the current stage (and of each finished one)
     last.pt       the last complete checkpoint (everything needed to resume exactly)
     train.log     a human-readable log, appended
-    tb/           TensorBoard events, only when ``tensorboard`` is importable
+    tb/           TensorBoard events, whenever ``tensorboard`` is importable (the tensorboard extra)
     .lock         held (``flock``) while a trainer runs in the directory; the kernel releases it
                   when the process ends, however it ends
 
@@ -30,6 +30,7 @@ import io
 import json
 import logging
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -114,6 +115,8 @@ class RunDir:
             raise DanError(f"--out {self.path} is not empty and holds no run; choose another --out")
         self.log: logging.Logger | None = None
         self.tb = None
+        self.wb = None
+        self.echo = True     # print each epoch's line on stderr (epoch_line)
 
     @staticmethod
     def _read_config(p: Path) -> dict:
@@ -125,8 +128,11 @@ class RunDir:
             raise DanError(f"{p} is not a danctl run config; choose another --out")
         return d
 
-    def start(self, record: dict[str, Any], tensorboard: bool = True, purge_step: int | None = None) -> None:
-        """Create the directory and config.json (fresh run) and open the log (and TensorBoard)."""
+    def start(self, record: dict[str, Any], tensorboard: bool = True, purge_step: int | None = None,
+              wandb: bool = False) -> None:
+        """Create the directory and config.json (fresh run) and open the log (and TensorBoard, and
+        with ``wandb`` a Weights & Biases run: offline, under the run directory, unless WANDB_MODE
+        says otherwise, so it never waits on a network)."""
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock()
         if not self.resume:
@@ -144,6 +150,15 @@ class RunDir:
         if tensorboard and importlib.util.find_spec("tensorboard") is not None:
             from torch.utils.tensorboard import SummaryWriter
             self.tb = SummaryWriter(str(self.path / TB), purge_step=purge_step)
+        if wandb:
+            try:
+                import wandb as wb
+            except ImportError:
+                self.close()
+                raise DanError("--wandb needs the wandb package: pip install 'danctl[wandb]'") from None
+            self.wb = wb.init(project=os.environ.get("WANDB_PROJECT", "danctl"), name=self.path.name,
+                              dir=str(self.path), mode=os.environ.get("WANDB_MODE", "offline"),
+                              config=json.loads(json.dumps(record, default=str)))
 
     def _lock(self) -> None:
         """Hold ``.lock`` (an exclusive flock) until :meth:`close` or the process's end: a second
@@ -183,7 +198,22 @@ class RunDir:
             w.writerow({k: _fmt(r.get(k)) for k in METRIC_COLUMNS})
         write_text_atomic(self.path / METRICS, buf.getvalue())
 
+    def epoch_line(self, row: dict[str, Any]) -> str:
+        """The one line an epoch prints: stage, epoch, train/val loss and accuracy, lr, seconds."""
+        def f(k: str, fmt: str = ".4f") -> str:
+            v = row.get(k)
+            return "-" if not isinstance(v, (int, float)) or v != v else format(v, fmt)
+        line = (f"{row.get('stage', '')} epoch {row.get('epoch')}: train loss {f('train/loss')} acc {f('train/acc', '.3f')}"
+                f" | val loss {f('val/loss')} acc {f('val/acc', '.3f')} | lr {f('lr', '.3g')} | {f('epoch_s', '.1f')} s"
+                + (f" ({row['event']})" if row.get("event") not in (None, "", "none") else ""))
+        if self.echo:
+            print(line, file=sys.stderr, flush=True)
+        return line
+
     def scalars(self, row: dict[str, Any], step: int) -> None:
+        if self.wb is not None:
+            self.wb.log({f"{row.get('stage', '')}/{k}": v for k, v in row.items()
+                         if ("/" in k or k == "lr") and isinstance(v, (int, float)) and v == v}, step=step)
         if self.tb is None:
             return
         for k, v in row.items():
@@ -200,6 +230,9 @@ class RunDir:
         if self.tb is not None:
             self.tb.close()
             self.tb = None
+        if self.wb is not None:
+            self.wb.finish()
+            self.wb = None
         if self._lock_fd is not None:
             os.close(self._lock_fd)     # releases the flock
             self._lock_fd = None
