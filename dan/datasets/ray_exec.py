@@ -25,6 +25,7 @@ import fcntl
 import os
 import signal
 import socket
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -125,13 +126,13 @@ def cluster(cfg: GenConfig) -> Iterator[Cluster]:
         ray.shutdown()
 
 
-RAY_TESTED = (2, 61)   # the Ray whose private address helper is used (resolve_address)
+RAY_TESTED = (2, 61)   # the Ray whose private address resolver is used (resolve_address)
 
 
 def resolve_address(address: str) -> str:
     """HOST:PORT of ``address`` (``auto``: ``RAY_ADDRESS``, else the cluster ``ray start`` left in
-    /tmp/ray/ray_current_cluster). On the tested Ray this is Ray's own resolver, a private
-    function; on another version, or where it is gone, the documented rules above."""
+    ``ray_current_cluster`` under the temp directory's ``ray``). On the tested Ray this is Ray's own
+    resolver, a private function; on another version, or where it is gone, the rules above."""
     import ray
 
     if _version(ray.__version__)[:2] == RAY_TESTED:
@@ -144,7 +145,7 @@ def resolve_address(address: str) -> str:
         address = os.environ.get("RAY_ADDRESS", "")
         if not address:
             try:
-                address = Path("/tmp/ray/ray_current_cluster").read_text().strip()
+                address = (Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster").read_text().strip()
             except OSError:
                 raise ConnectionError("no running Ray cluster found (RAY_ADDRESS unset, none started here)") from None
     host, sep, port = address.removeprefix("ray://").rpartition(":")

@@ -47,7 +47,7 @@ async def _running_loop() -> asyncio.AbstractEventLoop:
 
 def zarr_loop() -> asyncio.AbstractEventLoop:
     """zarr's event loop (the one its store calls run on), found by running a coroutine there
-    through ``zarr.core.sync.sync`` rather than through a private helper."""
+    through ``zarr.core.sync.sync`` rather than through a private function."""
     return _zarr_sync(_running_loop())
 
 

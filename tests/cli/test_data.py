@@ -28,7 +28,7 @@ def test_check_info_export_cli(toy_noimg_dataset, tmp_path, danctl):
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["export", "{ds}", "--format", "csv", "-o", "{tmp}/c.csv"], "unknown export format"),
+    (["export", "{ds}", "--format", "csv", "-o", "{tmp}/c.csv"], "'csv' is not one of 'hdf5', 'lerobot'"),
     (["export", "{ds}", "--task", "C", "-o", "{tmp}/c.hdf5"], "no images"),
     (["check", "{tmp}"], "not a danctl dataset"),
     (["info", "{tmp}/nope"], "does not exist"),

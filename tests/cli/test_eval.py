@@ -12,12 +12,12 @@ from tests.eval.test_runs import bad_runs
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--policy", "stay", "--task", "B", "--split", "nope"], "unknown split"),
+    (["--policy", "stay", "--task", "B", "--split", "nope"], "'nope' is not one of"),
     (["--policy", "stay", "--task", "B", "--envs", "0"], "--envs must be in 1..500"),
     (["--policy", "stay", "--task", "B", "--envs", "501"], "--envs must be in 1..500"),
-    (["--policy", "greedy", "--task", "B"], "unknown policy"),
+    (["--policy", "greedy", "--task", "B"], "'greedy' is not one of 'expert'"),
     (["--policy", "stay"], "needs --task"),
-    (["--policy", "stay", "--task", "E"], "unknown task"),
+    (["--policy", "stay", "--task", "E"], "'E' is not one of 'A'"),
     (["--task", "B"], "exactly one of"),
     (["--policy", "stay", "--task", "B", "--video", "2", "--envs", "1"], "--video must be in 0..1"),
 ])

@@ -76,11 +76,11 @@ def test_seed_moves_train_episodes_only():
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["solve", "--belief", "some"], "unknown belief"),
+    (["solve", "--belief", "some"], "'some' is not one of 'full', 'subset'"),
     (["solve", "--episode", "-1"], "non-negative"),
     (["solve", "--index", "500"], "out of range"),
-    (["solve", "--expert", "sarsop"], "unknown expert"),
-    (["solve", "--solver", "x"], "unknown solver"),
+    (["solve", "--expert", "sarsop"], "'sarsop' is not one of 'pomdp', 'qmdp'"),
+    (["solve", "--solver", "x"], "'x' is not one of 'search', 'rollout'"),
     (["export-pomdp", "-o", "/nonexistent/dir/x.pomdp"], "does not exist"),
 ])
 def test_bad_input(args, needle):

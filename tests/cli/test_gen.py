@@ -57,9 +57,9 @@ GEN_CASES = [
     (["--traj-per-env", "0"], "--traj-per-env must be", False),
     (["--val", "0"], "--val must be", False),
     (["--test", "501"], "at most 500", False),
-    (["--expert", "sarsop"], "unknown expert", False),
+    (["--expert", "sarsop"], "'sarsop' is not one of 'pomdp', 'qmdp'", False),
     (["--workers", "many"], "--workers must be", False),
-    (["--solver", "sarsop"], "unknown solver", False),
+    (["--solver", "sarsop"], "'sarsop' is not one of 'search', 'rollout'", False),
     (["--ray-timeout", "0"], "--ray-timeout must be in (0, 3600] seconds", False),
     (["--ray-timeout", "nan"], "--ray-timeout must be in (0, 3600] seconds", False),
 ]

@@ -52,12 +52,12 @@ def test_flags_show_no_value_placeholder(command):
 # a field of the same name whose default the flag shows unchanged.
 CONFIGS = {
     ("gen",): ("dan.datasets.config", "GenConfig", {"output": "out", "gap": "solver.epsilon", "solver": "solver.solver"},
-               set()),
+               {"epsilon", "progress"}),   # --epsilon: --gap's hidden old name; --progress: no config field
     ("train",): ("dan.training.config", "TrainConfig", {}, {"list_", "data"}),  # --data is required on the CLI
-    ("eval",): ("dan.eval.config", "EvalConfig", {}, set()),
+    ("eval",): ("dan.eval.config", "EvalConfig", {}, {"progress"}),
     # the episode flags pick dan.sim.episode's arguments; SolverConfig holds the solver's
-    ("expert", "solve"): ("dan.expert.trajectory", "SolverConfig", {},
-                          {"split", "index", "episode", "belief", "seed", "expert", "as_json"}),
+    ("expert", "solve"): ("dan.expert.trajectory", "SolverConfig", {"gap": "epsilon"},
+                          {"split", "index", "episode", "belief", "seed", "expert", "as_json", "epsilon"}),
 }
 
 

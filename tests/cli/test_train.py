@@ -29,9 +29,9 @@ def test_train_a_row_then_resume_says_complete(toy_noimg_dataset, tmp_path):
 
 def test_bad_input_is_one_line_exit_2(toy_noimg_dataset, tmp_path):
     for args, needle in ((["--arch", "NOPE", "--data", str(toy_noimg_dataset)], "unknown architecture"),
-                         (["--arch", "B4", "--regime", "joint", "--data", str(toy_noimg_dataset)], "unknown regime"),
+                         (["--arch", "B4", "--regime", "joint", "--data", str(toy_noimg_dataset)], "'joint' is not one of 'e2e'"),
                          (["--arch", "B4"], "--data DIR is required"),
-                         (["--arch", "B4", "--data", str(toy_noimg_dataset), "--device", "tpu"], "unknown device"),
+                         (["--arch", "B4", "--data", str(toy_noimg_dataset), "--device", "tpu"], "'tpu' is not one of 'auto'"),
                          (["--arch", "D7", "--data", str(toy_noimg_dataset), "--reuse", "D5"], "--reuse takes ROW=DIR"),
                          (["--arch", "U-B", "--data", str(toy_noimg_dataset), "--search-grid", "3:x"],
                           "--search-grid takes N:L:D")):

@@ -13,7 +13,7 @@ from dan.errors import DanError
 from dan.training.config import TrainConfig, config_identity
 from dan.training.rundir import read_metrics
 
-LINE = re.compile(r"^(\S+) epoch (\d+): train loss (\S+) acc (\S+) \| val loss (\d\.\d{4}) acc (\S+) "
+LINE = re.compile(r"^(\S+) epoch (\d+): train loss (\S+) acc (\S+) \| val loss (\d+\.\d{4}) acc (\S+) "
                   r"\| lr (\S+) \| (\d+\.\d) s")
 
 
