@@ -40,6 +40,38 @@ def plain_flags_in_help() -> bool:
     return True
 
 
+# Example lines at the end of each command's --help (docs/cli.md shows them; tests/test_docs.py parses them).
+EXAMPLES = {
+    "gen": ["danctl gen --envs 20 --val 2 --test 10 -o data/toy",
+            "danctl gen --envs 10000 -o data/dan10k --no-progress"],
+    "check": ["danctl check data/toy"],
+    "info": ["danctl info data/toy --json"],
+    "export": ["danctl export data/toy --task B -o toy_b.hdf5",
+               "danctl export data/toy --format lerobot --task D -o toy_d_lerobot"],
+    "train": ["danctl train --list",
+              "danctl train --regime e2e --arch B4 --data data/toy --max-epochs 3 --no-progress"],
+    "eval": ["danctl eval --run runs/B4__e2e__s0 --envs 10 --video 1",
+             "danctl eval --policy expert --task B --envs 10 -o runs/ref_expert_B/eval_test500"],
+    "table": ["danctl table runs/*"],
+    "reproduce": ["danctl reproduce --dry-run --rows all --seeds 1 --contrast-seeds 3",
+                  "danctl reproduce --rows A,B --data data/dan10k-noimg -o runs"],
+    "expert solve": ["danctl expert solve --split test500 --index 3 --gap 0.01"],
+    "expert export-pomdp": ["danctl expert export-pomdp --index 3 -o env3.pomdp"],
+    "show env": ["danctl show env --split test500 --index 7 --belief subset -o env.png"],
+    "show view": ["danctl show view --split test500 --index 0 --state 10,15,E -o view.png"],
+    "show views": ["danctl show views --split test500 --index 6 --start 17,6,S --steps 12 -o sheet.png"],
+    "show run": ["danctl show run runs/B4__e2e__s0 -o model.png --index 2"],
+    "show curves": ["danctl show curves runs/A4__e2e__s0 runs/B4__e2e__s0 -o c.png"],
+    "demo puddle-mdp": ["danctl demo puddle-mdp"],
+    "demo puddle-pomdp": ["danctl demo puddle-pomdp"],
+}
+
+
+def epilog(name: str) -> str:
+    """The command's example lines, shown at the end of its --help (one paragraph each)."""
+    return "Examples:\n\n" + "\n\n".join(f"  $ {e}" for e in EXAMPLES[name])
+
+
 def check_writable(path: Path) -> Path:
     """Fail early (before any work) when ``path`` cannot be written."""
     path = Path(path)

@@ -8,6 +8,8 @@ from typing import Annotated
 
 import typer
 
+from dan.cli.common import epilog
+
 from dan.errors import DanError
 
 app = typer.Typer(no_args_is_help=True, help="The paper's two illustrative examples: why DANs work.")
@@ -27,7 +29,7 @@ def _check(plot: Path | None, seed: int) -> None:
             raise DanError(f"unsupported image extension {plot.suffix!r}; use .png or .jpg")
 
 
-@app.command("puddle-mdp")
+@app.command("puddle-mdp", epilog=epilog("demo puddle-mdp"))
 def puddle_mdp(plot: PlotOpt = None, seed: SeedOpt = 0) -> None:
     """3x3 Puddle-MDP: horizon-4 VI with the true model vs a horizon-4 VI DAN trained on demonstrations."""
     from dan.cli.common import write_image
@@ -42,7 +44,7 @@ def puddle_mdp(plot: PlotOpt = None, seed: SeedOpt = 0) -> None:
         print(f"wrote {plot}")
 
 
-@app.command("puddle-pomdp")
+@app.command("puddle-pomdp", epilog=epilog("demo puddle-pomdp"))
 def puddle_pomdp(plot: PlotOpt = None, seed: SeedOpt = 0) -> None:
     """2x2 Puddle-POMDP: filter + most-likely-state planner with the true model vs the same system trained as a DAN."""
     from dan.cli.common import write_image

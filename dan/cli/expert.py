@@ -9,7 +9,7 @@ from typing import Literal
 
 import typer
 
-from dan.cli.common import check_writable
+from dan.cli.common import check_writable, epilog
 from dan.errors import DanError
 from dan.expert.trajectory import SolverConfig
 
@@ -37,7 +37,7 @@ BeliefOpt = typer.Option(None, help="instead of --episode: the expert benchmark'
 SeedOpt = typer.Option(0, help="root seed of the train/val worlds and episodes, as in gen (test500 is fixed)")
 
 
-@app.command()
+@app.command(epilog=epilog("expert solve"))
 def solve(split: Literal["test500", "train", "val"] = typer.Option("test500", help="the world's split"),
           index: int = typer.Option(0, help="world index in the split"),
           episode: int = EpisodeOpt,
@@ -67,7 +67,7 @@ def solve(split: Literal["test500", "train", "val"] = typer.Option("test500", he
           f"{r.collisions} collisions")
 
 
-@app.command("export-pomdp")
+@app.command("export-pomdp", epilog=epilog("expert export-pomdp"))
 def export_pomdp(split: Literal["test500", "train", "val"] = typer.Option("test500", help="the world's split"),
                  index: int = typer.Option(0, help="world index in the split"),
                  episode: int = EpisodeOpt,

@@ -7,7 +7,7 @@ import sys
 import typer
 
 import dan
-from dan.cli.common import plain_flags_in_help
+from dan.cli.common import epilog, plain_flags_in_help
 from dan.errors import DanError
 from dan.procs import exit_on_sigterm
 
@@ -27,28 +27,6 @@ def _version(value: bool) -> None:
 def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
                                        help="print danctl's version and exit")) -> None:
     """Differentiable Algorithm Networks: generate datasets, train, evaluate."""
-
-
-EXAMPLES = {
-    "gen": ["danctl gen --envs 20 --val 2 --test 10 -o data/toy",
-            "danctl gen --envs 10000 -o data/dan10k --no-progress"],
-    "check": ["danctl check data/toy"],
-    "info": ["danctl info data/toy --json"],
-    "export": ["danctl export data/toy --task B -o toy_b.hdf5",
-               "danctl export data/toy --format lerobot --task D -o toy_d_lerobot"],
-    "train": ["danctl train --list",
-              "danctl train --regime e2e --arch B4 --data data/toy --max-epochs 3 --no-progress"],
-    "eval": ["danctl eval --run runs/B4__e2e__s0 --envs 10 --video 1",
-             "danctl eval --policy expert --task B --envs 10 -o runs/ref_expert_B/eval_test500"],
-    "table": ["danctl table runs/*"],
-    "reproduce": ["danctl reproduce --dry-run --rows all --seeds 1 --contrast-seeds 3",
-                  "danctl reproduce --rows A,B --data data/dan10k-noimg -o runs"],
-}
-
-
-def epilog(name: str) -> str:
-    """The command's example lines, shown at the end of its --help (one paragraph each)."""
-    return "Examples:\n\n" + "\n\n".join(f"  $ {e}" for e in EXAMPLES[name])
 
 
 def _register() -> None:

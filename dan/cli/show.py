@@ -3,30 +3,31 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import typer
 
-from dan.cli.common import check_writable, parse_states, write_image
+from dan.cli.common import check_writable, epilog, parse_states, write_image
 from dan.errors import DanError
 
 app = typer.Typer(no_args_is_help=True, help="Draw environments and views as pictures.")
 
-SplitOpt = Annotated[str, typer.Option(help="train | val | test500")]
+SplitOpt = Annotated[Literal["test500", "train", "val"], typer.Option(help="the world's split")]
 IndexOpt = Annotated[int, typer.Option(help="environment index within the split")]
 SeedOpt = Annotated[int, typer.Option(help="root seed of the train/val streams (test500 is fixed)")]
 OutOpt = Annotated[Path, typer.Option("-o", "--output", help="picture to write (.png or .jpg)")]
 
 
-@app.command("env")
+@app.command("env", epilog=epilog("show env"))
 def show_env(
     output: OutOpt,
     split: SplitOpt = "test500",
     index: IndexOpt = 0,
     seed: SeedOpt = 0,
-    belief: Annotated[str, typer.Option(help="initial belief to draw: episode (dataset episode --episode) | "
-                                             "full | subset (the expert benchmark's episodes) | none")] = "episode",
+    belief: Annotated[Literal["episode", "full", "subset", "none"], typer.Option(
+        help="initial belief to draw: episode (dataset episode --episode), full or subset (the expert "
+             "benchmark's episodes), none")] = "episode",
     episode: Annotated[int, typer.Option(help="dataset episode k of the env (what `danctl gen` stores)")] = 0,
     trajectory: Annotated[str, typer.Option(help="states to overlay, e.g. '1,1,E 2,1,E 2,1,N'")] = "",
     scale: Annotated[int, typer.Option(help="pixels per cell")] = 36,

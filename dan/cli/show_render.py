@@ -6,12 +6,12 @@ from typing import Annotated
 
 import typer
 
-from dan.cli.common import check_writable, parse_state, parse_states, write_image
+from dan.cli.common import check_writable, epilog, parse_state, parse_states, write_image
 from dan.cli.show import IndexOpt, OutOpt, SeedOpt, SplitOpt, app
 from dan.errors import DanError
 
 
-@app.command("view")
+@app.command("view", epilog=epilog("show view"))
 def show_view(
     output: OutOpt,
     state: Annotated[str, typer.Option(help="robot state x,y,θ (θ: 0..3 or E N W S)")],
@@ -38,7 +38,7 @@ def show_view(
           f"{img.shape[1]} x {img.shape[0]} pixels")
 
 
-@app.command("views")
+@app.command("views", epilog=epilog("show views"))
 def show_views(
     output: OutOpt,
     split: SplitOpt = "test500",

@@ -7,11 +7,11 @@ from typing import Annotated
 
 import typer
 
-from dan.cli.common import check_writable, write_image
+from dan.cli.common import check_writable, epilog, write_image
 from dan.cli.show import IndexOpt, OutOpt, SplitOpt, app
 
 
-@app.command("run")
+@app.command("run", epilog=epilog("show run"))
 def show_run(
     run: Annotated[Path, typer.Argument(help="training run directory (runs/<arch>__<regime>__s<seed>)")],
     output: OutOpt,
@@ -35,7 +35,7 @@ def show_run(
     print(f"wrote {output}: {info.spec.id} on {split}[{index}] episode {episode}, {img.shape[1]} x {img.shape[0]} pixels")
 
 
-@app.command("curves")
+@app.command("curves", epilog=epilog("show curves"))
 def show_curves(
     runs: Annotated[list[Path], typer.Argument(help="training run directories (their metrics.csv)")],
     output: OutOpt,

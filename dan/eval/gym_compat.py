@@ -1,7 +1,8 @@
 """``dan/Maze-v0`` for the legacy ``gym`` package, in the old API robomimic 0.3.0 drives.
 
 robomimic 0.3.0 builds the env of a dataset from its ``env_args`` (our HDF5 export writes
-``{"env_name": "dan.eval:dan/Maze-v0", "type": 2, "env_kwargs": {"task": ..., "split": ...}}``):
+``{"env_name": "dan.eval:dan/Maze-v0", "type": 2, "env_kwargs": {"task": ..., "split": ..., ...}}``,
+the kwargs naming the dataset's worlds and camera: ``dan.datasets.export.env_args``):
 type 2 is its ``EnvGym``, which calls the *legacy* ``gym.make(env_name, **env_kwargs)`` and then
 the pre-0.26 API: ``reset() -> obs``, ``step(a) -> (obs, reward, done, info)``, a continuous
 ``action_space.shape[0]``, and ``unwrapped._check_success()`` for its success rate. ``gym.make``

@@ -23,10 +23,10 @@ def test_show_env_writes_picture(tmp_path):
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--split", "nope"], "unknown split"),
+    (["--split", "nope"], "'nope' is not one of"),
     (["--index", "500"], "out of range"),
     (["--index", "-2"], "out of range"),
-    (["--belief", "some"], "unknown belief"),
+    (["--belief", "some"], "'some' is not one of 'episode'"),
     (["--episode", "-1"], "non-negative"),
     (["--trajectory", "1,1"], "x,y,theta"),
 ])

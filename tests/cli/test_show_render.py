@@ -35,7 +35,7 @@ def test_views_writes_a_contact_sheet(tmp_path):
     (["view", "--state", "0,0,E"], "inside a wall"),
     (["view", "--state", "40,3,N"], "outside"),
     (["view", "--state", "3,3"], "x,y,theta"),
-    (["view", "--state", "10,15,E", "--split", "nope"], "unknown split"),
+    (["view", "--state", "10,15,E", "--split", "nope"], "'nope' is not one of"),
     (["view", "--state", "10,15,E", "--index", "500"], "out of range"),
     (["views", "--states", "10,15,E 0,0,N"], "inside a wall"),
     (["views", "--steps", "0"], "steps"),
