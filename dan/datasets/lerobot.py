@@ -38,6 +38,7 @@ from dan.datasets.export import env_obs_keys, iter_demos, select_rows, source_in
 from dan.datasets.reader import DatasetReader
 from dan.datasets.schema import TMP_PREFIX
 from dan.errors import DanError
+from dan.sim import ACTION_NAMES
 from dan.sim.tasks import task_spec
 
 CODEBASE_VERSION = "v3.0"
@@ -45,7 +46,6 @@ FPS = 4                      # frames per second of the timestamps (one step = 0
 CHUNKS_SIZE = 1000           # files per chunk directory, as LeRobot's default
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-ACTION_NAMES = ["forward", "turn_left", "turn_right", "stay"]
 TASK_TEXT = {"A": "navigate to the goal; the robot observes its state",
              "B": "navigate to the goal; the robot observes 3 occupancy bits in front of it",
              "C": "navigate to the goal; the robot observes its camera image",
@@ -63,7 +63,7 @@ def _features(task: str, obs: dict[str, np.ndarray]) -> dict[str, dict]:
         else:
             shape = list(v.shape[1:]) or [1]
             f[f"observation.{k}"] = {"dtype": str(v.dtype), "shape": shape, "names": None}
-    f["action"] = {"dtype": "float32", "shape": [4], "names": ACTION_NAMES}
+    f["action"] = {"dtype": "float32", "shape": [4], "names": list(ACTION_NAMES)}
     f["next.reward"] = {"dtype": "float32", "shape": [1], "names": None}
     f["next.done"] = {"dtype": "bool", "shape": [1], "names": None}
     for k, dt in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
