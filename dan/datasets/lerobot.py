@@ -46,10 +46,14 @@ FPS = 4                      # frames per second of the timestamps (one step = 0
 CHUNKS_SIZE = 1000           # files per chunk directory, as LeRobot's default
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-TASK_TEXT = {"A": "navigate to the goal; the robot observes its state",
-             "B": "navigate to the goal; the robot observes 3 occupancy bits in front of it",
-             "C": "navigate to the goal; the robot observes its camera image",
-             "D": "navigate to the goal with a walls-only map; the robot observes its camera image"}
+OBSERVES = {"state": "its state", "bits": "3 occupancy bits in front of it", "image": "its camera image"}
+
+
+def task_text(task: str) -> str:
+    """The LeRobot task string of a danctl task, from its spec (map and observation)."""
+    spec = task_spec(task)
+    where = "" if spec.map == "full" else " with a walls-only map"
+    return f"navigate to the goal{where}; the robot observes {OBSERVES[spec.observation]}"
 
 
 def _features(task: str, obs: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -145,7 +149,7 @@ def _card(task: str, info: dict, src: dict) -> str:
             f"# danctl maze navigation, task {task}\n\n"
             f"Expert demonstrations of the navigation tasks of *Differentiable Algorithm Networks for "
             f"Composable Robot Learning* (Karkus et al., RSS 2019), exported by `danctl export --format "
-            f"lerobot`. Task: {TASK_TEXT[task]}.\n\n"
+            f"lerobot`. Task: {task_text(task)}.\n\n"
             f"- episodes: {info['total_episodes']}, frames: {info['total_frames']}, fps: {info['fps']}\n"
             f"- splits (episode ranges): {', '.join(f'{k} {v}' for k, v in info['splits'].items())}\n"
             f"- observations: {', '.join(k for k in info['features'] if k.startswith('observation.'))} "
@@ -221,7 +225,7 @@ def _write(ds: DatasetReader, tmp: Path, task: str, rows: np.ndarray, with_image
             for k, v in cols.items():
                 stats.add(k, np.asarray(v), image=features[k]["dtype"] == "image")
             a = d["attrs"]
-            for k, v in (("episode_index", e), ("tasks", [TASK_TEXT[task]]), ("length", T),
+            for k, v in (("episode_index", e), ("tasks", [task_text(task)]), ("length", T),
                          ("data/chunk_index", file_no // CHUNKS_SIZE), ("data/file_index", file_no % CHUNKS_SIZE),
                          ("dataset_from_index", index), ("dataset_to_index", index + T), ("split", a["split"]),
                          ("env", a["env"]), ("traj", a["traj"]), ("success", a["success"])):
@@ -242,7 +246,7 @@ def _write(ds: DatasetReader, tmp: Path, task: str, rows: np.ndarray, with_image
     ep_table = ep_table.append_column("meta/episodes/chunk_index", pa.array(np.zeros(n_eps, np.int64)))
     ep_table = ep_table.append_column("meta/episodes/file_index", pa.array(np.zeros(n_eps, np.int64)))
     pq.write_table(ep_table, tmp / EPISODES_PATH.format(chunk_index=0, file_index=0))
-    pq.write_table(_tasks_table(TASK_TEXT[task]), tmp / "meta" / "tasks.parquet")
+    pq.write_table(_tasks_table(task_text(task)), tmp / "meta" / "tasks.parquet")
     info = {"codebase_version": CODEBASE_VERSION, "robot_type": "danctl_maze", "total_episodes": n_eps,
             "total_frames": index, "total_tasks": 1, "chunks_size": CHUNKS_SIZE,
             "data_files_size_in_mb": 100, "video_files_size_in_mb": 500, "fps": FPS,

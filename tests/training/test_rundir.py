@@ -30,6 +30,13 @@ def test_fresh_run_writes_config_log_and_metrics(tmp_path):
     assert "hello" in (tmp_path / "run" / "train.log").read_text()
 
 
+def _files(out):
+    """Every file under ``out`` (TensorBoard's tb/ too, where it is installed), or the file itself."""
+    if not out.is_dir():
+        return out.read_bytes()
+    return {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+
 @pytest.mark.parametrize("case", ["other_run", "same_run", "not_a_run", "a_file", "damaged"])
 def test_out_that_holds_something_else_is_refused_and_untouched(tmp_path, case):
     out = tmp_path / "run"
@@ -43,14 +50,13 @@ def test_out_that_holds_something_else_is_refused_and_untouched(tmp_path, case):
         (out / CONFIG).write_text("{")
     else:
         out.write_text("x")
-    before = {p.name: p.read_bytes() for p in out.iterdir()} if out.is_dir() else out.read_bytes()
+    before = _files(out)
     msg = {"other_run": "holds another run .*config.seed: 1 there, 0 now", "same_run": "pass --resume",
            "not_a_run": "not empty and holds no run", "a_file": "is a file", "damaged": "damaged"}[case]
     with pytest.raises(DanError, match=msg) as e:
         RunDir(out, IDENT, resume=False)
     assert "\n" not in str(e.value)
-    after = {p.name: p.read_bytes() for p in out.iterdir()} if out.is_dir() else out.read_bytes()
-    assert after == before
+    assert _files(out) == before
 
 
 def test_resume_needs_the_same_identity_and_a_checkpoint(tmp_path):
