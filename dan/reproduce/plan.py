@@ -16,15 +16,14 @@ from pathlib import Path
 
 from dan.errors import DanError
 from dan.eval.contrasts import CONTRASTS
-from dan.sim import task_spec
+from dan.sim import TASK_SPECS, task_spec
 from dan.training.archs import ARCHS, ArchSpec
 from dan.training.config import run_name
 from dan.training.policy import bit_heads
 from dan.training.train import admitted_regime
 
-BLOCKS = {"A": [r for r in ARCHS if r[0] == "A"], "B": [r for r in ARCHS if r[0] == "B"],
-          "C": [r for r in ARCHS if r[0] == "C"], "D": [r for r in ARCHS if r[0] == "D"],
-          "U": [r for r in ARCHS if r.startswith("U-")]}
+# A block per task (its rows A1..., the baselines apart as U), named by the task's letter.
+BLOCKS = {t: [r for r in ARCHS if r[0] == t] for t in TASK_SPECS} | {"U": [r for r in ARCHS if r.startswith("U-")]}
 MAX_SEEDS = 100
 SCALES = ("full", "reduced")
 
