@@ -58,7 +58,7 @@ if [ ! -x .venv/bin/python ]; then
     run_with_heartbeat "creating .venv" "$PY" -m venv .venv
 fi
 stamp=.venv/.danctl-installed
-want=$( (cat pyproject.toml; echo "${EXTRAS:-}") | sha256sum | cut -d' ' -f1)
+want=$( (cat pyproject.toml scripts/constraints.txt; echo "${EXTRAS:-}") | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     echo "setup: installing danctl and its dependencies into .venv (a few minutes on a fresh machine;" \
          "pip's progress follows)" >&2
@@ -76,8 +76,9 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     # The ray extra too, so the tests of `danctl gen --executor ray` run (in CI as well).
     run_with_heartbeat "installing (pip is silent while it unpacks packages)" \
         .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on "${index_opt[@]}" \
-        -e ".[${EXTRAS:-test,ray,tensorboard}]" >&2 || true
+        -c scripts/constraints.txt -e ".[${EXTRAS:-test,ray,tensorboard}]" >&2 || true
     .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium, ray" \
         || { echo "setup: installation failed" >&2; exit 1; }
+    .venv/bin/python -c "import torch; print('setup: torch', torch.__version__, 'CUDA build' if torch.version.cuda else 'CPU build')" >&2
     echo "$want" > "$stamp"
 fi
