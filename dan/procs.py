@@ -4,12 +4,15 @@
 main thread, so every ``finally`` runs: worker pools are shut down, temporary outputs removed,
 locks released, instead of the process vanishing with its children still running.
 :func:`die_with_parent`: called in a worker process, asks Linux to send it SIGKILL when the
-process that started it dies (even by SIGKILL, which no handler sees); elsewhere a no-op.
+process that started it dies (even by SIGKILL, which no handler sees); elsewhere a no-op. Given
+the parent's pid, it also ends the worker at once if the parent died before the request was
+made (a worker starts, and imports, for seconds: a kill in that window would otherwise orphan it).
 """
 
 from __future__ import annotations
 
 import ctypes
+import os
 import signal
 import sys
 import threading
@@ -27,11 +30,15 @@ def exit_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, _raise_exit)
 
 
-def die_with_parent() -> None:
+def die_with_parent(parent_pid: int | None = None, *_: object) -> None:
+    """Worker initializer (``ProcessPoolExecutor(initializer=..., initargs=(os.getpid(),))``, or a
+    DataLoader ``worker_init_fn`` bound to the pid, which also receives the worker id: ignored)."""
     if not sys.platform.startswith("linux"):
         return
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     except (OSError, AttributeError):
-        pass
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:   # reparented: the parent is already gone
+        os._exit(1)

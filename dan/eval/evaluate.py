@@ -249,7 +249,8 @@ def _run_all(cfg, batches, vdir, video_pairs, progress):
                 bar.update(len(b))
             return out
         pool = ProcessPoolExecutor(min(cfg.workers, len(batches)), mp_context=get_context("spawn"),
-                                   initializer=die_with_parent)   # a killed parent takes its workers along
+                                   initializer=die_with_parent,   # a killed parent takes its workers along
+                                   initargs=(os.getpid(),))
         try:
             futs = [pool.submit(run_batch, cfg, b, vdir, video_pairs) for b in batches]
             out = []

@@ -8,8 +8,12 @@ earlier ones, as in the reference parser.
 
 A file is untrusted input: the reader refuses, in one ``DanError`` line and before allocating
 anything large, a file over ``MAX_FILE_BYTES``, a count over ``MAX_COUNT``, a model whose dense
-tables (T and Z) would exceed ``MAX_CELLS`` entries, and wildcard lines that together assign more
-than ``MAX_WORK`` entries. Counts and indices are ASCII digits only, numbers are finite decimal
+tables (T and Z) would exceed ``MAX_CELLS`` entries, and lines that together write more than
+``MAX_WORK`` table entries. What a line writes is counted as the reader really stores it: a
+reward line whose s' and o are both wildcards, with one value (``R: a : * : * : * v``, the common
+form), writes R(s, a) only, so it counts its (a, s) entries, not the A*S*S*O it would expand to;
+only where some reward depends on s' or o are all reward lines expanded, and counted so, over
+the dense (A, S, S, O) table. Counts and indices are ASCII digits only, numbers are finite decimal
 literals, names follow Cassandra's lexer (an ASCII letter, then letters, digits, ``_`` or ``-``).
 
 Tolerance (common practice): a probability row (of T, O or the start belief) whose sum is within
@@ -34,7 +38,7 @@ READ_TOL = 1e-5      # what the reader renormalises (Cassandra's parser.y EPSILO
 MAX_FILE_BYTES = 16 * 2**20   # 16 MiB: a 1,400-state navigation export is ~0.5 MiB
 MAX_COUNT = 2**16             # states, actions or observations
 MAX_CELLS = 2**24             # A*S*S + A*S*O dense entries (128 MiB of float64)
-MAX_WORK = 2**27              # entries assigned by all lines together (a few seconds of numpy)
+MAX_WORK = 2**27              # entries written by all lines together (a few seconds of numpy)
 
 _INT = re.compile(r"[0-9]+")
 _NUM = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")
@@ -227,11 +231,12 @@ def parse_pomdp(text: str, path: str = "<string>") -> PomdpModel:
     b0 = None
     rspecs = []
     work = [0]
+    r_work = [0, 0]       # what the reward lines were charged, and would write over a dense (A, S, S, O) table
 
     def charge(n: int) -> None:
         work[0] += n
         if work[0] > MAX_WORK:
-            raise tk.err(f"its lines assign more than {MAX_WORK} table entries in all (the reader's limit)")
+            raise tk.err(f"its lines write more than {MAX_WORK} table entries in all (the reader's limit)")
 
     def index(tok: str, names: tuple[str, ...], what: str) -> slice | int:
         if tok == "*":
@@ -257,8 +262,9 @@ def parse_pomdp(text: str, path: str = "<string>") -> PomdpModel:
                 raise tk.err("start before states")
             mask = np.zeros(S, bool)
             while not tk.at_key():
-                charge(S)
-                mask[index(tk.next(), snames, "state")] = True
+                i = index(tk.next(), snames, "state")
+                charge(size((i, S)))
+                mask[i] = True
             mask = mask if mode == "include" else ~mask
             if not mask.any():
                 raise tk.err(f"start {mode}: leaves no state in the initial belief")
@@ -343,14 +349,19 @@ def parse_pomdp(text: str, path: str = "<string>") -> PomdpModel:
                     if tk.peek() == ":":
                         tk.colon()
                         o = index(tk.next(), onames, "observation")
-                        charge(size((a, A), (s, S), (s2, S), (o, O)))
+                        n = size((a, A), (s, S), (s2, S), (o, O))
+                        # R(s, a) alone when s' and o are wildcards: its (a, s) entries
+                        c = size((a, A), (s, S)) if isinstance(s2, slice) and isinstance(o, slice) else n
                         rspecs.append((a, s, s2, o, tk.numbers(1)[0]))
                     else:
-                        charge(size((a, A), (s, S), (s2, S)) * O)
+                        c = n = size((a, A), (s, S), (s2, S)) * O
                         rspecs.append((a, s, s2, slice(None), tk.numbers(O)))
                 else:
-                    charge(size((a, A), (s, S)) * S * O)
+                    c = n = size((a, A), (s, S)) * S * O
                     rspecs.append((a, s, slice(None), slice(None), tk.numbers(S * O).reshape(S, O)))
+                charge(c)
+                r_work[0] += c
+                r_work[1] += n
     if gamma is None or S is None or A is None or O is None:
         raise tk.err("missing discount, states, actions or observations")
     if T is None:
@@ -358,13 +369,17 @@ def parse_pomdp(text: str, path: str = "<string>") -> PomdpModel:
     T = _renormalise(T, "T", tk)
     Z = _renormalise(Z, "O", tk)
     b0 = np.full(S, 1.0 / S) if b0 is None else _renormalise(np.asarray(b0, float), "start", tk)
-    R = _expected_reward(rspecs, T, Z, tk)
+    R = _expected_reward(rspecs, T, Z, tk, MAX_WORK - work[0] + r_work[0], r_work[1])
     if values == "cost":
         R = -R
     return PomdpModel(T=T, Z=Z, R=R, gamma=gamma, b0=b0, states=snames, actions=anames, observations=onames)
 
 
-def _expected_reward(specs, T, Z, tk) -> np.ndarray:
+def _expected_reward(specs, T, Z, tk, work_left: int, expanded: int) -> np.ndarray:
+    """R(s, a) from the reward lines in file order. The parse charged a line ``R: a : s : * : * v``
+    its (a, s) entries; if some line needs the dense (A, S, S, O) table, every line writes there:
+    ``expanded`` (what they all write there) must fit ``work_left`` (the reader's limit less the
+    other lines' work), checked before the table is allocated."""
     A, S, _ = T.shape
     O = Z.shape[2]
     full = slice(None)
@@ -375,6 +390,9 @@ def _expected_reward(specs, T, Z, tk) -> np.ndarray:
         return R.T.copy()
     if A * S * S * O > MAX_CELLS:
         raise tk.err(f"rewards that depend on s' or o need A*S*S*O <= {MAX_CELLS} dense entries")
+    if expanded > work_left:
+        raise tk.bad(f"its reward lines, some of which depend on s' or o, write {expanded} entries of the "
+                     f"dense reward table, more than the reader's limit of {MAX_WORK} table entries in all allows")
     R4 = np.zeros((A, S, S, O))
     for a, s, s2, o, v in specs:
         R4[a, s, s2, o] = v

@@ -14,7 +14,9 @@ phase is resumed from the checkpoint if it is the one that was running, skipped 
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -24,6 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from dan.procs import die_with_parent
 from dan.training.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from dan.training.rundir import BEST, LAST, RunDir
 from dan.training.schedule import EarlyStopping
@@ -39,7 +42,9 @@ class BatchStream:
 
     def _open(self) -> None:
         self.dataset.set_epoch(self.pass_)
-        loader = DataLoader(self.dataset, batch_size=None, num_workers=self.workers)
+        # a killed trainer takes its loader workers along (the pid: see die_with_parent)
+        init = functools.partial(die_with_parent, os.getpid()) if self.workers else None
+        loader = DataLoader(self.dataset, batch_size=None, num_workers=self.workers, worker_init_fn=init)
         self._it = iter(loader)
         for _ in range(self.offset):  # replay to the saved position (resume)
             next(self._it)

@@ -187,7 +187,7 @@ def test_sum_message_prints_enough_digits():
     (HEAD + "T: 0 identity\nO: 0 uniform\nstart: 0.5\n", "expected 2 numbers"),
     ("discount: 0.9\nstates: a a\nactions: 1\nobservations: 1\n", "declared twice"),
     ("discount: 0.9\nstates: " + "s " * 70000 + "\n", "more than 65536 names"),
-    (HEAD.replace("states: 2", "states: 1000") + "T: * : * : * 0.5\n" * 200, "assign more than"),
+    (HEAD.replace("states: 2", "states: 1000") + "T: * : * : * 0.5\n" * 200, "write more than"),
     ("discount: 2\nstates: 1\nactions: 1\nobservations: 1\nT: 0 identity\nO: 0 uniform\n", "discount must be in"),
 ])
 def test_item_11_limits_and_bad_input(text, needle):
@@ -334,3 +334,83 @@ def test_fuzz_bytes_in_a_valid_file(tmp_path_factory, junk, at):
         assert "\n" not in str(e)
     else:
         assert isinstance(m, PomdpModel)
+
+
+# --- a classic model at its real size: Tag (Pineau, Gordon & Thrun 2003) ------------------------
+
+def tag_text() -> str:
+    """Tag written as the classic file is: 29 cells (a 10 x 2 corridor and a 3 x 3 room above
+    columns 5-7), the robot's cell x the opponent's (or "tagged"): 870 states, 5 actions, 30
+    observations (the robot's cell, or "seen" when they share it); sparse ``T: a : s : s' p``
+    lines, ``O: * : s' : o 1`` lines and wildcard reward lines (``R: a : * : * : * v``)."""
+    cells = [(r, c) for r in range(2) for c in range(10)] + [(r, c) for r in range(2, 5) for c in range(5, 8)]
+    at = {rc: i for i, rc in enumerate(cells)}
+    moves = {"north": (1, 0), "south": (-1, 0), "east": (0, 1), "west": (0, -1)}
+
+    def step(i: int, d: tuple[int, int]) -> int:
+        r, c = cells[i]
+        return at.get((r + d[0], c + d[1]), i)
+
+    n = len(cells)
+    state = {(rb, op): f"s{rb}x{op}" for rb in range(n) for op in range(n + 1)}   # op == n: tagged
+    lines = ["# Tag, robot cell x opponent cell (or tagged)", "discount: 0.95", "values: reward",
+             "states: " + " ".join(state.values()), "actions: " + " ".join([*moves, "tag"]),
+             "observations: " + " ".join([f"o{i}" for i in range(n)] + ["seen"]), "start: uniform"]
+    for rb in range(n):
+        for op in range(n + 1):
+            s = state[rb, op]
+            if op == n:                                        # tagged: absorbing
+                lines.append(f"T: * : {s} : {s} 1.0")
+                continue
+            # the opponent moves away from the robot with probability 0.8 (its away moves
+            # shared equally), else stays
+            away = [step(op, d) for d in moves.values()
+                    if abs(cells[step(op, d)][0] - cells[rb][0]) + abs(cells[step(op, d)][1] - cells[rb][1])
+                    > abs(cells[op][0] - cells[rb][0]) + abs(cells[op][1] - cells[rb][1])]
+            nxt = {op: 0.2 if away else 1.0}
+            for o2 in away:
+                nxt[o2] = nxt.get(o2, 0.0) + 0.8 / len(away)
+            for a, d in [*moves.items(), ("tag", (0, 0))]:
+                if a == "tag" and op == rb:
+                    lines.append(f"T: tag : {s} : {state[rb, n]} 1.0")
+                    continue
+                rb2 = step(rb, d) if a != "tag" else rb
+                for o2, p in nxt.items():
+                    lines.append(f"T: {a} : {s} : {state[rb2, o2]} {p:.6f}")
+    for (rb, op), s in state.items():
+        lines.append(f"O: * : {s} : {'seen' if op == rb else f'o{rb}'} 1.0")
+    lines += ["R: * : * : * : * -1", "R: tag : * : * : * -10"]
+    lines += [f"R: tag : {state[i, i]} : * : * 10" for i in range(n)]
+    lines += [f"R: * : {state[i, n]} : * : * 0" for i in range(n)]
+    return "\n".join(lines) + "\n"
+
+
+def test_a_classic_file_with_wildcard_rewards_reads_and_solves(tmp_path):
+    """Tag at its real size (~0.4 MB; its reward lines would expand to 1.4e8 entries of a dense
+    (A, S, S, O) table, but write R(s, a) only) reads in seconds and solves to valid bounds."""
+    p = tmp_path / "tag.pomdp"
+    p.write_text(tag_text())
+    assert 300_000 < p.stat().st_size < 600_000
+    t0 = time.perf_counter()
+    m = read_pomdp(p)
+    assert time.perf_counter() - t0 < 5.0
+    assert (len(m.b0), m.T.shape[0], m.Z.shape[2]) == (870, 5, 30)
+    tag, colocated, tagged = 4, m.states.index("s3x3"), m.states.index("s3x29")
+    assert m.R[colocated, tag] == 10 and m.R[m.states.index("s3x4"), tag] == -10
+    assert m.R[colocated, 0] == -1 and m.R[tagged, tag] == 0 and m.R[tagged, 0] == 0
+    from dan.expert.pointbased import solve_pomdp
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=3.0)
+    # Every step before the tag costs at least 1 and the tag pays 10: V(b0) < 10, and a policy
+    # never tags blindly forever: above -1 / (1 - γ) = -20.
+    assert -20 < sol.lower_bound <= sol.upper_bound < 10, (sol.lower_bound, sol.upper_bound)
+
+
+def test_reward_lines_over_s_prime_and_o_are_counted_as_the_dense_table_they_fill():
+    """One line that depends on s' makes every reward line write the dense (A, S, S, O) table:
+    the limit counts them so there, and refuses before allocating."""
+    head = "discount: 0.9\nstates: 100\nactions: 4\nobservations: 40\nT: * identity\nO: * uniform\n"
+    cheap = head + "R: * : * : * : * 1\n" * 3000            # 3000 x A*S = 1.2e6 entries: reads
+    assert parse_pomdp(cheap).R.shape == (100, 4)
+    t0 = time.perf_counter()
+    assert "dense reward table" in one_line_error(cheap + "R: 0 : 0 : 1 : * 2\n")   # 3000 x 1.6e6
+    assert time.perf_counter() - t0 < 2.0

@@ -1,0 +1,125 @@
+"""Real processes, real signals: workers die with the command that started them, and what a
+killed command left behind is cleaned by the next one. Each command runs in its own session, so
+the test can see every process it started (whatever reparented them) and kill them all in a
+``finally``, pass or fail."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dan.eval.evaluate import EvalConfig, evaluate
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+# How long a worker may outlive its killed parent: under torch's own watchdog (5 s) a DataLoader
+# worker would end by itself later; a spawned pool worker never would.
+GRACE = 3.0
+
+
+def _session(sid: int) -> dict[int, tuple[int, str]]:
+    """pid -> (ppid, command line) of the live processes of session ``sid`` (zombies aside)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if fields[0] != "Z" and int(fields[3]) == sid:
+            out[int(d.name)] = (int(fields[1]), cmd)
+    return out
+
+
+def _danctl(*args: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-c", "from dan.cli.main import main; main()", *args], env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _wait_for(cond, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = cond()
+        if got:
+            return got
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _all_ended(p: subprocess.Popen) -> None:
+    """Every process of ``p``'s session ends within GRACE seconds of ``p``'s death."""
+    deadline = time.monotonic() + GRACE
+    while (left := _session(p.pid)) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not left, f"still running {GRACE} s after the parent died: {left}"
+
+
+def _kill_session(p: subprocess.Popen) -> None:
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait()
+    if p.stderr:
+        p.stderr.close()
+
+
+def _children(p: subprocess.Popen, n: int, needle: str = ""):
+    return lambda: (len(kids := [c for c, (pp, cmd) in _session(p.pid).items() if pp == p.pid and needle in cmd]) >= n
+                    and kids)
+
+
+EVAL = ("eval", "--policy", "stay", "--task", "A", "--envs", "40", "--batch", "1", "--workers", "2")
+
+
+def test_killing_only_eval_s_parent_takes_its_workers_and_resource_tracker_along(tmp_path):
+    p = _danctl(*EVAL, "--out", str(tmp_path / "ev"))
+    try:
+        # two pool workers and the resource tracker, all started by the parent
+        _wait_for(_children(p, 3), 60, "eval's workers")
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        _all_ended(p)
+    finally:
+        _kill_session(p)
+
+
+def test_a_killed_eval_s_temporary_output_is_removed_by_the_next_eval(tmp_path):
+    p = _danctl(*EVAL, "--out", str(tmp_path / "ev"))
+    try:
+        _wait_for(lambda: list(tmp_path.glob(".ev.tmp-*")), 60, "eval's temporary output")
+        _wait_for(_children(p, 3), 60, "eval's workers")
+    finally:
+        _kill_session(p)                          # the whole group, as a scheduler would
+    assert list(tmp_path.glob(".ev.tmp-*")), "the kill left nothing to clean; kill earlier"
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "keep").write_text("")
+    stale = next(tmp_path.glob(".ev.tmp-*"))
+    (stale / "link").symlink_to(tmp_path / "elsewhere")      # removing it must not follow links
+    evaluate(EvalConfig(policy="stay", task="A", envs=1, out=tmp_path / "ev"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["elsewhere", "ev"]
+    assert (tmp_path / "elsewhere" / "keep").is_file()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_train_s_loader_workers_die_with_it(toy_noimg_dataset, tmp_path, sig):
+    p = _danctl("train", "--arch", "B4", "--data", str(toy_noimg_dataset), "-o", str(tmp_path / "r"),
+                "--workers", "2", "--max-epochs", "1000", "--val-envs", "1", "--no-progress")
+    try:
+        _wait_for(_children(p, 2), 60, "train's loader workers")
+        os.kill(p.pid, sig)
+        rc = p.wait(timeout=30)
+        assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 143), (rc, p.stderr.read().decode()[-2000:])
+        _all_ended(p)
+    finally:
+        _kill_session(p)
