@@ -518,6 +518,20 @@ MUTATIONS: list[Mutation] = [
     M("ecosystem", "zarr-loop-wrong", "dan/datasets/writer.py", "    return _zarr_sync(_running_loop())\n",
       "    return asyncio.new_event_loop()\n", "zarr's loop is found through its public sync",
       ("tests/test_private_apis.py::test_zarr_loop_is_the_loop_zarr_runs_on",)),
+    M("untrusted", "pool-worker-outlives-an-early-kill", "dan/procs.py", "        os._exit(1)\n", "        pass\n",
+      "killing eval's parent, even while its workers start, leaves no worker or resource tracker",
+      ("tests/test_procs.py::test_killing_only_eval_s_parent_takes_its_workers_and_tracker_along_and_the_next_eval_cleans_up",)),
+    M("untrusted", "loader-workers-outlive-train", "dan/training/harness.py",
+      "num_workers=self.workers, worker_init_fn=init)", "num_workers=self.workers)",
+      "train's loader workers die with it, by SIGKILL too",
+      ("tests/test_procs.py::test_train_s_loader_workers_die_with_it_by_sigkill",)),
+    M("untrusted", "pomdp-wildcard-rewards-expanded", "dan/expert/pomdp_io.py",
+      "c = size((a, A), (s, S)) if isinstance(s2, slice) and isinstance(o, slice) else n", "c = n",
+      "a classic file with wildcard reward lines (Tag, 870 states) reads and solves",
+      ("tests/expert/test_pomdp_io.py::test_a_classic_file_with_wildcard_rewards_reads_and_solves",)),
+    M("untrusted", "pomdp-dense-reward-table-uncounted", "dan/expert/pomdp_io.py", "    if expanded > work_left:\n",
+      "    if False:\n", "reward lines that fill the dense (A, S, S, O) table are bounded before allocation",
+      ("tests/expert/test_pomdp_io.py::test_reward_lines_over_s_prime_and_o_are_counted_as_the_dense_table_they_fill",)),
 ]
 AREAS = tuple(dict.fromkeys(m.area for m in MUTATIONS))
 

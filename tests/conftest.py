@@ -17,6 +17,20 @@ from dan.worldgen import world_for
 # tests set the variable themselves.
 os.environ.setdefault("DANCTL_NATIVE", "1")
 
+# Property-based tests run, by default, a quarter of each test's examples, the same ones every
+# run (derandomized: the suite's time budget, and no result that changes from run to run);
+# DANCTL_FUZZ=full runs all of them with fresh random draws (after changing what a test fuzzes).
+FUZZ_FULL = os.environ.get("DANCTL_FUZZ", "") == "full"
+
+
+def fuzz_settings(examples: int, **kw):
+    """hypothesis ``settings`` of a fuzz test written for ``examples`` examples (see FUZZ_FULL)."""
+    from hypothesis import settings
+
+    if FUZZ_FULL:
+        return settings(max_examples=examples, deadline=None, **kw)
+    return settings(max_examples=max(5, examples // 4), deadline=None, derandomize=True, database=None, **kw)
+
 
 @dataclass
 class SimTrajectory:

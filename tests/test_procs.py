@@ -18,9 +18,9 @@ from dan.eval.evaluate import EvalConfig, evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-# How long a worker may outlive its killed parent: under torch's own watchdog (5 s) a DataLoader
-# worker would end by itself later; a spawned pool worker never would.
-GRACE = 3.0
+# How long a worker may take to end once its parent is dead (generous: a loaded machine runs
+# these at low priority; a worker that is not told never ends).
+GRACE = 30.0
 
 
 def _session(sid: int) -> dict[int, tuple[int, str]]:
@@ -56,12 +56,12 @@ def _wait_for(cond, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _all_ended(p: subprocess.Popen) -> None:
-    """Every process of ``p``'s session ends within GRACE seconds of ``p``'s death."""
-    deadline = time.monotonic() + GRACE
+def _all_ended(p: subprocess.Popen, grace: float) -> None:
+    """Every process of ``p``'s session ends within ``grace`` seconds of ``p``'s death."""
+    deadline = time.monotonic() + grace
     while (left := _session(p.pid)) and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert not left, f"still running {GRACE} s after the parent died: {left}"
+    assert not left, f"still running {grace} s after the parent died: {left}"
 
 
 def _kill_session(p: subprocess.Popen) -> None:
@@ -82,44 +82,53 @@ def _children(p: subprocess.Popen, n: int, needle: str = ""):
 EVAL = ("eval", "--policy", "stay", "--task", "A", "--envs", "40", "--batch", "1", "--workers", "2")
 
 
-def test_killing_only_eval_s_parent_takes_its_workers_and_resource_tracker_along(tmp_path):
+def test_killing_only_eval_s_parent_takes_its_workers_and_tracker_along_and_the_next_eval_cleans_up(tmp_path):
     p = _danctl(*EVAL, "--out", str(tmp_path / "ev"))
     try:
-        # two pool workers and the resource tracker, all started by the parent
-        _wait_for(_children(p, 3), 60, "eval's workers")
+        # two pool workers and the resource tracker, all started by the parent; kill it at once,
+        # while the workers may still be starting
+        _wait_for(_children(p, 3), 120, "eval's workers")
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
-        _all_ended(p)
+        _all_ended(p, GRACE)
     finally:
         _kill_session(p)
-
-
-def test_a_killed_eval_s_temporary_output_is_removed_by_the_next_eval(tmp_path):
-    p = _danctl(*EVAL, "--out", str(tmp_path / "ev"))
-    try:
-        _wait_for(lambda: list(tmp_path.glob(".ev.tmp-*")), 60, "eval's temporary output")
-        _wait_for(_children(p, 3), 60, "eval's workers")
-    finally:
-        _kill_session(p)                          # the whole group, as a scheduler would
+    # nothing cleaned up after the parent: its temporary output is left beside --out ...
     assert list(tmp_path.glob(".ev.tmp-*")), "the kill left nothing to clean; kill earlier"
     (tmp_path / "elsewhere").mkdir()
     (tmp_path / "elsewhere" / "keep").write_text("")
     stale = next(tmp_path.glob(".ev.tmp-*"))
     (stale / "link").symlink_to(tmp_path / "elsewhere")      # removing it must not follow links
+    # ... and the next eval removes it
     evaluate(EvalConfig(policy="stay", task="A", envs=1, out=tmp_path / "ev"))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["elsewhere", "ev"]
     assert (tmp_path / "elsewhere" / "keep").is_file()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_train_s_loader_workers_die_with_it(toy_noimg_dataset, tmp_path, sig):
-    p = _danctl("train", "--arch", "B4", "--data", str(toy_noimg_dataset), "-o", str(tmp_path / "r"),
-                "--workers", "2", "--max-epochs", "1000", "--val-envs", "1", "--no-progress")
+TRAIN = ("train", "--arch", "B4", "--workers", "2", "--max-epochs", "1000", "--val-envs", "1", "--no-progress")
+
+
+def test_train_s_loader_workers_die_with_it_by_sigkill(toy_noimg_dataset, tmp_path):
+    p = _danctl(*TRAIN, "--data", str(toy_noimg_dataset), "-o", str(tmp_path / "r"))
     try:
-        _wait_for(_children(p, 2), 60, "train's loader workers")
-        os.kill(p.pid, sig)
-        rc = p.wait(timeout=30)
-        assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 143), (rc, p.stderr.read().decode()[-2000:])
-        _all_ended(p)
+        workers = _wait_for(_children(p, 2, "dan.cli.main"), 120, "train's loader workers")
+        # Stopped workers cannot notice by themselves that their parent died (torch's own
+        # watchdog polls every 5 s): only the kernel's parent-death signal can end them.
+        for w in workers:
+            os.kill(w, signal.SIGSTOP)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        _all_ended(p, GRACE)
+    finally:
+        _kill_session(p)
+
+
+def test_train_s_loader_workers_end_with_it_on_sigterm(toy_noimg_dataset, tmp_path):
+    p = _danctl(*TRAIN, "--data", str(toy_noimg_dataset), "-o", str(tmp_path / "r"))
+    try:
+        _wait_for(_children(p, 2, "dan.cli.main"), 120, "train's loader workers")
+        os.kill(p.pid, signal.SIGTERM)
+        assert p.wait(timeout=120) == 143, p.stderr.read().decode()[-2000:]
+        _all_ended(p, GRACE)
     finally:
         _kill_session(p)

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
 from dan.errors import DanError
 from dan.eval.evaluate import EvalConfig, evaluate
 from dan.eval.runs import open_run
 from dan.eval.table import find_summaries, results_table, to_markdown
-from tests.conftest import one_error_line
+from tests.conftest import fuzz_settings, one_error_line
 
 
 @pytest.fixture(scope="module")
@@ -321,8 +321,7 @@ def _apply(run: Path, edits, outside: Path) -> None:
                 p.mkdir()
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                  HealthCheck.too_slow])
+@fuzz_settings(25, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(edits=damaged_run())
 def test_fuzz_damaged_run_directories_keep_the_promise(b4_run, tmp_path_factory, edits):
     """eval --run and show curves on a damaged copy: success, or one line and exit 2 with
@@ -368,7 +367,7 @@ def _run_main(main, argv, sys) -> int:
     return code
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@fuzz_settings(60, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzz_damaged_summaries_keep_the_promise(summary, tmp_path_factory, data):
     """danctl table on a damaged summary.json beside a good one: a table, or one line and exit 2."""

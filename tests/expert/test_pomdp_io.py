@@ -10,12 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
 from dan.errors import DanError
 from dan.expert import pomdp_io
 from dan.expert.pomdp_io import PomdpModel, parse_pomdp, read_pomdp, write_pomdp
+from tests.conftest import fuzz_settings
 
 
 def shared_pomdp() -> Path | None:
@@ -310,19 +311,19 @@ def _check_one(text: str) -> None:
     assert peak < MEMORY_LIMIT, peak
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@fuzz_settings(300, suppress_health_check=[HealthCheck.too_slow])
 @given(pomdp_texts())
 def test_fuzz_structured_files(text):
     _check_one(text)
 
 
-@settings(max_examples=150, deadline=None)
+@fuzz_settings(150)
 @given(st.one_of(st.text(max_size=200), st.lists(_token, max_size=40).map(" ".join)))
 def test_fuzz_arbitrary_text(text):
     _check_one(text)
 
 
-@settings(max_examples=60, deadline=None)
+@fuzz_settings(60)
 @given(st.binary(max_size=120), st.integers(0, len(GOOD)))
 def test_fuzz_bytes_in_a_valid_file(tmp_path_factory, junk, at):
     p = tmp_path_factory.mktemp("fuzz") / "x.pomdp"
@@ -387,19 +388,19 @@ def tag_text() -> str:
 
 def test_a_classic_file_with_wildcard_rewards_reads_and_solves(tmp_path):
     """Tag at its real size (~0.4 MB; its reward lines would expand to 1.4e8 entries of a dense
-    (A, S, S, O) table, but write R(s, a) only) reads in seconds and solves to valid bounds."""
+    (A, S, S, O) table, but write R(s, a) only) reads in seconds of CPU and solves to valid bounds."""
     p = tmp_path / "tag.pomdp"
     p.write_text(tag_text())
     assert 300_000 < p.stat().st_size < 600_000
-    t0 = time.perf_counter()
+    t0 = time.process_time()                       # CPU time: the same on a loaded machine
     m = read_pomdp(p)
-    assert time.perf_counter() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
     assert (len(m.b0), m.T.shape[0], m.Z.shape[2]) == (870, 5, 30)
     tag, colocated, tagged = 4, m.states.index("s3x3"), m.states.index("s3x29")
     assert m.R[colocated, tag] == 10 and m.R[m.states.index("s3x4"), tag] == -10
     assert m.R[colocated, 0] == -1 and m.R[tagged, tag] == 0 and m.R[tagged, 0] == 0
     from dan.expert.pointbased import solve_pomdp
-    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=3.0)
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=3.0, clock="cpu")
     # Every step before the tag costs at least 1 and the tag pays 10: V(b0) < 10, and a policy
     # never tags blindly forever: above -1 / (1 - γ) = -20.
     assert -20 < sol.lower_bound <= sol.upper_bound < 10, (sol.lower_bound, sol.upper_bound)
@@ -411,6 +412,6 @@ def test_reward_lines_over_s_prime_and_o_are_counted_as_the_dense_table_they_fil
     head = "discount: 0.9\nstates: 100\nactions: 4\nobservations: 40\nT: * identity\nO: * uniform\n"
     cheap = head + "R: * : * : * : * 1\n" * 3000            # 3000 x A*S = 1.2e6 entries: reads
     assert parse_pomdp(cheap).R.shape == (100, 4)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     assert "dense reward table" in one_line_error(cheap + "R: 0 : 0 : 1 : * 2\n")   # 3000 x 1.6e6
-    assert time.perf_counter() - t0 < 2.0
+    assert time.process_time() - t0 < 2.0
