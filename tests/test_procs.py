@@ -1,6 +1,6 @@
 """Real processes, real signals: workers die with the command that started them, and what a
-killed command left behind is cleaned by the next one. Each command runs in its own session, so
-the test can see every process it started (whatever reparented them) and kill them all in a
+killed command left behind is cleaned by the next one. Each command leads its own process group,
+so the test can see every process it started (whatever reparented them) and kill them all in a
 ``finally``, pass or fail."""
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="re
 GRACE = 30.0
 
 
-def _session(sid: int) -> dict[int, tuple[int, str]]:
-    """pid -> (ppid, command line) of the live processes of session ``sid`` (zombies aside)."""
+def _group(pgid: int) -> dict[int, tuple[int, str]]:
+    """pid -> (ppid, command line) of the live processes of process group ``pgid`` (zombies aside)."""
     out = {}
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -35,7 +35,7 @@ def _session(sid: int) -> dict[int, tuple[int, str]]:
         except OSError:
             continue
         fields = stat[stat.rindex(")") + 2:].split()
-        if fields[0] != "Z" and int(fields[3]) == sid:
+        if fields[0] != "Z" and int(fields[2]) == pgid:
             out[int(d.name)] = (int(fields[1]), cmd)
     return out
 
@@ -57,14 +57,14 @@ def _wait_for(cond, timeout: float, what: str):
 
 
 def _all_ended(p: subprocess.Popen, grace: float) -> None:
-    """Every process of ``p``'s session ends within ``grace`` seconds of ``p``'s death."""
+    """Every process of ``p``'s group ends within ``grace`` seconds of ``p``'s death."""
     deadline = time.monotonic() + grace
-    while (left := _session(p.pid)) and time.monotonic() < deadline:
+    while (left := _group(p.pid)) and time.monotonic() < deadline:
         time.sleep(0.02)
     assert not left, f"still running {grace} s after the parent died: {left}"
 
 
-def _kill_session(p: subprocess.Popen) -> None:
+def _kill_group(p: subprocess.Popen) -> None:
     try:
         os.killpg(p.pid, signal.SIGKILL)
     except ProcessLookupError:
@@ -75,7 +75,7 @@ def _kill_session(p: subprocess.Popen) -> None:
 
 
 def _children(p: subprocess.Popen, n: int, needle: str = ""):
-    return lambda: (len(kids := [c for c, (pp, cmd) in _session(p.pid).items() if pp == p.pid and needle in cmd]) >= n
+    return lambda: (len(kids := [c for c, (pp, cmd) in _group(p.pid).items() if pp == p.pid and needle in cmd]) >= n
                     and kids)
 
 
@@ -92,7 +92,7 @@ def test_killing_only_eval_s_parent_takes_its_workers_and_tracker_along_and_the_
         p.wait()
         _all_ended(p, GRACE)
     finally:
-        _kill_session(p)
+        _kill_group(p)
     # nothing cleaned up after the parent: its temporary output is left beside --out ...
     assert list(tmp_path.glob(".ev.tmp-*")), "the kill left nothing to clean; kill earlier"
     (tmp_path / "elsewhere").mkdir()
@@ -120,7 +120,7 @@ def test_train_s_loader_workers_die_with_it_by_sigkill(toy_noimg_dataset, tmp_pa
         p.wait()
         _all_ended(p, GRACE)
     finally:
-        _kill_session(p)
+        _kill_group(p)
 
 
 def test_train_s_loader_workers_end_with_it_on_sigterm(toy_noimg_dataset, tmp_path):
@@ -131,4 +131,4 @@ def test_train_s_loader_workers_end_with_it_on_sigterm(toy_noimg_dataset, tmp_pa
         assert p.wait(timeout=120) == 143, p.stderr.read().decode()[-2000:]
         _all_ended(p, GRACE)
     finally:
-        _kill_session(p)
+        _kill_group(p)
