@@ -108,14 +108,31 @@ def test_killing_only_eval_s_parent_takes_its_workers_and_tracker_along_and_the_
 TRAIN = ("train", "--arch", "B4", "--workers", "2", "--max-epochs", "1000", "--val-envs", "1", "--no-progress")
 
 
+def _proc(pid: int, name: str) -> str:
+    try:
+        return (Path("/proc") / str(pid) / name).read_text()
+    except OSError:
+        return ""
+
+
+def _stop_started_workers(p: subprocess.Popen) -> list[int]:
+    """Stop (SIGSTOP) every loader worker of ``p`` that has sent a batch (so it is past its
+    start-up, where the parent-death signal is asked for); those now stopped."""
+    kids = [c for c, (pp, cmd) in _group(p.pid).items() if pp == p.pid and "dan.cli.main" in cmd]
+    for w in kids:
+        io = dict(ln.split(":", 1) for ln in _proc(w, "io").splitlines() if ":" in ln)
+        if int(io.get("wchar", "0")) > 0:
+            os.kill(w, signal.SIGSTOP)
+    time.sleep(0.05)
+    return [w for w in kids if (st := _proc(w, "stat")) and st[st.rindex(")") + 2] == "T"]
+
+
 def test_train_s_loader_workers_die_with_it_by_sigkill(toy_noimg_dataset, tmp_path):
     p = _danctl(*TRAIN, "--data", str(toy_noimg_dataset), "-o", str(tmp_path / "r"))
     try:
-        workers = _wait_for(_children(p, 2, "dan.cli.main"), 120, "train's loader workers")
         # Stopped workers cannot notice by themselves that their parent died (torch's own
         # watchdog polls every 5 s): only the kernel's parent-death signal can end them.
-        for w in workers:
-            os.kill(w, signal.SIGSTOP)
+        _wait_for(lambda: _stop_started_workers(p), 120, "a loader worker's first batch")
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         _all_ended(p, GRACE)

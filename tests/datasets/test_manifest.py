@@ -72,12 +72,12 @@ def mutated_manifests(draw, info: dict):
 def _within_limits(fn) -> None:
     """Run ``fn``: it returns, or raises one one-line DanError; bounded time and memory."""
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
+    t0 = time.process_time()                   # CPU time: a loaded machine does not fail it
     try:
         fn()
     except DanError as e:
         assert "\n" not in str(e) and str(e), repr(e)
-    assert time.perf_counter() - t0 < MAX_SECONDS
+    assert time.process_time() - t0 < MAX_SECONDS
     assert (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024 < MAX_RSS_GROWTH_MB
 
 

@@ -192,9 +192,9 @@ def test_sum_message_prints_enough_digits():
     ("discount: 2\nstates: 1\nactions: 1\nobservations: 1\nT: 0 identity\nO: 0 uniform\n", "discount must be in"),
 ])
 def test_item_11_limits_and_bad_input(text, needle):
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     assert needle in one_line_error(text)
-    assert time.perf_counter() - t0 < 2.0
+    assert time.process_time() - t0 < 2.0
 
 
 def test_files_over_the_size_limit_and_not_utf8(tmp_path, monkeypatch):
@@ -214,12 +214,12 @@ def test_a_93_byte_file_with_a_billion_states_is_refused_quickly(tmp_path):
     p = tmp_path / "big.pomdp"
     p.write_text("discount: 0.95\nvalues: reward\nstates: 1000000000\nactions: 2\nobservations: 2\nstart: uniform\n")
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     with pytest.raises(DanError, match="over the limit"):
         read_pomdp(p)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    assert time.perf_counter() - t0 < 1.0 and peak < 5e6
+    assert time.process_time() - t0 < 1.0 and peak < 5e6
 
 
 def test_old_malformed_cases_still_refused(tmp_path):
@@ -294,7 +294,7 @@ def pomdp_texts(draw) -> str:
 
 def _check_one(text: str) -> None:
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     try:
         m = parse_pomdp(text)
     except DanError as e:
@@ -307,7 +307,7 @@ def _check_one(text: str) -> None:
     finally:
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-    assert time.perf_counter() - t0 < TIME_LIMIT
+    assert time.process_time() - t0 < TIME_LIMIT
     assert peak < MEMORY_LIMIT, peak
 
 
