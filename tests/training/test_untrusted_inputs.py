@@ -106,11 +106,11 @@ def test_a_second_trainer_in_the_same_directory_is_refused(tmp_path):
 
 def test_a_linked_checkpoint_is_refused(toy_noimg_dataset, tmp_path):
     out = tmp_path / "run"
-    train(_cfg(toy_noimg_dataset, out, max_epochs=None, epoch_batches=1, patience=1, later_patience=1, decays=0))
+    train(_cfg(toy_noimg_dataset, out))                  # one epoch a stage: a finished run and its last.pt
     os.replace(out / LAST, tmp_path / "elsewhere.pt")
     (out / LAST).symlink_to(tmp_path / "elsewhere.pt")
     with pytest.raises(DanError, match="symbolic link"):
-        train(_cfg(toy_noimg_dataset, out, max_epochs=None, resume=True, patience=1, later_patience=1, decays=0))
+        train(_cfg(toy_noimg_dataset, out, resume=True))
 
 
 @pytest.mark.parametrize("cmd", [["show", "env", "--split", "train", "--index", "0", "--episode", "1000000000000"],

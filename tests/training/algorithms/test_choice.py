@@ -117,6 +117,7 @@ def test_the_measurement_is_short_leaves_the_random_state_and_works_without_grad
 
 @has_cc
 def test_the_march_knob_changes_the_build_and_its_cache_key(fresh, monkeypatch):
+    monkeypatch.setenv("DANCTL_NATIVE", "1")                 # the build itself (DANCTL_NATIVE=0 builds nothing)
     keys = {}
     for m in ("native", "x86-64-v3", "x86-64-v2"):
         monkeypatch.setenv("DANCTL_NATIVE_MARCH", m)
@@ -190,6 +191,7 @@ def _both(fn, monkeypatch, spy):
 def test_kernels_of_a_named_march_build_equal_the_torch_path(march, fresh, monkeypatch):
     if not _cpu_runs(march):
         pytest.skip(f"this CPU cannot run {march} code")
+    monkeypatch.setenv("DANCTL_NATIVE", "1")                 # C against torch: the C build is the subject
     monkeypatch.setenv("DANCTL_NATIVE_MARCH", march)
     assert native.library() is not None, native.reason()
     assert f"-march={march}" in native.build().flags
