@@ -400,7 +400,7 @@ def test_a_classic_file_with_wildcard_rewards_reads_and_solves(tmp_path):
     assert m.R[colocated, tag] == 10 and m.R[m.states.index("s3x4"), tag] == -10
     assert m.R[colocated, 0] == -1 and m.R[tagged, tag] == 0 and m.R[tagged, 0] == 0
     from dan.expert.pointbased import solve_pomdp
-    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=3.0, clock="cpu")
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1.0, clock="cpu")
     # Every step before the tag costs at least 1 and the tag pays 10: V(b0) < 10, and a policy
     # never tags blindly forever: above -1 / (1 - γ) = -20.
     assert -20 < sol.lower_bound <= sol.upper_bound < 10, (sol.lower_bound, sol.upper_bound)
