@@ -482,6 +482,11 @@ def get_arch(arch_id: str) -> ArchSpec:
         raise DanError(f"unknown architecture {arch_id!r}; `danctl train --list` shows the {len(ARCHS)} rows") from None
 
 
+def admitted_regime(spec: ArchSpec) -> str:
+    """A row with DAN(...) trains e2e (its other parts alone first); one without, independently."""
+    return "e2e" if spec.joint else "independent"
+
+
 def format_table(specs=None) -> str:
     """The rows in the paper's layout (id, task, architecture, V, F, P, C) as aligned text."""
     specs = list(ARCHS.values()) if specs is None else list(specs)
@@ -588,5 +593,5 @@ def _coerce(name: str, v):
     return v
 
 
-__all__ = ["ArchSpec", "Stage", "Unstructured", "ARCHS", "CURRICULA", "PLANNERS", "get_arch", "format_table",
+__all__ = ["ArchSpec", "Stage", "Unstructured", "ARCHS", "CURRICULA", "PLANNERS", "get_arch", "admitted_regime", "format_table",
            "load_arch_file", "spec_from_dict", "NAMES"]

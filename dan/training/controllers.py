@@ -30,9 +30,11 @@ from tqdm import tqdm
 from dan.datasets.loaders import TrajectorySegments, segments
 from dan.errors import DanError
 from dan.training import algorithms as alg
+from dan.training.context import RunContext
 from dan.training.distributed import LOCAL, Dist
-from dan.training.e2e import _rows, imitation, longest_first, run_schedule
-from dan.training.harness import BatchStream, Phase, Run
+from dan.training.harness import BatchStream, Phase
+from dan.training.loop import Piece, early_stopping, head_rows, imitation, longest_first, n_envs, piece, rollouts, \
+    segment_updates, trajectory_update
 from dan.training.policy import EpisodeContext, observations, shift_actions
 
 PHASE_NAMES = {"fully_observed": "C", "behind_fixed": "C*"}
@@ -41,13 +43,11 @@ PHASE_NAMES = {"fully_observed": "C", "behind_fixed": "C*"}
 def controller_phase(net) -> str | None:
     """The phase name ("C" or "C*") when ``net``'s row trains its LSTM controller alone, else None
     (a controller inside DAN(...), a reused one, SM or none)."""
-    from dan.training.reuse import reused_names
-
     spec = net.spec
     names = [k for k in ("controller", "controller_f") if k in net.models]
     if not names or "C" in spec.joint or "C" not in (spec.pretrained if spec.joint else spec.learned):
         return None
-    if set(names) <= reused_names(net):
+    if set(names) <= net.reused_models():
         return None
     if "controller_f" in names:
         raise DanError(f"architecture {spec.id}: training the f-LSTM controller alone is not implemented "
@@ -79,19 +79,25 @@ def controller_batch(net, batch: dict, fully_observed: bool, opt, params, cfg, d
     prev_all = shift_actions(batch["action"])
     segs = list(segments(batch))
     n_all = dist.sum([float(seg["mask"].sum()) for seg in segs])  # real steps per segment, all ranks
-    def rollout(net_, i: int, state):
+
+    def rollout(net_, i: int, state) -> Piece:
         seg = segs[i]
         alive = max(1, int((batch["length"] > seg["t0"]).sum()))  # a rank whose share ended still takes part
-        seg, state, prev = _rows(seg, alive), state.head(alive), prev_all[:alive]
+        seg, state, prev = head_rows(seg, alive), state.head(alive), prev_all[:alive]
         if not seg["first"]:
             state = state.detach(recurrent_only=True)
         L = seg["mask"].shape[1]
         values, state = controller_values(net_, state, seg, prev[:, seg["t0"]:seg["t0"] + L], fully_observed)
-        loss_sum, n, ok = imitation(values, seg, cfg.unexpected_weight)
-        return loss_sum, int(n), int(ok), state
+        return piece(values, seg, cfg.unexpected_weight, state)
 
-    tot, steps, correct, updates, _ = run_schedule(net, rollout, len(segs), n_all, state, opt, params, cfg, dist, call)
-    return tot, steps, correct, updates
+    if cfg.update == "segment":
+        t = segment_updates(net, rollout, n_all, state, call, opt, params, cfg.clip_norm, dist.world)
+    elif segs:
+        t = trajectory_update(lambda net_: rollouts(net_, rollout, len(segs), state), call, opt, params,
+                              cfg.clip_norm, dist.world, sum(n_all))
+    else:
+        return 0.0, 0, 0, 0
+    return t.loss, t.steps, t.correct, t.updates
 
 
 @torch.no_grad()
@@ -109,11 +115,11 @@ def evaluate_controller(net, batches, fully_observed: bool, cfg, dist: Dist = LO
     return {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1)}
 
 
-def train_controller(cfg, spec, net, run: Run, device: torch.device, d, first_phase: int, dist: Dist = LOCAL) -> int:
-    """The C / C* phase of ``spec`` (if it has one) to its own early stop; returns the next phase index.
-    ``dist``: under torchrun, data parallel as the e2e regime (each rank its share of every batch)."""
-    from dan.training.independent import early_stopping, n_envs
-
+def train_controller(ctx: RunContext, first_phase: int) -> int:
+    """The C / C* phase of the row (if it has one) to its own early stop; returns the next phase
+    index. Under torchrun (``ctx.dist``) data parallel as the e2e regime (each rank its share of
+    every batch)."""
+    cfg, spec, net, run, d, dist = ctx.cfg, ctx.spec, ctx.net, ctx.run, ctx.d, ctx.dist
     name = controller_phase(net)
     if name is None:
         return first_phase

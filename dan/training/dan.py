@@ -132,13 +132,13 @@ class DAN(_Stepwise, nn.Module):
         return {k: m for k, m in self.models.items() if self.parts_of[k] & self.spec.frozen
                 and not self.parts_of[k] & self.spec.joint}
 
-    def part_parameters(self) -> dict[str, list[nn.Parameter]]:
-        """Parameters per part letter (V F P C U); the shared transition model is in F and P."""
-        out: dict[str, list[nn.Parameter]] = {}
-        for name, mod in self.models.items():
-            for p in self.parts_of[name]:
-                out.setdefault(p, []).extend(mod.parameters())
-        return out
+    def models_of(self, part: str) -> list[str]:
+        """Names of the models that belong to ``part`` (e.g. "C" -> controller, controller_f)."""
+        return [name for name in self.models if part in self.parts_of[name]]
+
+    def reused_models(self) -> set[str]:
+        """The models that the spec copies from another row's run (never trained by this run)."""
+        return {name for part, _ in self.spec.reused for name in self.models_of(part)}
 
     def load_pretrained_vision(self, cnn: VisionCNN) -> None:
         """Copy an independently trained CNN into this network: all of it for a CNN row;

@@ -34,66 +34,46 @@ from __future__ import annotations
 import time
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
 from dan.datasets.loaders import TrajectorySegments, segments
 from dan.errors import DanError
 from dan.training import algorithms as alg
+from dan.training.context import RunContext
 from dan.training.distributed import LOCAL, Dist
-from dan.training.harness import BatchStream, Phase, Run
-from dan.training.independent import early_stopping, n_envs
+from dan.training.harness import BatchStream, Phase
+from dan.training.loop import (Piece, Tally, early_stopping, head_rows, imitation, longest_first, n_envs, piece,
+                               rollouts, segment_updates, trajectory_update)
 from dan.training.policy import EpisodeContext, observations, shift_actions
 
 
-def imitation(values: Tensor, seg: dict, weight_unexpected: float | None) -> tuple[Tensor, Tensor, Tensor]:
-    """(weighted NLL summed over real steps, number of real steps, number of correct argmaxes).
-    Only Task D's trajectories have unexpected-obstacle steps (the flag is False elsewhere), so
-    the weight applies to every task without a task rule here."""
-    mask = seg["mask"].to(values.device)
-    # Only the real steps (a batch's padding is most of its (B, T) grid: rows end at their lengths).
-    real = mask.flatten().nonzero().squeeze(1)
-    v = values.flatten(0, 1).index_select(0, real)
-    action = seg["action"].to(values.device).long().flatten().index_select(0, real)
-    nll = F.cross_entropy(v, action, reduction="none")
-    if weight_unexpected is not None:
-        unexpected = seg["unexpected"].to(values.device).flatten().index_select(0, real).float()
-        nll = nll * (1.0 + (weight_unexpected - 1.0) * unexpected)
-    return nll.sum(), mask.sum(), (v.argmax(-1) == action).sum()
-
-
-def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist = LOCAL,
-                call=None) -> tuple[float, int, int, int, int]:
-    """One batch of trajectories under the configured update schedule; returns (loss sum, real
-    steps, correct argmaxes, optimizer updates taken, updates skipped for a non-finite gradient),
-    this rank's share. Batches stay on the CPU: the
-    DAN moves what it reads. Under DDP (``dist``, ``call = dist.wrap(net)``) this rank trains on
-    its share of the batch and each loss is normalised by the real steps of all ranks."""
+def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist = LOCAL, call=None) -> Tally:
+    """One batch of trajectories under the configured update schedule (``cfg.update``); its
+    :class:`~dan.training.loop.Tally` on this rank. Batches stay on the CPU: the DAN moves what
+    it reads. Under DDP (``dist``, ``call = dist.wrap(net)``) this rank trains on its share of
+    the batch and each loss is normalised by the real steps of all ranks."""
     call = call or (lambda fn: fn(net))
     batch = longest_first(dist.shard(batch))
     w = cfg.unexpected_weight
     if stage.belief == "observed":                      # the planner alone: one forward, one update
         n_all = sum(dist.sum([float(batch["mask"].sum())]))
-        got = {}
-
-        def whole(net_):
-            loss_sum, got["n"], got["ok"] = imitation(observed_values(net_, batch, task), batch, w)
-            return loss_sum
-        loss_sum = call(whole)
-        ok = update_step(opt, params, loss_sum * dist.world / max(n_all, 1), cfg.clip_norm)
-        return loss_sum.item(), int(got["n"]), int(got["ok"]), int(ok), int(not ok)
+        return trajectory_update(lambda net_: [piece(observed_values(net_, batch, task), batch, w)], call, opt,
+                                 params, cfg.clip_norm, dist.world, n_all)
     ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
     segs = list(segments(batch))
     n_all = dist.sum([float(seg["mask"].sum()) for seg in segs])  # real steps per segment, all ranks
-    def rollout(net_, i: int, state):
-        """Segment ``i`` from ``state`` (None: the batch's reset): (loss sum, real steps, correct, state)."""
+    if not segs:
+        return Tally()
+
+    def rollout(net_, i: int, state) -> Piece:
+        """Segment ``i`` from ``state`` (None: the batch's reset)."""
         seg = segs[i]
         # Rows are longest first: the trajectories still running are a prefix, and only they are
         # computed (a batch's mean length is about a third of its longest). At least one row: a
         # DDP rank whose share has ended still takes part in the step (its mask adds nothing).
         alive = max(1, int((batch["length"] > seg["t0"]).sum()))
-        seg, prev = _rows(seg, alive), shift_actions(batch["action"])[:alive]
+        seg, prev = head_rows(seg, alive), shift_actions(batch["action"])[:alive]
         if state is None:
             state = net_.reset(ctx).head(alive)
         elif cfg.update == "trajectory":
@@ -103,102 +83,24 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist
         L = seg["mask"].shape[1]
         values, state = net_.rollout(state, observations(seg, task, stage.observation),
                                      prev[:, seg["t0"]:seg["t0"] + L])
-        loss_sum, n, ok = imitation(values, seg, w)
-        return loss_sum, int(n), int(ok), state
+        return piece(values, seg, w, state)
 
-    def fused(net_):
-        """The whole batch in one fused call where the row has one (``DAN.trajectory_values``):
-        (loss sum, real steps, correct), or the reset state for the segment loop to start from."""
-        state = net_.reset(ctx)
-        values = net_.trajectory_values(state, observations(batch, task, stage.observation),
-                                        shift_actions(batch["action"]), batch["length"], int(batch["segment_len"]))
-        if values is None:
-            return state
-        loss_sum, n, ok = imitation(values, batch, w)
-        return loss_sum, int(n), int(ok)
+    if cfg.update == "segment":
+        return segment_updates(net, rollout, n_all, None, call, opt, params, cfg.clip_norm, dist.world)
 
-    # run_schedule calls ``fused`` under the trajectory schedule only
-    return run_schedule(net, rollout, len(segs), n_all, None, opt, params, cfg, dist, call,
-                        fused if getattr(net, "trajectory_values", None) is not None else None)
-
-
-def run_schedule(net, rollout, n_segs: int, n_all: list[float], state, opt, params, cfg, dist: Dist, call,
-                 fused=None) -> tuple[float, int, int, int, int]:
-    """Drive ``rollout(net_, i, state) -> (loss sum, real steps, correct, state)`` over a batch's
-    ``n_segs`` segments from ``state`` under ``cfg.update``: ``trajectory``, one forward over every
-    segment and one update; ``segment``, an update after each segment with a real step on some
-    rank (``n_all``: real steps per segment, all ranks). Each loss is normalised by the real steps
-    of all ranks. Returns (loss sum, real steps, correct, updates taken, updates skipped). The e2e
-    stages and the C / C* controller phases share it. ``fused(net_)``, under ``trajectory``: the
-    whole batch at once, (loss sum, real steps, correct), or a state to run the segments from."""
-    tot, steps, correct, updates, skipped = 0.0, 0, 0, 0, 0
-    if cfg.update == "trajectory":
-        def whole(net_):
-            nonlocal tot, steps, correct
-            st, losses = state, []
-            if fused is not None:
-                got = fused(net_)
-                if isinstance(got, tuple):
-                    tot, steps, correct = got[0].item(), got[1], got[2]
-                    return got[0]
-                st = got
-            for i in range(n_segs):
-                loss_sum, n, ok, st = rollout(net_, i, st)
-                tot, steps, correct = tot + loss_sum.item(), steps + n, correct + ok
-                losses.append(loss_sum)
-            return torch.stack(losses).sum()
-        if n_segs:
-            ok = update_step(opt, params, call(whole) * dist.world / max(sum(n_all), 1), cfg.clip_norm)
-            updates, skipped = int(ok), int(not ok)
-        return tot, steps, correct, updates, skipped
-    for i in range(n_segs):
-        got = {}
-
-        def one(net_, i=i):
-            nonlocal state
-            loss_sum, got["n"], got["ok"], state = rollout(net_, i, state)
-            return loss_sum
-        # Padding on every rank: no update, so no DDP forward either (DDP expects its backward).
-        loss_sum = one(net) if n_all[i] == 0 else call(one)
-        tot, steps, correct = tot + loss_sum.item(), steps + got["n"], correct + got["ok"]
-        if n_all[i] > 0:
-            ok = update_step(opt, params, loss_sum * dist.world / n_all[i], cfg.clip_norm)
-            updates, skipped = updates + ok, skipped + (not ok)
-    return tot, steps, correct, updates, skipped
-
-
-def longest_first(batch: dict) -> dict:
-    """The batch's trajectories reordered by length, longest first (stable: ties keep their order).
-    The loss is a sum over trajectories, so the order changes nothing but which rows are a prefix."""
-    order = torch.sort(batch["length"], descending=True, stable=True).indices
-    if torch.equal(order, torch.arange(len(order))):
-        return batch
-    return {k: (v[order] if isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == len(order) else v)
-            for k, v in batch.items()}
-
-
-def _rows(seg: dict, k: int) -> dict:
-    """The first ``k`` rows of a segment (every per-row tensor)."""
-    B = seg["mask"].shape[0]
-    if k == B:
-        return seg
-    return {key: (v[:k] if isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == B else v) for key, v in seg.items()}
-
-
-def update_step(opt, params, loss: Tensor, clip: float) -> bool:
-    """Backward, clip the global gradient norm, step; returns whether the step was taken.
-
-    A non-finite gradient norm (the loss or a backward overflowed) skips the step, as AMP's
-    GradScaler does: one bad batch must not turn every weight into NaN. Weights and optimizer state stay as they were; the caller counts the skips. Under
-    DDP the gradients are already averaged, so every rank makes the same decision."""
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(params, clip)
-    if not bool(torch.isfinite(norm)):
-        opt.zero_grad(set_to_none=True)
-        return False
-    opt.step()
-    return True
+    def forward(net_) -> list[Piece]:
+        """The whole batch: in one fused call where the row has one (``DAN.trajectory_values``),
+        else segment after segment from the batch's reset."""
+        state = None
+        if getattr(net_, "trajectory_values", None) is not None:
+            state = net_.reset(ctx)
+            values = net_.trajectory_values(state, observations(batch, task, stage.observation),
+                                            shift_actions(batch["action"]), batch["length"],
+                                            int(batch["segment_len"]))
+            if values is not None:
+                return [piece(values, batch, w)]
+        return rollouts(net_, rollout, len(segs), state)
+    return trajectory_update(forward, call, opt, params, cfg.clip_norm, dist.world, sum(n_all))
 
 
 @torch.no_grad()
@@ -227,7 +129,7 @@ def evaluate(net, batches, stage, cfg, task: str, dist: Dist = LOCAL) -> dict[st
             continue
         for seg in segments(batch):  # segments only to drop ended trajectories, as in training
             alive = max(1, int((batch["length"] > seg["t0"]).sum()))  # >= 1: a DDP share may have ended
-            seg, state, prev_all = _rows(seg, alive), state.head(alive), prev_all[:alive]
+            seg, state, prev_all = head_rows(seg, alive), state.head(alive), prev_all[:alive]
             L = seg["mask"].shape[1]
             values, state = net.rollout(state, observations(seg, task, stage.observation),
                                         prev_all[:, seg["t0"]:seg["t0"] + L])
@@ -269,9 +171,10 @@ def stage_parameters(net, stage) -> list[torch.nn.Parameter]:
     return [p for m in mods.values() for p in m.parameters() if p.requires_grad]
 
 
-def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: int = 0, dist: Dist = LOCAL) -> int:
-    """Every curriculum stage of ``spec`` to its own early stop; returns the next phase index.
-    ``dist``: under torchrun, this rank's place (each trains on its share of every batch)."""
+def train_e2e(ctx: RunContext, first_phase: int = 0) -> int:
+    """Every curriculum stage of the row to its own early stop; returns the next phase index.
+    Under torchrun (``ctx.dist``) each rank trains on its share of every batch."""
+    cfg, spec, net, run, d, dist = ctx.cfg, ctx.spec, ctx.net, ctx.run, ctx.d, ctx.dist
     task = spec.task
     index = first_phase
     for stage in spec.curriculum:
@@ -311,4 +214,4 @@ def train_e2e(cfg, spec, net, run: Run, device: torch.device, d, first_phase: in
     return index
 
 
-__all__ = ["train_e2e", "train_batch", "evaluate", "imitation", "stage_data", "stage_parameters", "update_step", "run_schedule"]
+__all__ = ["train_e2e", "train_batch", "evaluate", "observed_values", "stage_data", "stage_parameters"]

@@ -32,8 +32,12 @@ from tqdm import tqdm
 from dan.datasets.loaders import IndependentTuples
 from dan.errors import DanError
 from dan.sim import task_spec
+from dan.training.checkpoint import load_checkpoint
+from dan.training.context import RunContext
 from dan.training.harness import BatchStream, Phase, Run
-from dan.training.schedule import EarlyStopping
+from dan.training.loop import early_stopping, n_envs, to_device
+from dan.training.models import VisionCNN
+from dan.training.rundir import BEST, RunDir
 
 WINDOW = 5  # map window of the windowed T loss: covers any receptive field up to 5x5
 
@@ -119,9 +123,8 @@ def independent_models(net) -> list[tuple[str, str]]:
     spec, models = net.spec, net.models
     todo = []
     pre = spec.pretrained if spec.joint else spec.learned
-    from dan.training.reuse import reused_names
     trained_alone = {name for name in models if net.parts_of[name] & pre and not net.parts_of[name] & spec.joint}
-    trained_alone -= reused_names(net)  # copied from another row's run, never retrained
+    trained_alone -= net.reused_models()  # copied from another row's run, never retrained
     for name, kind in (("transition", "T"), ("reward", "R"), ("z", "Z")):
         if name in trained_alone:
             todo.append((kind, kind))
@@ -137,8 +140,9 @@ LOSSES = {"T": loss_T, "R": loss_R, "Z": loss_Z}
 MODEL_OF = {"T": "transition", "R": "reward", "Z": "z"}
 
 
-def train_independent(cfg, spec, net, run: Run, device: torch.device, first_phase: int = 0) -> int:
-    """Train each of ``net``'s independent models to its own early stop; returns the next phase index."""
+def train_independent(ctx: RunContext, first_phase: int = 0) -> int:
+    """Train each of the network's independent models to its own early stop; returns the next phase index."""
+    cfg, spec, net, run, device = ctx.cfg, ctx.spec, ctx.net, ctx.run, ctx.device
     task = spec.task
     index = first_phase
     for name, kind in independent_models(net):
@@ -197,21 +201,6 @@ def _val_batches(cfg, kind: str, task: str) -> list[dict]:
     return list(ds)
 
 
-def n_envs(data, split: str) -> int:
-    from dan.datasets import DatasetReader
-    return int(DatasetReader(data, verify=False).info["splits"][split]["n_envs"])
-
-
-def early_stopping(cfg) -> EarlyStopping:
-    return EarlyStopping(cfg.patience, cfg.later_patience, cfg.decays, cfg.decay)
-
-
-def to_device(batch: dict, device: torch.device) -> dict:
-    if device.type == "cpu":
-        return batch
-    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-
-
 # --- shared vision pre-training -------------------------------------------------------------------
 def vision_dir(cfg, heads: tuple[str, ...], fingerprint: str) -> Path:
     """Where the shared CNN for this dataset, seed and head set lives."""
@@ -223,14 +212,10 @@ def vision_dir(cfg, heads: tuple[str, ...], fingerprint: str) -> Path:
 def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=print):
     """The vision CNN of ``net``'s head set, trained once (its own run directory, resumable) and
     loaded by every row that needs it. Returns the trained :class:`VisionCNN`."""
-    from dan.training.checkpoint import load_checkpoint
-    from dan.training.rundir import BEST, RunDir
-
     heads = net.models["vision"].heads
     task = net.spec.task  # its images and bit variants; rows of one task share the head set
     path = vision_dir(cfg, heads, fingerprint)
     torch.manual_seed(cfg.seed)
-    from dan.training.models import VisionCNN
     cnn = VisionCNN(heads, out=3, image_shape=net.models["vision"].image_shape).to(device)
     holder = nn.Module()
     holder.models = nn.ModuleDict({"vision": cnn})
@@ -286,10 +271,6 @@ def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=prin
     rd.close()
     log(f"vision: pre-trained CNN in {path}")
     return cnn
-
-
-def n_params(m: nn.Module) -> int:
-    return sum(p.numel() for p in m.parameters())
 
 
 __all__ = ["train_independent", "pretrained_vision", "transition_log_probs", "successor_index", "loss_T", "loss_R",

@@ -27,6 +27,7 @@ import torch
 
 from dan.errors import DanError
 from dan.safeio import read_json
+from dan.training.archs import admitted_regime, get_arch
 from dan.training.checkpoint import load_checkpoint
 from dan.training.config import parse_reuse, run_name
 from dan.training.rundir import BEST, CONFIG
@@ -51,14 +52,7 @@ class Reused:
         return {"part": self.part, "row": self.row, "path": str(self.path.resolve()), "best_sha256": self.fingerprint}
 
 
-def reused_models(net, part: str) -> list[str]:
-    """Names of ``net``'s models that belong to ``part`` (e.g. "C" -> controller, controller_f)."""
-    return [name for name in net.models if part in net.parts_of[name]]
-
-
 def default_dir(row: str, out: Path, seed: int) -> Path:
-    from dan.training.archs import get_arch
-    from dan.training.train import admitted_regime
     return Path(out).parent / run_name(row, admitted_regime(get_arch(row)), seed)
 
 
@@ -113,7 +107,7 @@ def _load(spec, net, part: str, row: str, path: Path, fingerprint: str, explicit
     if ck.get("stage") != "final":
         raise DanError(f"{what}: {path} is not finished ({BEST} is the best of stage {ck.get('stage')!r}); "
                        f"finish training {row} first (--resume)")
-    names = reused_models(net, part)
+    names = net.models_of(part)
     state: dict[str, torch.Tensor] = {}
     model = ck.get("model")
     if not isinstance(model, dict):
@@ -131,16 +125,10 @@ def _load(spec, net, part: str, row: str, path: Path, fingerprint: str, explicit
 def apply(net, reused: list[Reused]) -> None:
     """Copy the reused weights into ``net`` and keep them from being trained again."""
     for r in reused:
-        for name in reused_models(net, r.part):
+        for name in net.models_of(r.part):
             prefix = f"{name}."
             net.models[name].load_state_dict({k[len(prefix):]: v for k, v in r.state.items() if k.startswith(prefix)})
             net.models[name].requires_grad_(False)
 
 
-def reused_names(net) -> set[str]:
-    """Models of ``net`` that its spec copies from another row (never trained by this run)."""
-    return {name for part, _ in net.spec.reused for name in reused_models(net, part)}
-
-
-__all__ = ["Reused", "resolve", "apply", "reused_models", "reused_names", "default_dir", "SUPPORTED_PARTS",
-           "PART_FIELDS"]
+__all__ = ["Reused", "resolve", "apply", "default_dir", "SUPPORTED_PARTS", "PART_FIELDS"]

@@ -31,10 +31,14 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from dan.datasets import DatasetReader
 from dan.errors import DanError
+from dan.rng import seed_everything
 from dan.safeio import read_json
 from dan.training.config import TrainConfig, parse_grid
+from dan.training.dan import build
 from dan.training.rundir import CONFIG, LAST, write_text_atomic
+from dan.training.runner import execute, prepare
 
 SEARCH_DIR = "search"
 SEARCH_JSON = "search.json"
@@ -76,11 +80,6 @@ def _point_cfg(cfg: TrainConfig, out: Path) -> TrainConfig:
 
 def train_with_search(cfg: TrainConfig, spec) -> dict[str, Any]:
     """Search the grid, then retrain the best point in ``--out`` (module docstring)."""
-    from dan.datasets import DatasetReader
-    from dan.rng import seed_everything
-    from dan.training.dan import build
-    from dan.training.train import execute, prepare
-
     splits = DatasetReader(cfg.data, verify=False).info.get("splits", {})
     available, val = (int(splits.get(k, {}).get("n_envs", 0)) for k in ("train", "val"))
     if cfg.search_envs is not None and cfg.search_envs > available:

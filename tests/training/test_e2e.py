@@ -8,7 +8,7 @@ import torch
 
 from dan.errors import DanError
 from dan.training.config import TrainConfig
-from dan.training.e2e import update_step, imitation
+from dan.training.loop import imitation, update_step
 from dan.training.rundir import read_metrics
 from dan.training.train import denormals_flushed, train
 
