@@ -27,7 +27,7 @@ FULL_ENVS = 10_000 + 1_000 + 500
 
 def _breakdown(n: int, solver: SolverConfig) -> dict:
     """Seconds per env of expert / rendering / storage, in this process (one core)."""
-    import dan.datasets.generator as G
+    import dan.datasets.shards as G
     from dan.datasets.records import shard_arrays
     from dan.datasets.writer import publish_shard
 

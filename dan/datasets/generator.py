@@ -8,75 +8,34 @@ So the bytes are identical whatever ``--workers`` is (tested).
 
 from __future__ import annotations
 
-import atexit
 import ctypes
 import errno
 import fcntl
 import json
 import os
-import resource
-import shutil
 import signal
 import sys
 import time
-from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 import dan
 from dan.datasets.config import GenConfig, shard_plan
 from dan.datasets.index import write_index
 from dan.datasets.manifest import confined
-from dan.datasets.records import EnvData, jsonable, shard_arrays
+from dan.datasets.records import jsonable
 from dan.datasets.schema import (CONFIG_PATH, FORMAT_NAME, IMAGE_KINDS, INFO_PATH, LOCK_PATH, SCHEMA_VERSION,
                                  SHARD_DIR, TMP_PREFIX, TRAJ_KINDS, WORKERS_LOCK_PATH, done_path, env_features,
                                  image_feature, shard_path, step_features)
-from dan.datasets.writer import publish_shard, tree_checksum, write_json_atomic
+from dan.datasets.shards import ShardBuilder, padding
+from dan.datasets.writer import remove_stale, tree_checksum, write_json_atomic
 from dan.errors import DanError
-from dan.expert import ExpertCache, expert_trajectory
-from dan.sim import env_episodes
-from dan.worldgen import CATALOG
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-class ShardBuilder:
-    """What one process needs to build shards: where its per-env progress goes, its renderer
-    (one per process, made on first use and remade if the render settings change) and, in a
-    pool worker, the pid of the gen that started it and its hold on the workers' lock."""
-
-    def __init__(self, progress: Callable[[int], None] | None = None, parent_pid: int | None = None):
-        self.progress = progress
-        self.parent_pid = parent_pid
-        self.workers_lock = None
-        self._renderer = None
-        self._settings: tuple | None = None
-
-    def renderer(self, cfg: GenConfig):
-        if self._renderer is None or self._settings != (cfg.camera, cfg.scene):
-            from dan.render import CameraRenderer
-            self.close()
-            self._renderer, self._settings = CameraRenderer(cfg.camera, cfg.scene), (cfg.camera, cfg.scene)
-            atexit.register(self._renderer.close)  # its GL context must be released before interpreter teardown
-        return self._renderer
-
-    def exit_if_orphaned(self) -> None:
-        """In a worker: stop at once if the gen that started it is gone (before writing anything more)."""
-        if self.parent_pid is not None and os.getppid() != self.parent_pid:
-            os._exit(1)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-        self._renderer = None
-
-    def build_shard(self, identity: dict, root: str, split: str, shard: int, start: int, stop: int) -> dict:
-        return build_shard(identity, root, split, shard, start, stop, self)
 
 
 # The pool's worker processes each hold one builder, made by the pool initializer: the only
@@ -108,64 +67,6 @@ def _init_worker(queue, parent_pid: int, workers_lock: str) -> None:
 def _build_shard_in_worker(*job) -> dict:
     assert _WORKER_BUILDER is not None, "runs only in a pool worker made with _init_worker"
     return _WORKER_BUILDER.build_shard(*job)
-
-
-def padding(cfg: GenConfig) -> tuple[int, int]:
-    """(max furniture pieces, max rectangles per piece) that the env arrays are padded to."""
-    return cfg.world.furniture_max, max(len(t.rects) for t in CATALOG)
-
-
-def build_env(cfg: GenConfig, split: str, index: int, renderer=None) -> EnvData:
-    """World, beliefs, the three kinds of expert trajectories, and their images, of one env.
-    ``renderer``: a ``CameraRenderer`` with ``cfg``'s camera to reuse (default: a one-off one)."""
-    eps = env_episodes(split, index, cfg.traj_per_env, cfg.seed, cfg.belief, cfg.world)
-    world, beliefs, starts = eps.world, eps.beliefs, eps.starts
-    cache = ExpertCache(world)  # the world's MDP and set-belief tables, shared by its trajectories
-    trajs = {kind: [expert_trajectory(world, kind, b, int(s), expert=cfg.expert, max_steps=cfg.max_steps,
-                                      config=cfg.solver, bounds=cfg.d_bounds, cache=cache)
-                    for b, s in zip(beliefs, starts)] for kind in TRAJ_KINDS}
-    images = None
-    if cfg.images:
-        # An image is a function of (world, state): render each distinct state once.
-        seen = np.unique(np.concatenate([np.asarray(t.states[:-1]) for k in IMAGE_KINDS for t in trajs[k]]))
-        if renderer is None:
-            from dan.render import render_views
-            views = render_views(world, seen, cfg.camera, cfg.scene)
-        else:
-            renderer.set_world(world)
-            views = renderer.render(seen)
-        images = {k: [views[np.searchsorted(seen, np.asarray(t.states[:-1]))] for t in trajs[k]] for k in IMAGE_KINDS}
-    return EnvData(split=split, index=index, world=world, beliefs=beliefs, starts=starts, trajs=trajs, images=images)
-
-
-def build_shard(identity: dict, root: str, split: str, shard: int, start: int, stop: int,
-                builder: ShardBuilder | None = None) -> dict:
-    """Build, verify and publish one shard; returns its done marker."""
-    cfg = GenConfig.from_identity(identity, out=Path(root))
-    builder = builder or ShardBuilder()
-    renderer = builder.renderer(cfg) if cfg.images else None
-    t0 = time.perf_counter()
-    envs = []
-    for i in range(start, stop):
-        builder.exit_if_orphaned()
-        envs.append(build_env(cfg, split, i, renderer))
-        if builder.progress is not None:  # per-env progress for the parent's bar
-            imgs = envs[-1].images
-            builder.progress(sum(len(x) for v in imgs.values() for x in v) if imgs else 0)
-    t_build = time.perf_counter() - t0
-    arrays, attrs, episodes, env_rows = shard_arrays(envs, cfg.traj_per_env, cfg.images, split, shard, *padding(cfg))
-    del envs  # their images have moved into ``arrays`` (streamed into the store, piece by piece)
-    n_steps = {k: int(arrays[f"{k}/meta/episode_ends"][-1]) for k in TRAJ_KINDS}
-    n_frames = sum(len(p) for k in IMAGE_KINDS for p in arrays.get(f"{k}/data/image", []))
-    marker = {"config_hash": cfg.identity_hash(), "env_start": start, "env_stop": stop, "n_steps": n_steps,
-              "n_frames": n_frames, "episodes": episodes, "envs": env_rows}
-    builder.exit_if_orphaned()  # never publish for a gen that is gone: its successor may be writing this shard
-    marker = publish_shard(Path(root), split, shard, arrays, attrs, marker)
-    marker["stats"] = {"build_s": t_build, "total_s": time.perf_counter() - t0,
-                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                       "nice": os.nice(0),  # the builder's priority (Ray raises its workers' unless told not to)
-                       "solve_s": float(sum(e["solve_time"] for e in episodes))}
-    return marker
 
 
 # --- directory management -----------------------------------------------------------------
@@ -221,23 +122,6 @@ def _marker_ok(root: Path, split: str, shard: int, cfg_hash: str) -> dict | None
     return marker
 
 
-def _remove(root: Path, p: Path) -> None:
-    """Remove a stale temp or unfinished shard; one line if something keeps writing into it."""
-    for attempt in range(5):
-        try:
-            if p.is_symlink() or not p.is_dir():
-                p.unlink(missing_ok=True)  # a link is removed, never followed
-            else:
-                shutil.rmtree(p)
-            return
-        except FileNotFoundError:
-            return
-        except OSError:  # ENOTEMPTY: a dying writer's last files arrived while we removed it
-            time.sleep(0.2 * (attempt + 1))
-    raise DanError(f"cannot remove {p.relative_to(root).as_posix()} under {root}: another process keeps "
-                   f"writing into it; stop it and rerun the same command")
-
-
 def _no_live_workers(root: Path) -> None:
     """Refuse to start while a worker of an earlier gen on ``root`` is still alive.
 
@@ -264,7 +148,7 @@ def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> tuple[dict[tuple[str,
         d.mkdir(parents=True, exist_ok=True)
         for p in d.iterdir():
             if p.name.startswith(TMP_PREFIX):
-                _remove(root, p)
+                remove_stale(root, p)
     done, damaged = {}, []
     h = cfg.identity_hash()
     for split, shard, _, _ in plan:
@@ -275,8 +159,8 @@ def _clean_unfinished(root: Path, cfg: GenConfig, plan) -> tuple[dict[tuple[str,
             continue
         if m is not None:
             damaged.append(shard_path(split, shard))
-        _remove(root, root / done_path(split, shard))
-        _remove(root, final)
+        remove_stale(root, root / done_path(split, shard))
+        remove_stale(root, final)
     return done, damaged
 
 
@@ -354,7 +238,7 @@ def _generate_locked(cfg: GenConfig, root: Path, where=None, progress: bool = Tr
     todo = [job for job in plan if (job[0], job[1]) not in done]
     kept = len(done)
     if todo:  # a finished dataset that lost or damaged a shard is unfinished until it is rebuilt
-        _remove(root, root / INFO_PATH)
+        remove_stale(root, root / INFO_PATH)
     total_envs = sum(b - a for _, _, a, b in plan)
     resumed = sum(b - a for s, i, a, b in plan if (s, i) in done)
     frames = 0

@@ -33,8 +33,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dan.datasets.config import RAY_INSTALL, GenConfig
-from dan.datasets.generator import ShardBuilder
+from dan.datasets.shards import ShardBuilder
 from dan.datasets.schema import LOCK_PATH, SHARD_DIR, TMP_PREFIX, WORKERS_LOCK_PATH
+from dan.datasets.writer import remove_stale
 from dan.errors import DanError
 
 MAX_RETRIES = 3                   # reruns of a shard whose worker died (Ray's own default for tasks)
@@ -277,13 +278,12 @@ def task_env() -> dict[str, str]:
 
 def remove_temps(root: Path, splits) -> None:
     """Temp shards of attempts that died (called once no task is running)."""
-    from dan.datasets.generator import _remove
 
     for split in splits:
         d = root / SHARD_DIR.format(split=split)
         for p in d.iterdir() if d.is_dir() else ():
             if p.name.startswith(TMP_PREFIX):
-                _remove(root, p)
+                remove_stale(root, p)
 
 
 def run_shards(cfg: GenConfig, root: Path, todo, on_env: Callable[[int, int], None],

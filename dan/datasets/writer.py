@@ -15,6 +15,7 @@ import json
 import os
 import shutil
 import socket
+import time
 from pathlib import Path
 
 import numpy as np
@@ -217,3 +218,20 @@ def publish_shard(root: Path, split: str, index: int, arrays: dict[str, np.ndarr
             raise DanError(f"disk full while writing shard {split}/{index} under {root}; free space and rerun "
                            f"the same command to resume") from None
         raise
+def remove_stale(root: Path, p: Path) -> None:
+    """Remove a stale temp or unfinished shard; one line if something keeps writing into it."""
+    for attempt in range(5):
+        try:
+            if p.is_symlink() or not p.is_dir():
+                p.unlink(missing_ok=True)  # a link is removed, never followed
+            else:
+                shutil.rmtree(p)
+            return
+        except FileNotFoundError:
+            return
+        except OSError:  # ENOTEMPTY: a dying writer's last files arrived while we removed it
+            time.sleep(0.2 * (attempt + 1))
+    raise DanError(f"cannot remove {p.relative_to(root).as_posix()} under {root}: another process keeps "
+                   f"writing into it; stop it and rerun the same command")
+
+

@@ -9,7 +9,8 @@ import pytest
 
 from dan.datasets import GenConfig
 from dan.datasets.config import shard_plan
-from dan.datasets.generator import finalize, padding, prepare_dir
+from dan.datasets.generator import finalize, prepare_dir
+from dan.datasets.shards import padding
 from dan.datasets.records import shard_arrays
 from dan.datasets.schema import TRAJ_KINDS
 from dan.datasets.writer import publish_shard

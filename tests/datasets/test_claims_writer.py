@@ -21,7 +21,7 @@ import pytest
 import zarr
 
 from dan.datasets import writer
-from dan.datasets.generator import padding
+from dan.datasets.shards import padding
 from dan.datasets.config import GenConfig
 from dan.datasets.records import shard_arrays
 from dan.datasets.schema import INFO_PATH, done_path, shard_path

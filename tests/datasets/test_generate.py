@@ -108,7 +108,7 @@ def test_stored_images_are_renders_of_the_stored_states(image_dataset):
 
 
 def test_env_images_do_not_depend_on_what_the_worker_rendered_before():
-    from dan.datasets.generator import build_env
+    from dan.datasets.shards import build_env
 
     cfg = GenConfig(**TOY)
     from dan.render import CameraRenderer
