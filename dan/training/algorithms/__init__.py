@@ -10,12 +10,16 @@ end in ``(θ', 3, 3)`` indexed ``[θ', dy+1, dx+1]`` (world frame): homogeneous 
 kernel of the action taken drops the A axis. Each sums to 1 over its last three axes.
 """
 
+from dan.training.algorithms import choice, timing
 from dan.training.algorithms.control import mark_obstacle, obstacle_cell, sm_controller
 from dan.training.algorithms.fused import available as fused_available
 from dan.training.algorithms.fused import hf_qmdp_trajectories
 from dan.training.algorithms.filter import correct, hf_rollout, hf_step, predict, readout_bel, readout_ml
 from dan.training.algorithms.planner import (SOFTMAX_TEMPERATURE, backup_values, expected_next, q_at_states, qmdp,
                                              value_iteration)
+
+# The kernels' timing runs the kernels, which ask choice for their path: handed down, not imported.
+choice.measure_with(timing.measure)
 
 __all__ = ["mark_obstacle", "obstacle_cell", "sm_controller", "correct", "hf_rollout", "hf_step", "predict",
            "readout_bel", "readout_ml", "fused_available", "hf_qmdp_trajectories", "SOFTMAX_TEMPERATURE", "backup_values", "expected_next", "qmdp",

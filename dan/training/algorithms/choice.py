@@ -28,7 +28,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import statistics
 import tempfile
 import threading
 import time
@@ -42,11 +41,9 @@ from torch import Tensor
 from dan.cbuild import cpu_key
 from dan.errors import DanError
 from dan.training.algorithms import native
-from dan.worldgen import GRID
 
 KERNELS = ("hf", "hfq", "vi_hom", "vi_het")
 MODE_ENV = "DANCTL_NATIVE"
-REPS, MIN_REPS, BUDGET_S = 7, 3, 0.3     # repetitions per kernel; stop adding them past the budget
 
 
 class _State(threading.local):
@@ -56,6 +53,7 @@ class _State(threading.local):
 _STATE = _State()
 _LOCK = threading.RLock()
 _MEASURED: dict[tuple, dict] = {}         # per (build, threads): the decisions, measured or read once
+_TIMING: list[Callable[[], dict[str, dict]]] = []  # the one timing function (:func:`measure_with`)
 
 
 def mode() -> str:
@@ -144,81 +142,18 @@ def _cached_or_measured(path: Path | None) -> dict[str, dict]:
     return {k: v | {"cached": False} for k, v in d.items()}
 
 
-def problems() -> dict[str, Callable[[], None]]:
-    """Per kernel, one forward + backward on a small fixed problem (a few ms each): B4's and A4's
-    sizes (19 x 19 maps, 4 actions) with fewer rows, steps and sweeps. Inputs from a local
-    generator: the global random state is untouched."""
-    from dan.training.algorithms.filter import hf_rollout
-    from dan.training.algorithms.fused import hf_qmdp_trajectories
-    from dan.training.algorithms.planner import value_iteration
-
-    g = torch.Generator().manual_seed(0)
-    n, B, L = GRID, 8, 4
-
-    def kernels():
-        return torch.randn(16, 36, generator=g).softmax(-1).view(4, 4, 4, 3, 3)
-
-    b0 = torch.rand(B, 4, n, n, generator=g)
-    b0 /= b0.sum((1, 2, 3), keepdim=True)
-    K = kernels().requires_grad_()
-    Z = (torch.rand(B, L, 4, n, n, generator=g) + 0.01).requires_grad_()
-    act = torch.randint(0, 4, (B, 2 * L), generator=g)
-    P = (torch.rand(8, 4, n, n, generator=g) + 0.01).requires_grad_()
-    zidx = torch.randint(0, 8, (B, 2 * L), generator=g)
-    Qv = torch.randn(2, 4, 4, n, n, generator=g).requires_grad_()
-    qidx, lengths = torch.arange(B) % 2, torch.full((B,), 2 * L)
-    R = torch.randn(2, 4, 4, n, n, generator=g).requires_grad_()
-    terminal = torch.zeros(2, 4, n, n, dtype=torch.bool)
-    terminal[:, :, n // 2, n // 2] = True
-    Kh = (torch.randn(1, 4, 4, 36, n, n, generator=g).softmax(3).view(1, 4, 4, 4, 3, 3, n, n)
-          .permute(0, 1, 2, 6, 7, 3, 4, 5).requires_grad_())
-
-    def hf():
-        hf_rollout(b0, K, Z, act[:, :L], first=False).square().sum().backward()
-
-    def hfq():
-        hf_qmdp_trajectories(b0, K, P, zidx, Qv, qidx, act, lengths, cut=L).square().sum().backward()
-
-    def vi_hom():
-        value_iteration(R, K, terminal, 12, backup="softmax").square().sum().backward()
-
-    def vi_het():
-        value_iteration(R[:1], Kh, terminal[:1], 4, backup="softmax").square().sum().backward()
-
-    return {"hf": hf, "hfq": hfq, "vi_hom": vi_hom, "vi_het": vi_het}
+def measure_with(fn: Callable[[], dict[str, dict]]) -> None:
+    """Set how the kernels are timed (:func:`dan.training.algorithms.timing.measure`, set by
+    the package when it is first imported): the timing runs the kernels, which ask :func:`use`,
+    so it sits above them and is handed down rather than imported."""
+    _TIMING[:] = [fn]
 
 
-def _timed(fn: Callable[[], None], path: str) -> float:
-    with forced(path):
-        t0 = time.perf_counter()
-        fn()
-        return time.perf_counter() - t0
+def measure() -> dict[str, dict]:
+    """Per kernel, the measured path and why (the timing set by :func:`measure_with`)."""
+    if not _TIMING:
+        raise RuntimeError("no kernel timing set: import dan.training.algorithms first")
+    return _TIMING[0]()
 
 
-def measure(reps: int = REPS, budget_s: float = BUDGET_S) -> dict[str, dict]:
-    """Time each kernel's C and torch paths (:func:`problems`), alternating, and take the faster
-    by the median of the per-repetition ratios; fewer repetitions (at least ``MIN_REPS``) once
-    ``budget_s`` is spent. Runs with gradients on whatever mode the caller is in (the first use
-    may come inside an autograd function's forward)."""
-    out = {}
-    with torch.inference_mode(False), torch.enable_grad():
-        jobs = problems()
-        per = budget_s / len(jobs)
-        for k, fn in jobs.items():
-            _timed(fn, "c"), _timed(fn, "torch")              # warm-up: first-call allocations
-            tc, tt = [], []
-            t_start = time.perf_counter()
-            for r in range(reps):
-                first, second = ("c", "torch") if r % 2 == 0 else ("torch", "c")
-                a, b = _timed(fn, first), _timed(fn, second)
-                tc.append(a if first == "c" else b)
-                tt.append(b if first == "c" else a)
-                if r + 1 >= MIN_REPS and time.perf_counter() - t_start > per:
-                    break
-            ratio = statistics.median(t / c for t, c in zip(tt, tc))
-            out[k] = {"path": "c" if ratio > 1.0 else "torch", "why": f"c measured {ratio:.2f}x torch",
-                      "c_ms": round(1e3 * statistics.median(tc), 3), "torch_ms": round(1e3 * statistics.median(tt), 3)}
-    return out
-
-
-__all__ = ["KERNELS", "mode", "forced", "use", "decisions", "summary", "measure", "problems"]
+__all__ = ["KERNELS", "mode", "forced", "use", "decisions", "summary", "measure", "measure_with"]
