@@ -45,7 +45,7 @@ def z_quality(net, worlds: int) -> tuple[float, float]:
 def planner_at_true_state(net, data: str, envs: int) -> float:
     ok = n = 0
     for batch in TrajectorySegments(data, "val", "B", batch_size=100, shuffle=False, envs=envs, kind="A",
-                                    images=False, group_envs=True):
+                                    images=False, group_envs=True, segment_len=4):
         with torch.no_grad():
             st = net.reset(EpisodeContext.from_batch(batch, "B"))
             v = alg.q_at_states(st.q, st.q_index, batch["state"].long())

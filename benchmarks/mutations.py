@@ -309,6 +309,16 @@ MUTATIONS: list[Mutation] = [
       "keep_decoded=False, kind=kind)",
       "without images each shard is decoded once, not once per pass",
       ("tests/datasets/test_loaders.py::test_without_images_each_shard_is_decoded_once_and_the_order_is_unchanged",)),
+    M("training", "train-message-names-a-missing-flag", "dan/training/config.py",
+      ' if name in FLAGS else f"{name} (--config FILE)"', "",
+      "`danctl train`'s messages name only flags that exist (the other fields are set in --config FILE)",
+      ("tests/cli/test_train.py::test_config_messages_name_only_flags_that_exist",)),
+    M("training", "train-config-file-wins-over-flag", "dan/training/config.py", "TrainConfig.from_json(fields | given)",
+      "TrainConfig.from_json(given | fields)", "a flag given on the command line wins over --config FILE",
+      ("tests/cli/test_train.py::test_a_config_file_sets_the_fields_without_a_flag_and_a_flag_wins",)),
+    M("training", "task-d-bptt-of-the-others", "dan/training/config.py", '"C": 4, "D": 8}', '"C": 4, "D": 4}',
+      "Task D trains with BPTT segments of 8 steps (the paper's), the others 4",
+      ("tests/training/test_config.py",)),
 
     # --- eval: closed-loop evaluation (danctl eval) ---------------------------------------------
     M("eval", "eval-timeout-is-success", "dan/eval/evaluate.py", '"success": bool(eng.terminated[r])',

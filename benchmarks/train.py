@@ -104,7 +104,8 @@ def val_seconds(arch: str, data: Path, stage_index: int, batch: int) -> tuple[fl
     net = build(arch, seed=0)
     stage = net.spec.curriculum[stage_index]
     cfg = TrainConfig(arch=arch, data=data, progress=False)
-    val = list(TrajectorySegments(data, "val", net.spec.task, batch_size=batch, shuffle=False))
+    val = list(TrajectorySegments(data, "val", net.spec.task, batch_size=batch, shuffle=False,
+                                  segment_len=derived(cfg, arch, net.spec.task).bptt))
     t0 = time.perf_counter()
     evaluate(net, val, stage, cfg, net.spec.task)
     return time.perf_counter() - t0, sum(len(b["length"]) for b in val)
@@ -221,7 +222,7 @@ def schedule_race(arch: str, data: Path, minutes: float, batch: int, every_s: fl
         opt = torch.optim.RMSprop(params, lr=d.lr, alpha=0.9)
         stream = BatchStream(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt,
                                                 seed=1, group_envs=group))
-        val = list(TrajectorySegments(data, "val", spec.task, batch_size=batch, shuffle=False, envs=200))
+        val = list(TrajectorySegments(data, "val", spec.task, batch_size=batch, shuffle=False, envs=200, segment_len=d.bptt))
         curve = [(0.0, 0, evaluate(net, val, stage, cfg, spec.task)["loss"], 0.0)]
         clock, wall, next_eval, batches = 0.0, 0.0, every_s, 0
         while clock < minutes * 60:

@@ -6,13 +6,14 @@ Thin (STYLE.md pattern 8): flags -> :class:`~dan.training.config.TrainConfig` ->
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Literal
 
 import typer
 
 from dan.errors import DanError
-from dan.training.config import TrainConfig
+from dan.training.config import FLAGS, TrainConfig, config_from, read_config_file
 
 _D = TrainConfig()  # flag defaults are the config's, never retyped
 
@@ -68,6 +69,9 @@ def train(ctx: typer.Context,
                                                                "3,4,5:128,256,512:512,1024,2048 (the paper's grid)")] = _D.search_grid,
           ddp: Annotated[bool, typer.Option("--ddp", help="data parallel over the processes torchrun starts (automatic "
                                                         "under torchrun with more than one)")] = _D.ddp,
+          config: Annotated[Path | None, typer.Option("--config", help="a JSON or TOML file of train config fields "
+                                                      "(the settings without a flag: clip_norm, patience, ind_lr, "
+                                                      "...; a flag given wins over the file)")] = None,
           ) -> None:
     """Train an architecture (--regime e2e|independent --arch ID --data DIR), or list them (--list)."""
     if list_:
@@ -75,30 +79,33 @@ def train(ctx: typer.Context,
 
         typer.echo(format_table(), nl=False)
         return
-    if arch is None and arch_file is None:
+    if arch is None and arch_file is None and config is None:
         typer.echo(ctx.get_help())
         raise typer.Exit(0)
-    if data is None:
-        raise DanError("--data DIR is required (a dataset made by `danctl gen`)")
     from dan.training.train import train as run
 
-    cfg = TrainConfig(arch=arch, arch_file=arch_file, regime=regime, data=data, out=out, device=device,
-                      max_epochs=max_epochs, envs=envs, seed=seed, resume=resume, workers=workers, update=update,
-                      group_envs=group_envs, epoch_batches=epoch_batches, batch_size=batch_size, lr=lr, bptt=bptt,
-                      val_envs=val_envs, threads=threads, progress=progress, wandb=wandb,
-                      flush_denormal=flush_denormal, reuse=tuple(reuse or ()), search_epochs=search_epochs, search_envs=search_envs,
-                      search_grid=search_grid, ddp=ddp)
+    # Every flag is the TrainConfig field of its name; only those given override --config FILE.
+    given = {k: (v.value if isinstance(v, Enum) else v) for k, v in ctx.params.items()
+             if k in FLAGS and ctx.get_parameter_source(k).name != "DEFAULT"}
+    if "reuse" in given:
+        given["reuse"] = tuple(given["reuse"] or ())
+    fields = read_config_file(config) if config is not None else {}
+    if "data" not in given and "data" not in fields:
+        raise DanError("--data DIR is required (a dataset made by `danctl gen`)")
+    cfg = config_from(fields, given, config)
     s = run(cfg)
     if s.get("rank", 0) != 0:  # under torchrun: one summary line, rank 0's
         return
     if s["already_complete"]:
         typer.echo(f"{s['out']}: the run is already complete ({s['epochs']} epochs)")
         return
+    arch, regime = cfg.arch or cfg.arch_file, cfg.regime
     if s["epochs"] == 0:   # C1: every model reused or the shared CNN, nothing of its own to train
-        typer.echo(f"composed {arch or arch_file} ({regime}) -> {s['out']}: no model of its own to train "
+        typer.echo(f"composed {arch} ({regime}) -> {s['out']}: no model of its own to train "
                    f"(reused or shared, see its config.json), {s['wall_s'] / 60:.1f} min")
         return
-    typer.echo(f"trained {arch or arch_file} ({regime}) -> {s['out']}: {s['epochs']} epochs, {s['updates']} updates, "
+    typer.echo(f"trained {arch} ({regime}) -> {s['out']}: {s['epochs']} epochs, {s['updates']} updates, "
                f"best val loss {s['best_val_loss']:.4f} ({s['last_stage']}), {s['wall_s'] / 60:.1f} min"
                + (f"; search chose N={s['search']['n_conv']} L={s['search']['lstm']} D={s['search']['hidden']}"
                   if "search" in s else ""))
+

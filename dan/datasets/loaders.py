@@ -140,8 +140,8 @@ class TrajectorySegments(_ShardStream):
     every kind stores both bit variants). ``images``: decode images (default: when the task
     observes them; a stage on ground-truth bits needs none)."""
 
-    def __init__(self, root: str | Path, split: str = "train", task: str = "B", batch_size: int = 100,
-                 segment_len: int | None = None, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
+    def __init__(self, root: str | Path, split: str = "train", task: str = "B", batch_size: int = 100, *,
+                 segment_len: int, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
                  shards_in_memory: int = 2, verify: bool = True, bucket: bool = False, envs: int | None = None,
                  group_envs: bool = False, kind: str | None = None, images: bool | None = None):
         spec = task_spec(task)
@@ -156,8 +156,8 @@ class TrajectorySegments(_ShardStream):
         # holds 20 maps instead of ~75, and everything that depends only on the map (Q, T kernels,
         # Z's map features) is computed once per map.
         self.group_envs = group_envs
-        self.segment_len = segment_len or self.spec.segment_len
-        if self.segment_len < 1:
+        self.segment_len = segment_len  # the trainer's BPTT length (dan.training.config): batches pad to it
+        if not isinstance(segment_len, int) or self.segment_len < 1:
             raise DanError(f"segment_len must be >= 1, got {segment_len}")
         self.drop_last = drop_last
         self.with_image = with_image

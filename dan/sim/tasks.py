@@ -1,8 +1,9 @@
 """The four tasks as data: the one table every stage reads.
 
 Which map a task gives the robot, what the robot observes, which stored trajectory kind it
-learns from, whether it needs images and its BPTT segment length are decided here and
-nowhere else; the dataset schema, loaders, export, experts, training and eval import them.
+learns from and whether it needs images are decided here and nowhere else; the dataset
+schema, loaders, export, experts, training and eval import them. How a task is learned (the
+learning rate, the BPTT length) is training's (``dan.training.config``), not the domain's.
 """
 
 from __future__ import annotations
@@ -29,12 +30,10 @@ class TaskSpec:
     observation: ObservationKind                 # what the robot observes at each step
     traj_kind: TrajKind                          # the stored expert trajectories it learns from (B and C share BC)
     needs_images: bool                           # reads the camera images of its trajectories
-    segment_len: int                             # truncated-BPTT segment length (the paper's; A's is ours)
     # The bit variant the robot's filter / observation model reads (Task D's walls-only head,
     # as in the paper; for A the bits are labels only). The expert and the SM controller always act on
     # the all-obstacle bits, whatever the task.
     bits_variant: BitsVariant
-    lr: float = 1e-3                             # e2e learning rate (the paper's: 1e-3, Task D 5e-4)
 
     def robot_map(self, occupied: np.ndarray, walls: np.ndarray) -> np.ndarray:
         """The map this task gives the robot, picked from an env's full and walls-only maps."""
@@ -42,14 +41,14 @@ class TaskSpec:
 
 
 TASK_SPECS: dict[str, TaskSpec] = {s.id: s for s in (
-    TaskSpec("A", map="full", observation="state", traj_kind="A", needs_images=False, segment_len=4,
+    TaskSpec("A", map="full", observation="state", traj_kind="A", needs_images=False,
              bits_variant="all"),
-    TaskSpec("B", map="full", observation="bits", traj_kind="BC", needs_images=False, segment_len=4,
+    TaskSpec("B", map="full", observation="bits", traj_kind="BC", needs_images=False,
              bits_variant="all"),
-    TaskSpec("C", map="full", observation="image", traj_kind="BC", needs_images=True, segment_len=4,
+    TaskSpec("C", map="full", observation="image", traj_kind="BC", needs_images=True,
              bits_variant="all"),
-    TaskSpec("D", map="walls", observation="image", traj_kind="D", needs_images=True, segment_len=8,
-             bits_variant="walls", lr=5e-4),
+    TaskSpec("D", map="walls", observation="image", traj_kind="D", needs_images=True,
+             bits_variant="walls"),
 )}
 
 # Derived, in table order: the stored trajectory kinds and those stored with images.

@@ -145,17 +145,21 @@ def unstructured_curriculum(observation: str) -> tuple[Stage, ...]:
 # paper's (N <= 5 conv layers, L <= 512, D <= 2048, H <= 200 sweeps), far below what would
 # exhaust memory (an LSTM of 1e10 units, or one VI sweep kept for the backward per step of a
 # million-step horizon, would ask for terabytes).
-UNSTRUCTURED_MAX = {"n_conv": 32, "lstm": 8192, "hidden": 16384, "batch": 4096, "bptt": 1024}
+UNSTRUCTURED_MAX = {"n_conv": 32, "lstm": 8192, "hidden": 16384}
 MAX_HORIZON = 10_000
 MAX_SARSOP_SECONDS = 3600.0
 # An id names the run directory (runs/<id>__<regime>__s<seed>): one path component, no "..".
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
 
 
+LEGACY_UNSTRUCTURED = ("lr", "batch", "bptt")  # once Unstructured's; read from old runs and ignored
+
+
 @dataclass(frozen=True)
 class Unstructured:
-    """U-A … U-D: the chosen point of the N x L x D search, the grid, and the row's own
-    training constants. (ours) the point defaults to the grid's first values until the search picks."""
+    """U-A … U-D: the chosen point of the N x L x D search and the grid. (ours) the point defaults
+    to the grid's first values until the search picks. How they are trained (their lr, batch and
+    BPTT length) is training's configuration (``dan.training.config``)."""
 
     n_conv: int = 3
     lstm: int = 128
@@ -163,12 +167,9 @@ class Unstructured:
     search_n_conv: tuple[int, ...] = (3, 4, 5)
     search_lstm: tuple[int, ...] = (128, 256, 512)
     search_hidden: tuple[int, ...] = (512, 1024, 2048)
-    lr: float = 5e-4
-    batch: int = 64
-    bptt: int = 8
 
     def validate(self) -> None:
-        for k in ("n_conv", "lstm", "hidden", "batch", "bptt"):
+        for k in ("n_conv", "lstm", "hidden"):
             v = getattr(self, k)
             if not _is_int(v) or not 1 <= v <= UNSTRUCTURED_MAX[k]:
                 raise DanError(f"unstructured.{k} must be an integer in 1..{UNSTRUCTURED_MAX[k]}, got {v!r}")
@@ -178,8 +179,6 @@ class Unstructured:
                     or len(set(v)) != len(v):
                 raise DanError(f"unstructured.{k} must be a non-empty list of distinct integers in 1..{top}, "
                                f"got {v!r}")
-        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
-            raise DanError(f"unstructured.lr must be positive, got {self.lr!r}")
 
 
 @dataclass(frozen=True)
@@ -583,6 +582,8 @@ def _coerce(name: str, v):
         if not isinstance(v, dict):
             raise DanError("unstructured must be a table of its fields")
         names = {f.name for f in dataclasses.fields(Unstructured)}
+        # Runs recorded before training's settings left the spec carry them: training's now.
+        v = {k: x for k, x in v.items() if k not in LEGACY_UNSTRUCTURED}
         extra = sorted(set(v) - names)
         if extra:
             raise DanError(f"unknown unstructured field(s) {', '.join(map(repr, extra))}")

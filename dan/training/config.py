@@ -17,11 +17,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from dan.errors import DanError
+from dan.safeio import read_regular
 
 REGIMES = ("e2e", "independent")
 MAX_SEED = 2**32 - 1        # numpy's and the loaders' seeds are 32-bit
@@ -31,12 +33,29 @@ WORKERS_PER_CORE = 4        # as gen's --workers
 DEVICES = ("auto", "cpu", "cuda")
 UPDATES = ("segment", "trajectory")
 
-# The paper's defaults (per task: ``dan.sim.task_spec(t).lr`` and ``.segment_len``); the
-# unstructured baselines have their own.
+# The e2e defaults, here and nowhere else: the paper's per task (A's BPTT length is ours); the
+# unstructured baselines have their own. ``derived`` fills them in.
+TASK_LR = {"A": 1e-3, "B": 1e-3, "C": 1e-3, "D": 5e-4}      # RMSProp learning rate
+TASK_BPTT = {"A": 4, "B": 4, "C": 4, "D": 8}                # truncated-BPTT segment length
+BATCH = 100                                                 # trajectories per batch
 LR_UNSTRUCTURED = 5e-4
-BATCH = 100
 BATCH_UNSTRUCTURED = 64
 BPTT_UNSTRUCTURED = 8
+
+
+# The fields `danctl train` sets with a flag of the same name (``--max-epochs`` for
+# ``max_epochs``; tests/cli/test_train.py holds the command to it); every field, these included,
+# can come from ``--config FILE``.
+FLAGS = frozenset({
+    "arch", "arch_file", "regime", "data", "out", "device", "seed", "envs", "val_envs", "max_epochs", "resume",
+    "workers", "threads", "progress", "ddp", "batch_size", "lr", "bptt", "update", "group_envs", "epoch_batches",
+    "flush_denormal", "reuse", "search_epochs", "search_envs", "search_grid"})
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def setting(name: str) -> str:
+    """How a user sets field ``name`` in a message: its flag, or its key in ``--config FILE``."""
+    return f"--{name.replace('_', '-')}" if name in FLAGS else f"{name} (--config FILE)"
 
 
 @dataclass(frozen=True)
@@ -103,32 +122,32 @@ class TrainConfig:
         # each loader worker is a process holding a copy of the dataset's open shards
         _check_int("workers", self.workers, 0, min(MAX_WORKERS, WORKERS_PER_CORE * (os.cpu_count() or 1)),
                    f"{WORKERS_PER_CORE} per core of this machine, at most {MAX_WORKERS}")
-        _check_int("val-envs", self.val_envs, 1)
-        _check_int("epoch-batches", self.epoch_batches, 0)
-        _check_int("ind-batch-size", self.ind_batch_size, 1)
+        _check_int("val_envs", self.val_envs, 1)
+        _check_int("epoch_batches", self.epoch_batches, 0)
+        _check_int("ind_batch_size", self.ind_batch_size, 1)
         for name in ("patience", "later_patience"):
-            _check_int(name.replace("_", "-"), getattr(self, name), 1)
+            _check_int(name, getattr(self, name), 1)
         _check_int("decays", self.decays, 0)
         for name in ("envs", "max_epochs", "batch_size", "bptt"):
             v = getattr(self, name)
             if v is not None:
-                _check_int(name.replace("_", "-"), v, 1)
+                _check_int(name, v, 1)
         if self.threads is not None:
             _check_int("threads", self.threads, 1, MAX_THREADS)
         for name in ("rmsprop_eps", "clip_norm", "ind_lr", "unexpected_weight"):
             if not _positive(getattr(self, name)):
-                raise DanError(f"--{name.replace('_', '-')} must be a positive number, got {getattr(self, name)!r}")
+                raise DanError(f"{setting(name)} must be a positive number, got {getattr(self, name)!r}")
         if self.lr is not None and not _positive(self.lr):
-            raise DanError(f"--lr must be a positive number, got {self.lr!r}")
+            raise DanError(f"{setting('lr')} must be a positive number, got {self.lr!r}")
         for name in ("rmsprop_decay", "decay"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < 1):
-                raise DanError(f"--{name.replace('_', '-')} must be in (0, 1), got {v!r}")
+                raise DanError(f"{setting(name)} must be in (0, 1), got {v!r}")
         if not (isinstance(self.vision_l2, (int, float)) and self.vision_l2 >= 0):
-            raise DanError(f"--vision-l2 must be >= 0, got {self.vision_l2!r}")
-        _check_int("search-epochs", self.search_epochs, 0)
+            raise DanError(f"{setting('vision_l2')} must be >= 0, got {self.vision_l2!r}")
+        _check_int("search_epochs", self.search_epochs, 0)
         if self.search_envs is not None:
-            _check_int("search-envs", self.search_envs, 1)
+            _check_int("search_envs", self.search_envs, 1)
         if self.search_grid is not None:
             parse_grid(self.search_grid)
         if not isinstance(self.reuse, (tuple, list)):
@@ -148,7 +167,7 @@ class TrainConfig:
             raise DanError(f"unknown train config fields {', '.join(unknown)}")
         kw = dict(d)
         for k in ("arch_file", "data", "out", "vision_dir"):
-            if kw.get(k) is not None:
+            if isinstance(kw.get(k), str):
                 kw[k] = Path(kw[k])
         if isinstance(kw.get("reuse"), list):
             kw["reuse"] = tuple(kw["reuse"])
@@ -176,12 +195,11 @@ def run_name(arch_id: str, regime: str, seed: int) -> str:
 
 def derived(cfg: TrainConfig, arch_id: str, task: str, unstructured: bool = False) -> Derived:
     """The one place where per-task defaults are filled in."""
-    from dan.sim import task_spec
-
-    ts = task_spec(task)
-    lr = cfg.lr if cfg.lr is not None else (LR_UNSTRUCTURED if unstructured else ts.lr)
+    if task not in TASK_LR:
+        raise DanError(f"unknown task {task!r}; choose one of {', '.join(TASK_LR)}")
+    lr = cfg.lr if cfg.lr is not None else (LR_UNSTRUCTURED if unstructured else TASK_LR[task])
     bs = cfg.batch_size if cfg.batch_size is not None else (BATCH_UNSTRUCTURED if unstructured else BATCH)
-    bptt = cfg.bptt if cfg.bptt is not None else (BPTT_UNSTRUCTURED if unstructured else ts.segment_len)
+    bptt = cfg.bptt if cfg.bptt is not None else (BPTT_UNSTRUCTURED if unstructured else TASK_BPTT[task])
     name = run_name(arch_id, cfg.regime, cfg.seed)
     out = cfg.out if cfg.out is not None else Path("runs") / name
     return Derived(lr=lr, batch_size=bs, bptt=bptt, out=out, run_name=name)
@@ -250,4 +268,33 @@ def _positive(v: object) -> bool:
 def _check_int(name: str, v: object, lo: int, hi: int | None = None, why: str = "") -> None:
     if not isinstance(v, int) or isinstance(v, bool) or v < lo or (hi is not None and v > hi):
         span = f">= {lo}" if hi is None else f"in {lo}..{hi}" + (f" ({why})" if why else "")
-        raise DanError(f"--{name} must be an integer {span}, got {v!r}")
+        raise DanError(f"{setting(name)} must be an integer {span}, got {v!r}")
+
+
+def read_config_file(path: Path) -> dict[str, Any]:
+    """``--config FILE``: a JSON or TOML table of :class:`TrainConfig` fields (as ``config.json``'s
+    ``config`` holds them); unknown fields are refused by :meth:`TrainConfig.from_json`."""
+    path = Path(path)
+    try:
+        text = read_regular(path, MAX_CONFIG_BYTES, "train config").decode("utf-8")
+    except UnicodeDecodeError:
+        raise DanError(f"--config {path} is not UTF-8 text") from None
+    suffix = path.suffix.lower()
+    if suffix not in (".json", ".toml"):
+        raise DanError(f"--config {path}: use a .json or .toml file")
+    try:
+        data = tomllib.loads(text) if suffix == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError, RecursionError) as e:
+        raise DanError(f"--config {path} is not valid {suffix[1:].upper()}: {str(e).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise DanError(f"--config {path}: expected a table of train config fields at the top level")
+    return data
+
+
+def config_from(fields: dict[str, Any], given: dict[str, Any], file: Path | None = None) -> TrainConfig:
+    """The run's configuration: the defaults, then ``fields`` (``--config FILE``'s), then the
+    flags ``given`` on the command line (a flag wins over the file)."""
+    try:
+        return TrainConfig.from_json(fields | given)
+    except DanError as e:
+        raise DanError(f"--config {file}: {e}" if file is not None else str(e)) from None

@@ -80,3 +80,59 @@ def test_c1_reuses_b1_beside_it_then_evaluates(toy_image_dataset, tmp_path, monk
         code, out, err = danctl("train", "--arch", "C1", *args, *common)
         assert code == 2 and needle in one_error_line(err) and err.count("\n") == 1, (args, err)
         assert not (tmp_path / "fresh").exists()
+
+
+def _train_command():
+    from typer.main import get_command
+
+    from dan.cli.main import app
+
+    return get_command(app).commands["train"]
+
+
+def test_every_train_flag_is_the_config_field_it_names():
+    """The flags are TrainConfig's fields (FLAGS, nothing more, nothing less), each spelled
+    --field-name; the fields without a flag come from --config FILE."""
+    import dataclasses
+
+    from dan.training.config import FLAGS, TrainConfig
+
+    params = {p.name: p for p in _train_command().params if p.name not in ("list_", "config")}
+    assert set(params) == FLAGS <= {f.name for f in dataclasses.fields(TrainConfig)}
+    for name, p in params.items():
+        assert f"--{name.replace('_', '-')}" in p.opts, (name, p.opts)
+
+
+def test_config_messages_name_only_flags_that_exist():
+    import re
+
+    import pytest
+
+    from dan.errors import DanError
+    from dan.training.config import TrainConfig
+
+    opts = {o for p in _train_command().params for o in p.opts}
+    bad = {"clip_norm": -1.0, "rmsprop_eps": 0.0, "ind_lr": 0.0, "unexpected_weight": 0, "lr": -1.0,
+           "rmsprop_decay": 1.5, "decay": 0.0, "vision_l2": -1.0, "val_envs": 0, "epoch_batches": -1,
+           "ind_batch_size": 0, "patience": 0, "later_patience": 0, "decays": -1, "bptt": 0, "batch_size": 0,
+           "envs": 0, "max_epochs": 0, "threads": 0, "seed": -1, "workers": -1, "search_epochs": -1,
+           "search_envs": 0}
+    for field, v in bad.items():
+        with pytest.raises(DanError) as e:
+            TrainConfig(arch="B4", **{field: v}).validate()
+        msg = str(e.value)
+        named = set(re.findall(r"--[a-z][a-z-]*", msg))
+        assert named <= opts | {"--config"}, (field, msg)
+        assert named or field in msg, (field, msg)
+
+
+def test_a_config_file_sets_the_fields_without_a_flag_and_a_flag_wins(tmp_path):
+    from dan.training.config import config_from, read_config_file
+
+    f = tmp_path / "c.toml"
+    f.write_text('clip_norm = 0.5\npatience = 3\nseed = 4\ndata = "d"\n')
+    cfg = config_from(read_config_file(f), {"seed": 7, "arch": "B4"}, f)
+    assert (cfg.clip_norm, cfg.patience, cfg.seed, str(cfg.data), cfg.arch) == (0.5, 3, 7, "d", "B4")
+    f.write_text("clip = 1\n")
+    r = run("--arch", "B4", "--data", str(tmp_path), "--config", str(f))
+    assert r.returncode == 2 and "unknown train config fields clip" in one_error_line(r.stderr)

@@ -146,8 +146,8 @@ def test_resimulating_expert_actions_reproduces_the_store(image_dataset):
 
 def test_image_loaders(image_dataset):
     for task in ("C", "D"):
-        batch = next(iter(TrajectorySegments(image_dataset, "train", task, batch_size=3)))
         L = 4 if task == "C" else 8
+        batch = next(iter(TrajectorySegments(image_dataset, "train", task, batch_size=3, segment_len=L)))
         assert batch["image"].shape[2:] == (40, 80, 3) and batch["image"].shape[1] % L == 0
         assert all(s["image"].shape[1] == L for s in segments(batch))
         if task == "D":

@@ -29,7 +29,7 @@ def _episode_lookup(root, split, task):
 def test_segments_shapes_order_masks(sim_dataset, task, L):
     if task == "D":
         with pytest.raises(DanError, match="no images"):
-            TrajectorySegments(sim_dataset, "train", task)
+            TrajectorySegments(sim_dataset, "train", task, segment_len=4)
         return
     ds = TrajectorySegments(sim_dataset, "train", task, batch_size=4, segment_len=L, seed=1)
     truth = _episode_lookup(sim_dataset, "train", task)
@@ -57,7 +57,7 @@ def test_segments_shapes_order_masks(sim_dataset, task, L):
 
 
 def test_segments_with_dataloader_workers(sim_dataset):
-    ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=2)
+    ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=2, segment_len=4)
     keys = []
     for batch in DataLoader(ds, batch_size=None, num_workers=2):
         keys += list(zip(batch["env"].tolist(), batch["traj"].tolist()))
@@ -65,7 +65,7 @@ def test_segments_with_dataloader_workers(sim_dataset):
 
 
 def test_epochs_reshuffle(sim_dataset):
-    ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=6, seed=0)
+    ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=6, seed=0, segment_len=4)
     order = lambda: [tuple(b["env"].tolist()) + tuple(b["traj"].tolist()) for b in ds]  # noqa: E731
     first = order()
     assert first == order()
@@ -95,9 +95,9 @@ def test_independent_tuples_are_consistent_with_the_model(sim_dataset, kind):
 
 def test_loaders_refuse_bad_input_and_damage(sim_dataset):
     with pytest.raises(DanError, match="unknown task"):
-        TrajectorySegments(sim_dataset, "train", "E")
+        TrajectorySegments(sim_dataset, "train", "E", segment_len=4)
     with pytest.raises(DanError, match="unknown split"):
-        TrajectorySegments(sim_dataset, "nope", "B")
+        TrajectorySegments(sim_dataset, "nope", "B", segment_len=4)
     with pytest.raises(DanError, match="unknown tuple kind"):
         IndependentTuples(sim_dataset, "Q")
     with pytest.raises(DanError, match="no images"):
@@ -108,7 +108,7 @@ def test_loaders_refuse_bad_input_and_damage(sim_dataset):
     raw[-5] ^= 0x40
     victim.write_bytes(bytes(raw))
     with pytest.raises(DanError, match="corrupted"):
-        list(TrajectorySegments(sim_dataset, "train", "B", batch_size=2))
+        list(TrajectorySegments(sim_dataset, "train", "B", batch_size=2, segment_len=4))
 
 
 def test_independent_tuples_cover_every_step_once(sim_dataset):
@@ -138,7 +138,7 @@ def test_length_bucketing_pads_less_and_keeps_every_trajectory(sim_dataset):
 def test_envs_limits_both_loaders_to_the_first_environments(sim_dataset):
     # sim_dataset: 3 train envs in shards of 2, so envs=1 drops a shard and envs=3 keeps all.
     for n in (1, 2, 3):
-        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=3, envs=n)
+        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=3, envs=n, segment_len=4)
         keys = [k for b in ds for k in zip(b["env"].tolist(), b["traj"].tolist())]
         assert sorted(keys) == sorted(k for k in _episode_lookup(sim_dataset, "train", "B") if k[0] < n)
         assert len(ds.rows) == len(keys)
@@ -149,19 +149,19 @@ def test_envs_limits_both_loaders_to_the_first_environments(sim_dataset):
         got = sum(len(b["state"]) for b in IndependentTuples(sim_dataset, "T", "train", batch_size=5, envs=n))
         assert got == ep["length"][rows & (ep["env"] < n)].sum()
     with pytest.raises(DanError, match="has 3 environments, asked for 4"):
-        TrajectorySegments(sim_dataset, "train", "B", envs=4)
+        TrajectorySegments(sim_dataset, "train", "B", envs=4, segment_len=4)
 
 
 def test_group_envs_batches_hold_whole_environments(sim_dataset):
     """group_envs: every trajectory once per pass, each environment's trajectories in one batch,
     environments in a seeded shuffled order (another epoch, another order)."""
     def passes(epoch):
-        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=2, seed=4, group_envs=True)
+        ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=2, seed=4, group_envs=True, segment_len=4)
         ds.set_epoch(epoch)
         return list(ds)
     batches = passes(0)
     seen = [(int(e), int(t)) for b in batches for e, t in zip(b["env"], b["traj"])]
-    plain = [(int(e), int(t)) for b in TrajectorySegments(sim_dataset, "train", "B", batch_size=2, seed=4)
+    plain = [(int(e), int(t)) for b in TrajectorySegments(sim_dataset, "train", "B", batch_size=2, seed=4, segment_len=4)
              for e, t in zip(b["env"], b["traj"])]
     assert sorted(seen) == sorted(plain) and len(set(seen)) == len(seen)
     per_env = {e: sum(1 for x, _ in seen if x == e) for e, _ in seen}
@@ -173,7 +173,7 @@ def test_group_envs_batches_hold_whole_environments(sim_dataset):
     order = lambda bs: [int(e) for b in bs for e in b["env"]]  # noqa: E731
     assert order(passes(0)) == order(batches) and order(passes(1)) != order(batches)
     with pytest.raises(DanError, match="exclusive"):
-        TrajectorySegments(sim_dataset, "train", "B", bucket=True, group_envs=True)
+        TrajectorySegments(sim_dataset, "train", "B", bucket=True, group_envs=True, segment_len=4)
 
 
 def test_without_images_each_shard_is_decoded_once_and_the_order_is_unchanged(sim_dataset, monkeypatch):
@@ -186,7 +186,7 @@ def test_without_images_each_shard_is_decoded_once_and_the_order_is_unchanged(si
 
     def passes(keep: bool):
         ds = TrajectorySegments(sim_dataset, "train", "B", batch_size=3, seed=2, group_envs=True,
-                                shards_in_memory=1)
+                                shards_in_memory=1, segment_len=4)
         ds.keep_decoded = keep
         out, counts = [], []
         for epoch in range(3):
@@ -199,10 +199,10 @@ def test_without_images_each_shard_is_decoded_once_and_the_order_is_unchanged(si
     kept, kept_reads = passes(True)
     plain, plain_reads = passes(False)
     assert kept == plain
-    assert len(TrajectorySegments(sim_dataset, "train", "B").shards) > 1, "the test needs several shards"
+    assert len(TrajectorySegments(sim_dataset, "train", "B", segment_len=4).shards) > 1, "the test needs several shards"
     assert kept_reads[0] > 0 and kept_reads[1:] == [0, 0]
     assert plain_reads[1] == plain_reads[0] > 0                   # one shard in memory: decoded each pass
-    assert TrajectorySegments(sim_dataset, "train", "B").keep_decoded
+    assert TrajectorySegments(sim_dataset, "train", "B", segment_len=4).keep_decoded
     # Bounded: beyond KEEP_DECODED_BYTES the oldest shards are evicted (the newest always stays).
     monkeypatch.setattr(loaders, "KEEP_DECODED_BYTES", 1)
     _, small_reads = passes(True)

@@ -185,7 +185,7 @@ def test_damaged_dataset_is_one_line_for_every_command(sim_dataset, tmp_path, da
         assert code == 2, (cmd, err[-2000:])
         assert needle in one_error_line(err), cmd
         assert not out.exists() and not list(tmp_path.glob("*.hdf5*")), "nothing written"
-    for make in (lambda: TrajectorySegments(sim_dataset, "train", "B", batch_size=4),
+    for make in (lambda: TrajectorySegments(sim_dataset, "train", "B", batch_size=4, segment_len=4),
                  lambda: IndependentTuples(sim_dataset, "T", batch_size=8)):
         with pytest.raises(DanError):
             for _ in make():

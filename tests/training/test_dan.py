@@ -43,7 +43,7 @@ def spec_of(aid: str):
 def _batches(root, size):
     out = {}
     for task in "ABCD":
-        b = next(iter(TrajectorySegments(root, "train", task, batch_size=size, shuffle=False)))
+        b = next(iter(TrajectorySegments(root, "train", task, batch_size=size, shuffle=False, segment_len=4)))
         out[task] = (b, list(segments(b)))
     return out
 

@@ -102,7 +102,7 @@ def test_dropping_ended_trajectories_changes_neither_loss_nor_gradient(toy_noimg
     net = build(arch, seed=0)
     stage = net.spec.curriculum[-1]
     params = stage_parameters(net, stage)
-    ds = TrajectorySegments(toy_noimg_dataset, "train", net.spec.task, batch_size=12, seed=3)
+    ds = TrajectorySegments(toy_noimg_dataset, "train", net.spec.task, batch_size=12, seed=3, segment_len=4)
     batch = next(iter(ds))
     assert len(set(batch["length"].tolist())) > 2, "the test needs trajectories of different lengths"
     ref, n_ref = _full_rows_loss(net, batch, stage, net.spec.task)
@@ -123,7 +123,7 @@ def test_validation_with_ended_rows_dropped_equals_whole_rollouts(toy_noimg_data
     from dan.training.policy import EpisodeContext, observations, shift_actions
     net = build("B4", seed=0)
     stage = net.spec.curriculum[-1]
-    batches = list(TrajectorySegments(toy_noimg_dataset, "val", "B", batch_size=7, shuffle=False))
+    batches = list(TrajectorySegments(toy_noimg_dataset, "val", "B", batch_size=7, shuffle=False, segment_len=4))
     tot = steps = 0
     with torch.no_grad():
         for b in batches:
@@ -265,7 +265,7 @@ def test_the_fused_whole_batch_path_gives_the_segment_loop_s_loss_gradients_and_
         pytest.skip(f"native kernels unavailable: {native.reason()}")
     batch = next(iter(TrajectorySegments(toy_noimg_dataset, "train", "B", batch_size=15, segment_len=4, seed=5,
                                          group_envs=True)))
-    val = list(TrajectorySegments(toy_noimg_dataset, "val", "B", batch_size=7, shuffle=False))
+    val = list(TrajectorySegments(toy_noimg_dataset, "val", "B", batch_size=7, shuffle=False, segment_len=4))
     calls = []
     real = DAN.trajectory_values
     monkeypatch.setattr(DAN, "trajectory_values", lambda *a, **k: calls.append(1) or real(*a, **k))
@@ -328,7 +328,7 @@ def test_stage_certain_imitates_the_fully_observed_expert_from_the_same_starts(t
 
     stage1 = by_key(stage_data(cfg, d, spec.task, certain, "train"))
     stage2 = by_key(stage_data(cfg, d, spec.task, subsets, "train"))
-    fully = by_key(TrajectorySegments(toy_noimg_dataset, "train", "A", batch_size=10, shuffle=False))
+    fully = by_key(TrajectorySegments(toy_noimg_dataset, "train", "A", batch_size=10, shuffle=False, segment_len=4))
     assert stage1.keys() == stage2.keys() == fully.keys() and len(stage1) >= 10
     differ = 0
     for key, (s, a, bits, map_) in stage1.items():

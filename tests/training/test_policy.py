@@ -47,7 +47,7 @@ def _obs(task: str, sim: NavBatch, s: np.ndarray) -> torch.Tensor:
 
 @pytest.mark.parametrize("task", ["A", "B", "D"])
 def test_expert_policy_replays_the_stored_trajectories_in_closed_loop(toy_dataset, task):
-    batch = next(iter(TrajectorySegments(toy_dataset, "train", task, batch_size=4, shuffle=False)))
+    batch = next(iter(TrajectorySegments(toy_dataset, "train", task, batch_size=4, shuffle=False, segment_len=4)))
     eps = _episodes(batch)
     ctx = replace(EpisodeContext.from_batch(batch, task), episodes=eps)
     policy = ExpertPolicy(task)
@@ -67,7 +67,7 @@ def test_expert_policy_replays_the_stored_trajectories_in_closed_loop(toy_datase
 
 
 def test_expert_needs_its_episodes_and_refuses_a_foreign_path(toy_dataset):
-    batch = next(iter(TrajectorySegments(toy_dataset, "train", "B", batch_size=2, shuffle=False)))
+    batch = next(iter(TrajectorySegments(toy_dataset, "train", "B", batch_size=2, shuffle=False, segment_len=4)))
     ctx = EpisodeContext.from_batch(batch, "B")
     with pytest.raises(DanError, match="clairvoyant"):
         ExpertPolicy("B").reset(ctx)
@@ -79,7 +79,7 @@ def test_expert_needs_its_episodes_and_refuses_a_foreign_path(toy_dataset):
 
 
 def test_stay_and_random(toy_dataset):
-    batch = next(iter(TrajectorySegments(toy_dataset, "train", "B", batch_size=4, shuffle=False)))
+    batch = next(iter(TrajectorySegments(toy_dataset, "train", "B", batch_size=4, shuffle=False, segment_len=4)))
     ctx = EpisodeContext.from_batch(batch, "B")
     obs, prev = observations(batch, "B")[:, :6], shift_actions(batch["action"])[:, :6]
     stay = StayPolicy()
