@@ -261,10 +261,6 @@ MUTATIONS: list[Mutation] = [
       "        if (self.rd.path / LAST).is_file():\n            ck = load_checkpoint", "        if True:\n            ck = load_checkpoint",
       "C1 (B1's models behind the shared CNN, nothing of its own to train) is still a whole run: last.pt, best.pt, metrics.csv",
       ("tests/training/test_reuse.py::test_c1_is_b1s_models_behind_the_shared_cnn_and_a_whole_resumable_run",)),
-    M("training", "phase-less-resume-needs-checkpoint", "dan/training/runner.py",
-      "checkpoint_required=search is None and bool(phases)", "checkpoint_required=search is None",
-      "a C1 run killed before it completed resumes with --resume",
-      ("tests/training/test_reuse.py::test_c1_is_b1s_models_behind_the_shared_cnn_and_a_whole_resumable_run",)),
     M("training", "reuse-p-any-planner", "dan/training/reuse.py", '"P": ("planner", ("planner", "transition"))',
       '"P": ("planner", ())',
       "C1 reuses only a B1 run whose planner is C1's (the SARSOP solver on heterogeneous kernels)",
@@ -542,6 +538,22 @@ MUTATIONS: list[Mutation] = [
     M("untrusted", "pomdp-dense-reward-table-uncounted", "dan/expert/pomdp_io.py", "    if expanded > work_left:\n",
       "    if False:\n", "reward lines that fill the dense (A, S, S, O) table are bounded before allocation",
       ("tests/expert/test_pomdp_io.py::test_reward_lines_over_s_prime_and_o_are_counted_as_the_dense_table_they_fill",)),
+
+    # --- layout: the imports of dan go one way, in no circle (tests/test_layering.py) ---------------
+    M("layout", "loop-imports-a-phase", "dan/training/loop.py", "from dan.training.schedule import EarlyStopping\n",
+      "from dan.training.schedule import EarlyStopping\nfrom dan.training import e2e  # noqa: F401\n",
+      "the shared training loop imports no phase (no circle in dan/)",
+      ("tests/test_layering.py::test_the_modules_of_dan_import_each_other_in_no_circle",
+       "tests/test_layering.py::test_the_never_rules_hold")),
+    M("layout", "eval-reads-the-dataset", "dan/eval/runs.py", "from dan.sim import task_spec\n",
+      "from dan.sim import task_spec\nfrom dan.datasets.schema import render_settings  # noqa: F401\n",
+      "eval needs no dataset: a run's config.json holds what eval reads",
+      ("tests/test_layering.py::test_the_never_rules_hold",)),
+    M("layout", "private-name-across-modules", "dan/training/e2e.py",
+      "from dan.training.policy import EpisodeContext, observations, shift_actions",
+      "from dan.training.policy import EpisodeContext, _lift, observations, shift_actions",
+      "no module takes another's private name",
+      ("tests/test_layering.py::test_no_private_name_is_imported_from_another_module",)),
 ]
 AREAS = tuple(dict.fromkeys(m.area for m in MUTATIONS))
 

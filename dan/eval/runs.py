@@ -32,37 +32,31 @@ class RunInfo:
         return self.spec.task
 
     @property
-    def render(self):
-        """The camera and scene options the run's dataset was rendered with
-        (``dan.datasets.schema.RenderSettings``): eval renders and sizes the vision input with them."""
+    def render(self) -> tuple[CameraSpec, SceneOptions]:
+        """The camera and scene options the run's dataset was rendered with: eval renders and
+        sizes the vision input with them."""
         return run_render_settings(self.record)
 
     @property
     def camera(self) -> CameraSpec:
-        return self.render.camera
+        return self.render[0]
 
     @property
     def scene(self) -> SceneOptions:
-        return self.render.scene
+        return self.render[1]
 
 
-def run_render_settings(record: dict):
-    """From config.json's ``camera``/``scene`` (written by train); for a run that predates them,
-    from its dataset's manifest when it is still there; else the default camera (all datasets
-    before schema v1.1 used it)."""
-    from dan.datasets.schema import RenderSettings, render_settings
-    if isinstance(record.get("camera"), dict):
-        return render_settings({"camera": record["camera"], "scene": record.get("scene")})
-    data = record.get("data")
-    path = data.get("path") if isinstance(data, dict) else None
-    if isinstance(path, str) and path:
-        try:
-            info = read_json(Path(path) / "meta" / "info.json", "dataset manifest")
-        except DanError:
-            info = None
-        if isinstance(info, dict):
-            return render_settings(info)
-    return RenderSettings(CameraSpec(), SceneOptions(), recorded=False)
+def run_render_settings(record: dict) -> tuple[CameraSpec, SceneOptions]:
+    """From config.json's ``camera``/``scene`` (train copies them from its dataset's manifest);
+    a run that predates them has the default camera (all datasets before schema v1.1 used it).
+    Eval reads the run alone, never a dataset."""
+    cam, scene = record.get("camera"), record.get("scene")
+    if not isinstance(cam, dict):
+        return CameraSpec(), SceneOptions()
+    try:
+        return CameraSpec(**cam), SceneOptions(**(scene or {}))
+    except TypeError as e:
+        raise DanError(f"config.json has a malformed camera or scene entry ({e})") from None
 
 
 def open_run(path: str | Path, task: str | None = None) -> RunInfo:
@@ -93,7 +87,7 @@ def open_run(path: str | Path, task: str | None = None) -> RunInfo:
     except DanError as e:
         raise DanError(f"{damaged} (its architecture: {e})") from None
     try:
-        run_render_settings(record).camera.validate()    # sizes the vision input: bounded before building
+        run_render_settings(record)[0].validate()    # sizes the vision input: bounded before building
     except (DanError, TypeError, AttributeError, ValueError, KeyError, OverflowError):
         raise DanError(f"{p}/{CONFIG} (or its dataset's manifest) has a malformed camera entry; retrain or pick "
                        f"another run") from None

@@ -34,7 +34,7 @@ from dan.training.archs import ArchSpec, get_arch
 from dan.training.models import (HeterogeneousTransition, HomogeneousTransition, LSTMController, ObservationModel,
                                  RewardModel, UnstructuredNet, VisionCNN)
 from dan.training.models._grid import goal_channel
-from dan.training.policy import EpisodeContext, _Stepwise, bit_heads
+from dan.training.policy import EpisodeContext, Stepwise, bit_heads
 
 FEATURES = 16   # CNN-f / f-HF / f-LSTM feature size
 PER_ROW_FEATURES = ("unstructured",)  # DANState.features kept per row; the others are per distinct map
@@ -90,7 +90,7 @@ class _Percept:
     flat: Tensor | None = None   # the unstructured baseline's observation input
 
 
-class DAN(_Stepwise, nn.Module):
+class DAN(Stepwise, nn.Module):
     """A composed network; build it with :func:`build`."""
 
     def __init__(self, spec: ArchSpec, models: dict[str, nn.Module], parts: dict[str, frozenset[str]]):
@@ -354,7 +354,7 @@ class DAN(_Stepwise, nn.Module):
     def rollout(self, state: DANState, obs_seq: Tensor, prev_actions: Tensor) -> tuple[Tensor, DANState]:
         """Action values (B, L, 4) over a segment; equals L calls of :meth:`step`."""
         if self.spec.planner in ("vi_repl", "sarsop"):               # their planner state changes as they act
-            return _Stepwise.rollout(self, state, obs_seq, prev_actions)
+            return Stepwise.rollout(self, state, obs_seq, prev_actions)
         prev_actions = prev_actions.to(self.device).long()
         if bool((prev_actions[:, 1:] < 0).any()):
             raise DanError("prev_actions may be -1 (no action yet) only at the first step of a segment")

@@ -100,7 +100,7 @@ class Policy(Protocol):
     def rollout(self, state: PolicyState, obs_seq: Observation, prev_actions: Tensor) -> tuple[Tensor, PolicyState]: ...
 
 
-class _Stepwise:
+class Stepwise:
     """rollout as repeated step, for policies with nothing to batch over time."""
 
     def rollout(self, state, obs_seq: Tensor, prev_actions: Tensor):
@@ -119,7 +119,7 @@ class TrivialState:
     keys: tuple[tuple[int, int], ...] = ()   # (env id, episode id) per row (RandomPolicy)
 
 
-class StayPolicy(_Stepwise):
+class StayPolicy(Stepwise):
     """Always stay: action values one-hot at STAY."""
 
     def reset(self, ctx: EpisodeContext) -> TrivialState:
@@ -131,7 +131,7 @@ class StayPolicy(_Stepwise):
         return v, replace(state, t=state.t + 1)
 
 
-class RandomPolicy(_Stepwise):
+class RandomPolicy(Stepwise):
     """Uniformly random actions. Row i's values at step t are a pure function of (seed, env id,
     episode id, t), so an episode's actions do not depend on which batch it runs in (rows without
     ids use their row index) and a policy state replays exactly."""
@@ -170,7 +170,7 @@ def _lift(values: np.ndarray, action: int) -> np.ndarray:
     return v
 
 
-class ExpertPolicy(_Stepwise):
+class ExpertPolicy(Stepwise):
     """The dataset's clairvoyant expert behind the policy interface.
 
     Task A: the exact MDP's Q at the observed state (its greedy action on top). Tasks B-D: the

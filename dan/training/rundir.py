@@ -82,7 +82,7 @@ class RunDir:
     Nothing is written until :meth:`start`.
     """
 
-    def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool, checkpoint_required: bool = True):
+    def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool):
         self.path = Path(path)
         self.identity = json.loads(json.dumps(identity))
         self.resume = resume
@@ -102,8 +102,7 @@ class RunDir:
                                f"resume with the same arguments or choose another --out")
             # No checkpoint (stopped in set-up or in its first epoch): nothing trained is kept, so
             # the run starts again from the beginning in the same directory (the trainer sees no
-            # last.pt). checkpoint_required is kept for callers; the unstructured search resumes
-            # from its points' own checkpoints either way.
+            # last.pt); the unstructured search resumes from its points' own checkpoints.
         elif existing:
             if cfg_file.is_file():
                 saved = self._read_config(cfg_file)

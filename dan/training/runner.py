@@ -103,9 +103,9 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None, dist: 
         identity["search"] = search
     phases = ([name for name, _ in alone] + ([ctrl_phase] if ctrl_phase else [])
               + ([st.name for st in spec.curriculum] if spec.joint else []))
-    # refuses a foreign --out before anything is written; a run with no phase (C1) checkpoints only
-    # when complete, so its --resume needs none
-    rd = RunDir(d.out, identity, resume=cfg.resume, checkpoint_required=search is None and bool(phases))
+    # refuses a foreign --out before anything is written; a run with no checkpoint yet (C1 has no
+    # phase: it checkpoints only when complete) starts again under --resume
+    rd = RunDir(d.out, identity, resume=cfg.resume)
     dist.barrier()  # every rank has checked --out before rank 0 writes into it
 
     splits = reader.info["splits"]

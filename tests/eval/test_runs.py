@@ -83,15 +83,13 @@ def test_a_run_evaluates_with_its_datasets_camera(small_camera_run, tmp_path):
     assert cv2.imread(str(tmp_path / "ev" / "videos" / "env000_ep0.png")) is not None
 
 
-def test_a_run_without_a_recorded_camera_takes_its_datasets(small_camera_run, tmp_path):
-    """Runs written before train recorded the camera read it from their dataset's manifest."""
+def test_a_run_without_a_recorded_camera_takes_the_default_and_reads_no_dataset(small_camera_run, tmp_path):
+    """Runs written before train recorded the camera have the default one (all datasets before
+    schema v1.1 used it): eval reads the run alone, never its dataset's manifest."""
     from dan.render.settings import CameraSpec
     old = tmp_path / "old"
     shutil.copytree(small_camera_run, old)
     rec = json.loads((old / "config.json").read_text())
     rec.pop("camera"), rec.pop("scene")
-    (old / "config.json").write_text(json.dumps(rec))
-    assert open_run(old).camera == CameraSpec(**SMALL_CAMERA)
-    rec["data"]["path"] = str(tmp_path / "gone")
     (old / "config.json").write_text(json.dumps(rec))
     assert open_run(old).camera == CameraSpec()
