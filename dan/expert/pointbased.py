@@ -575,12 +575,6 @@ class PointBasedSolver:
             qu[a] = nd.Rb[a] + self.g * float(nd.kP[sl] @ self.nU.a[nd.kids[sl]])
             fresh[a] = True
 
-    def q_values(self, nd: _Node) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper Q(b, a) from the successors' cached bounds (refresh them first)."""
-        wl = np.bincount(nd.ka, weights=nd.kP * self.nL.a[nd.kids], minlength=self.A)
-        wu = np.bincount(nd.ka, weights=nd.kP * self.nU.a[nd.kids], minlength=self.A)
-        return nd.Rb + self.g * wl, nd.Rb + self.g * wu
-
     def backup(self, nid: int, upper: bool = True) -> None:
         """HSVI2 backup of both bounds at a node (expanding it if needed); the lower one only
         with ``upper=False``."""

@@ -113,9 +113,3 @@ def gl_context() -> tuple[str, Any]:
     need = " or ".join(f"{PACKAGES[n]} (for {n})" for n in backend_order())
     raise DanError(f"no off-screen OpenGL backend works ({'; '.join(errors)}); "
                    f"install the Debian packages {need}, or set MUJOCO_GL")
-
-
-def gl_backend() -> str | None:
-    """The backend of this process's context, or None before the first render."""
-    return _CONTEXT.get("backend")
-

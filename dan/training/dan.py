@@ -439,8 +439,15 @@ def build(spec: ArchSpec | str, seed: int | None = None, camera: CameraSpec | No
     spec = get_arch(spec) if isinstance(spec, str) else spec
     if not isinstance(spec, ArchSpec):
         raise DanError(f"expected an ArchSpec or a row id, got {type(spec).__name__}")
-    if seed is not None:
+    if seed is None:
+        return _assemble(spec, camera)
+    with torch.random.fork_rng(devices=[]):  # the weights' own stream: the caller's random state is untouched
         torch.manual_seed(seed)
+        return _assemble(spec, camera)
+
+
+def _assemble(spec: ArchSpec, camera: CameraSpec | None) -> DAN:
+    """The models of ``spec`` initialised from the current torch random state, composed."""
     heads = bit_heads(spec.task)
     models: dict[str, nn.Module] = {}
     parts: dict[str, frozenset[str]] = {}

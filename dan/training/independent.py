@@ -215,8 +215,10 @@ def pretrained_vision(cfg, net, device: torch.device, fingerprint: str, log=prin
     heads = net.models["vision"].heads
     task = net.spec.task  # its images and bit variants; rows of one task share the head set
     path = vision_dir(cfg, heads, fingerprint)
-    torch.manual_seed(cfg.seed)
-    cnn = VisionCNN(heads, out=3, image_shape=net.models["vision"].image_shape).to(device)
+    with torch.random.fork_rng(devices=[]):  # its initial weights from the run's seed, the caller's state untouched
+        torch.manual_seed(cfg.seed)
+        cnn = VisionCNN(heads, out=3, image_shape=net.models["vision"].image_shape)
+    cnn = cnn.to(device)
     holder = nn.Module()
     holder.models = nn.ModuleDict({"vision": cnn})
     arch = f"vision-{'-'.join(heads)}"

@@ -305,3 +305,15 @@ def test_pretrained_vision_loads_whole_or_trunk_only():
     assert torch.equal(d11.models["vision"].fc["all"].weight, fc_before)
     with pytest.raises(DanError, match="heads"):
         build("C5").load_pretrained_vision(cnn)
+
+
+def test_build_seeds_its_own_weights_and_leaves_the_callers_random_state():
+    """``build(spec, seed)`` draws the initial weights from its own stream: the same weights for
+    the same seed, and the global torch random state as the caller left it."""
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a = build("B4", seed=5)
+    assert torch.equal(torch.get_rng_state(), before)
+    b = build("B4", seed=5)
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
