@@ -226,7 +226,7 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     d = cfg.to_json()
     # reuse: where a reused run lives is bookkeeping; what it holds enters the identity as its
     # fingerprint. search_*: the unstructured search's scale enters as the identity's "search"
-    # (train.prepare); other rows ignore these fields, and runs started before they existed resume.
+    # (runner.prepare); other rows ignore these fields, and runs started before they existed resume.
     for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "wandb", "reuse", "search_epochs",
               "search_envs", "search_grid", "ddp"):
         d.pop(k, None)

@@ -13,7 +13,7 @@ detached. The loss is the NLL of the expert action under a softmax over the acti
 every real step, ×``unexpected_weight`` on Task D's unexpected-obstacle steps, normalised by
 the number of real steps. RMSProp (decay 0.9), global gradient-norm clipping.
 
-Two update schedules (``update``):
+Two update schedules (``update``, each a function of :mod:`dan.training.loop`):
 - ``segment`` (the paper's): one optimizer step per segment; after it the parameter-dependent
   caches (Q, kernels, Z map features) are recomputed from the new parameters (``net.refresh``)
   while belief and LSTM state carry on detached;

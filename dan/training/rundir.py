@@ -49,7 +49,7 @@ MAX_METRICS_BYTES = 256 << 20     # ~100 bytes a row: millions of epochs
 RUN_FORMAT = "danctl-run"
 
 # metrics.csv columns; losses of models that a row does not train are left empty. train/skipped:
-# e2e updates skipped in the epoch for a non-finite gradient (dan.training.e2e.update_step).
+# e2e updates skipped in the epoch for a non-finite gradient (dan.training.loop.update_step).
 METRIC_COLUMNS = ("stage", "epoch", "step", "train/loss", "val/loss", "train/acc", "val/acc", "lr", "event",
                   "epoch_s", "wall_s", "cpu_s", "train/skipped")
 
