@@ -394,6 +394,12 @@ MUTATIONS: list[Mutation] = [
       "        if (cnt != pnsup[j]) continue;\n", "        (void)cnt;\n",
       "the C sawtooth kernel gives the numpy bound (a point whose support leaves the belief's states is skipped)",
       ("tests/expert/test_pointbased.py::test_the_native_sawtooth_is_the_numpy_sawtooth",)),
+    M("solver", "solver-options-ignore-named-fields", "dan/expert/pointbased.py",
+      "o = dataclasses.replace(options or SolverOptions(), **fields)",
+      "o = options if options is not None else SolverOptions(**fields)",
+      "a solver setting given by name wins over the SolverOptions given whole",
+      ("tests/expert/test_pointbased.py::test_solver_options_given_whole_or_by_name_are_the_same_solve",)),
+
     # --- scaling: scaling out (danctl gen --executor ray, torchrun train) ---------------------------
     M("scaling", "ray-no-retry", "dan/datasets/ray_exec.py", "MAX_RETRIES = 3 ", "MAX_RETRIES = 0 ",
       "a Ray worker killed mid-shard is retried and the result is still identical",

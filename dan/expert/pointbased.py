@@ -58,6 +58,7 @@ BLAS may use several threads, so compare single-threaded (OMP/OPENBLAS/MKL_NUM_T
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Literal
@@ -824,13 +825,30 @@ class PointBasedSolver:
         return self.alphas.v[keep].copy(), self.alpha_act.v[keep].copy()
 
 
+@dataclass(frozen=True)
+class SolverOptions:
+    """How :func:`solve_pomdp` spends its budget (each field as its docstring describes)."""
+
+    time_limit: float = 10.0                     # seconds of ``clock`` for the whole call
+    epsilon: float = 1e-3                        # stop at this gap at b0
+    max_depth: int = 40                          # (ours) cap on a trial's depth
+    clock: Literal["wall", "cpu"] = "wall"
+    max_trials: int | None = None                # a budget independent of machine speed
+    sweep_every: int = 25                        # a PBVI sweep every this many trials
+    zeta: float = 0.9                            # each trial's aimed gap shrink
+    trial_horizon: int = 30
+    max_nodes: int = 300_000                     # the belief tree's size cap (memory)
+    setup_share: float = 0.5                     # share of the time limit the initial bounds may take
+    sweep_seconds: float = 0.5                   # under a time limit, a sweep at least this often
+    graph: bool | None = None                    # policy-graph rounds; None: where 1 / (1 - γ) > 200
+    graph_iterations: int = 50
+    native: bool = True                          # the C sawtooth kernel where it loads
+    deep_every: int = 32                         # every this many trials aims deeper (0: never)
+    deep_zeta: float = 0.5
+
+
 def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: np.ndarray,
-                time_limit: float = 10.0, epsilon: float = 1e-3, max_depth: int = 40,
-                sweeps: int = 3, sweep_points: int = 400, *, clock: Literal["wall", "cpu"] = "wall",
-                max_trials: int | None = None, sweep_every: int = 25, zeta: float = 0.9, trial_horizon: int = 30,
-                max_nodes: int = 300_000, setup_share: float = 0.5,
-                sweep_seconds: float = 0.5, graph: bool | None = None, graph_iterations: int = 50,
-                native: bool = True, deep_every: int = 32, deep_zeta: float = 0.5) -> PomdpSolution:
+                options: SolverOptions | None = None, **fields) -> PomdpSolution:
     """Point-based solve of a finite POMDP (belief tree, HSVI2 trials and backups, PBVI sweeps,
     sawtooth/FIB upper bound; see the module doc). T (A, S, S) = P(s'|s,a); Z (A, S, O) = P(o|s',a), or (S, O)
     shared by all actions; R (S, A); b0 (S,). Stops at gap <= ``epsilon`` at b0, after
@@ -844,8 +862,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     The time limit bounds the whole call, checks and setup included: the initial bounds
     (blind-policy α-vectors, the MDP and FIB upper bounds) stop after ``setup_share`` of it
     with what they have (valid, looser bounds; ``solution.setup`` says how far they got), and a
-    trial or sweep in progress at the limit finishes its current backup only. ``sweeps`` and
-    ``sweep_points`` are accepted for compatibility with earlier callers and no longer used.
+    trial or sweep in progress at the limit finishes its current backup only.
     Each trial aims to shrink the gap at b0 by a factor ζ = max(``zeta``, γ^``trial_horizon``).
     ``graph`` turns the policy-graph rounds on (each after a sweep; ``graph_iterations`` value
     iterations per evaluation under ``max_trials``, else the time the trials took); by default
@@ -857,7 +874,20 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     to 0.843, and costs network's upper bound ~1 at 1 s (benchmarks/README.md).
     ``max_depth`` (40; ours) caps a trial: at γ = 0.99 trials ran ~50-90 steps deep on MIT and
     Pentagon, expanding ~100 successors a step, and the sweeps carry values back over the tree
-    anyway (10 s of CPU: MIT 0.847, Pentagon 0.747 with the cap, 0.811, 0.669 without)."""
+    anyway (10 s of CPU: MIT 0.847, Pentagon 0.747 with the cap, 0.811, 0.669 without).
+
+    The settings are a :class:`SolverOptions` (``options``), each field also accepted by name
+    (``time_limit=5.0``), a name given winning over ``options``."""
+    try:
+        o = dataclasses.replace(options or SolverOptions(), **fields)
+    except TypeError:
+        unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(SolverOptions)})
+        raise DanError(f"unknown solver option(s) {', '.join(unknown)}") from None
+    time_limit, epsilon, max_depth, clock, max_trials = o.time_limit, o.epsilon, o.max_depth, o.clock, o.max_trials
+    sweep_every, zeta, trial_horizon, max_nodes, setup_share = (o.sweep_every, o.zeta, o.trial_horizon, o.max_nodes,
+                                                                o.setup_share)
+    sweep_seconds, graph, graph_iterations, native = o.sweep_seconds, o.graph, o.graph_iterations, o.native
+    deep_every, deep_zeta = o.deep_every, o.deep_zeta
     w0, c0 = time.perf_counter(), time.process_time()
     now = (lambda: time.perf_counter() - w0) if clock == "wall" else (lambda: time.process_time() - c0)
     if clock not in ("wall", "cpu"):

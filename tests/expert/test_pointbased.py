@@ -493,3 +493,20 @@ def test_every_32nd_trial_aims_deeper():
     # Measured: [1.6611, 2.5413] in 729 backups; [1.6259, 2.5558] in 726 with
     # deep_every=0 (every trial at ζ = 0.9).
     assert sol.upper_bound <= 2.548 and sol.lower_bound >= 1.64, (sol.lower_bound, sol.upper_bound)
+
+
+def test_solver_options_given_whole_or_by_name_are_the_same_solve():
+    """``SolverOptions`` holds the solver's settings; a field given by name wins over it, and an
+    unknown name is one line."""
+    from dan.expert.pointbased import SolverOptions
+
+    m = read_pomdp(CLASSIC / "4x3.95.pomdp")
+    args = (m.T, m.Z, m.R, m.gamma, m.b0)
+    whole = solve_pomdp(*args, SolverOptions(time_limit=1e9, max_trials=12, clock="cpu"))
+    named = solve_pomdp(*args, time_limit=1e9, max_trials=12, clock="cpu")
+    wins = solve_pomdp(*args, SolverOptions(time_limit=1e9, max_trials=40, clock="cpu"), max_trials=12)
+    assert whole.trials == named.trials == wins.trials == 12
+    assert (whole.lower_bound, whole.upper_bound) == (named.lower_bound, named.upper_bound) \
+        == (wins.lower_bound, wins.upper_bound)
+    with pytest.raises(DanError, match="unknown solver option.*sweeps"):
+        solve_pomdp(*args, sweeps=3)
