@@ -53,7 +53,7 @@ def test_flags_show_no_value_placeholder(command):
 CONFIGS = {
     ("gen",): ("dan.datasets.config", "GenConfig", {"output": "out", "gap": "solver.epsilon", "solver": "solver.solver"},
                {"epsilon", "progress"}),   # --epsilon: --gap's hidden old name; --progress: no config field
-    ("train",): ("dan.training.config", "TrainConfig", {}, {"list_", "data"}),  # --data is required on the CLI
+    ("train",): ("dan.training.config", "TrainConfig", {}, {"list_", "data", "config"}),  # --data is required; --config FILE
     ("eval",): ("dan.eval.config", "EvalConfig", {}, {"progress"}),
     # the episode flags pick dan.sim.episode's arguments; SolverConfig holds the solver's
     ("expert", "solve"): ("dan.expert.trajectory", "SolverConfig", {"gap": "epsilon"},
