@@ -43,9 +43,9 @@ def test_every_field_is_documented():
     ({"arch": "B4", "envs": 0}, "--envs"),
     ({"arch": "B4", "workers": -2}, "--workers"),
     ({"arch": "B4", "lr": -1.0}, "--lr"),
-    ({"arch": "B4", "decay": 1.5}, "--decay"),
+    ({"arch": "B4", "decay": 1.5}, r"decay \(--config FILE\)"),   # no flag: a field of --config FILE
     ({"arch": "B4", "update": "epoch"}, "unknown update"),
-    ({"arch": "B4", "clip_norm": 0}, "--clip-norm"),
+    ({"arch": "B4", "clip_norm": 0}, r"clip_norm \(--config FILE\)"),
 ])
 def test_validate_refuses_bad_values(kw, msg):
     with pytest.raises(DanError, match=msg) as e:
