@@ -194,7 +194,7 @@ def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_trai
 
     def run(reference: bool, dtype: torch.dtype = torch.float32):
         torch.manual_seed(0)
-        net = build(spec, seed=0)
+        net = build(spec)                          # its weights, then the perturbation, from one stream
         with torch.no_grad():                      # away from the uniform start: distinct actions, peaked kernels
             for p in net.parameters():
                 p.add_(0.3 * torch.randn_like(p))
@@ -272,7 +272,7 @@ def test_the_fused_whole_batch_path_gives_the_segment_loop_s_loss_gradients_and_
 
     def run(fused: bool, stage_index: int):
         torch.manual_seed(0)
-        net = build("B4", seed=0)
+        net = build("B4")                          # its weights, then the perturbation, from one stream
         with torch.no_grad():
             for p in net.parameters():
                 p.add_(0.3 * torch.randn_like(p))
