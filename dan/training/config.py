@@ -49,7 +49,7 @@ BPTT_UNSTRUCTURED = 8
 FLAGS = frozenset({
     "arch", "arch_file", "regime", "data", "out", "device", "seed", "envs", "val_envs", "max_epochs", "resume",
     "workers", "threads", "progress", "ddp", "batch_size", "lr", "bptt", "update", "group_envs", "epoch_batches",
-    "flush_denormal", "reuse", "search_epochs", "search_envs", "search_grid"})
+    "flush_denormal", "wandb", "reuse", "search_epochs", "search_envs", "search_grid"})
 MAX_CONFIG_BYTES = 1 << 20
 
 

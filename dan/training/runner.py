@@ -135,7 +135,7 @@ def execute(p: Prepared, started: bool = False) -> dict[str, Any]:
     """Run a prepared run: open its directory (unless ``started``), train every phase, mark it complete."""
     cfg, spec, net, rd, device, d, dist = p.cfg, p.spec, p.net, p.rd, p.device, p.d, p.dist
     if not started and dist.main:  # rank 0 alone writes the run directory (the others keep the same state)
-        rd.start(p.record)
+        rd.start(p.record, wandb=cfg.wandb)
     dist.barrier()
     rd.info(f"{'resume' if cfg.resume else 'start'} {spec.id} --regime {cfg.regime} on {cfg.data} ({device}"
             f"{f', {dist.world} DDP processes' if dist.world > 1 else ''})")
