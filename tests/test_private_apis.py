@@ -26,7 +26,7 @@ def test_typer_help_hook_applies_on_the_tested_versions_only(monkeypatch):
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (the ray extra)")
-def test_ray_address_resolution_matches_without_the_private_helper(monkeypatch):
+def test_ray_address_resolution_matches_without_the_private_resolver(monkeypatch):
     import ray
 
     from dan.datasets import ray_exec

@@ -253,6 +253,18 @@ def test_the_likelihood_floor_keeps_a_surprised_filter_finite_in_float32():
     assert bool(torch.isfinite(g).all()) and g.abs().sum() > 0
 
 
+def _unblocked_moves(p) -> list[tuple[int, int, int, int]]:
+    """(a, θ, y, x) of every action from every free, non-goal state where no move is blocked."""
+    import numpy as np
+
+    out = []
+    for s in np.flatnonzero(p.valid & ~p.is_goal):
+        if not p.collision[s].any():
+            t, y, x = np.unravel_index(s, (4, p.n, p.n))
+            out += [(a, t, y, x) for a in range(4)]
+    return out
+
+
 def test_the_motion_start_of_a_homogeneous_T_is_the_simulators_free_space_motion():
     """T(init="motion") puts 0.9 on the successor the simulator's move reaches wherever nothing
     blocks it (every heading and action, rotated into the world frame), the rest spread evenly."""
@@ -265,18 +277,13 @@ def test_the_motion_start_of_a_homogeneous_T_is_the_simulators_free_space_motion
     K = HomogeneousTransition(init="motion").kernels().detach().numpy()      # (A, 4, 4, 3, 3)
     p = NavPOMDP.from_world(episode("test500", 0, 0).world)
     true = true_kernels(p)                                                   # (A, 4, n, n, 4, 3, 3)
-    checked = 0
-    for s in np.flatnonzero(p.valid & ~p.is_goal):
-        if p.collision[s].any():
-            continue
-        t, y, x = np.unravel_index(s, (4, p.n, p.n))
-        for a in range(4):
-            want = true[a, t, y, x].reshape(-1)
-            got = K[a, t].reshape(-1)
-            assert got.argmax() == want.argmax() and got.max() == pytest.approx(0.9, abs=1e-6)
-            assert np.allclose(np.delete(got, got.argmax()), 0.1 / 35, atol=1e-7)
-            checked += 1
-    assert checked > 400
+    moves = _unblocked_moves(p)
+    for a, t, y, x in moves:
+        want = true[a, t, y, x].reshape(-1)
+        got = K[a, t].reshape(-1)
+        assert got.argmax() == want.argmax() and got.max() == pytest.approx(0.9, abs=1e-6)
+        assert np.allclose(np.delete(got, got.argmax()), 0.1 / 35, atol=1e-7)
+    assert len(moves) > 400
     assert HomogeneousTransition().kernels().detach().numpy() == pytest.approx(1 / 36)   # the uniform start
 
 
@@ -295,15 +302,10 @@ def test_the_motion_start_of_a_heterogeneous_T_is_the_free_space_motion_in_every
     K = HeterogeneousTransition(init="motion")(torch.as_tensor(p.occ_all, dtype=torch.float32)[None])
     K = K[0].detach().numpy()                                                # (A, 4, n, n, 4, 3, 3)
     true = true_kernels(p)
-    checked = 0
-    for s in np.flatnonzero(p.valid & ~p.is_goal):
-        if p.collision[s].any():
-            continue
-        t, y, x = np.unravel_index(s, (4, p.n, p.n))
-        for a in range(4):
-            got, want = K[a, t, y, x].reshape(-1), true[a, t, y, x].reshape(-1)
-            assert got.argmax() == want.argmax() and got.max() == pytest.approx(0.9, abs=0.06)
-            checked += 1
-    assert checked > 400
+    moves = _unblocked_moves(p)
+    for a, t, y, x in moves:
+        got, want = K[a, t, y, x].reshape(-1), true[a, t, y, x].reshape(-1)
+        assert got.argmax() == want.argmax() and got.max() == pytest.approx(0.9, abs=0.06)
+    assert len(moves) > 400
     uniform = HeterogeneousTransition()(torch.as_tensor(p.occ_all, dtype=torch.float32)[None])
     assert float(uniform.max()) < 0.1                                        # the default start
