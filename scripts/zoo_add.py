@@ -22,22 +22,15 @@ FILES = ("config.json", "best.pt", "metrics.csv")
 EVAL = ("episodes.csv", "summary.json")
 
 
-def _rel(path: str, under: str) -> str:
-    return f"{under}/{Path(path).name}" if path else path
-
-
-def _relative(node, roots: dict[str, str], exact: bool = False):
-    """Every absolute path in a JSON tree made relative: a dataset to data/<name>, the run to
-    runs/<name>, anything else (an arch file, a vision run) to its file name."""
+def _relative(node, paths: dict[str, str]):
+    """Every absolute path in a JSON tree made relative: those in ``paths`` to their given
+    replacement, anything else (an arch file, a vision run) to its file name."""
     if isinstance(node, dict):
-        return {k: _relative(v, roots, exact) for k, v in node.items()}
+        return {k: _relative(v, paths) for k, v in node.items()}
     if isinstance(node, list):
-        return [_relative(v, roots, exact) for v in node]
-    if exact:
-        return roots.get(node, node) if isinstance(node, str) else node
+        return [_relative(v, paths) for v in node]
     if isinstance(node, str) and node.startswith("/"):
-        under = roots.get(node)
-        return _rel(node, under) if under else Path(node).name
+        return paths.get(node, Path(node).name)
     return node
 
 
@@ -63,12 +56,12 @@ def main(argv: list[str] | None = None) -> int:
         (tmp / "eval_test500").mkdir()
         for f in EVAL:
             shutil.copyfile(a.run / "eval_test500" / f, tmp / "eval_test500" / f)
-        cfg = _relative(cfg, {cfg["config"]["data"]: "data", cfg["config"]["out"]: "runs"})
-        name = cfg.get("derived", {}).get("run_name")        # the default name, however it was spelled
-        if name:
-            cfg = _relative(cfg, {f"runs/{Path(cfg['config']['out']).name}": f"runs/{name}"}, exact=True)
+        # the run under its default name, however its directory was spelled
+        run = f"runs/{cfg.get('derived', {}).get('run_name') or Path(cfg['config']['out']).name}"
+        cfg = _relative(cfg, {cfg["config"]["data"]: f"data/{Path(cfg['config']['data']).name}",
+                              cfg["config"]["out"]: run})
         (tmp / "config.json").write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
-        summary["run"] = f"runs/{name}" if name else _rel(summary.get("run", ""), "runs")
+        summary["run"] = run
         (tmp / "eval_test500" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         if dest.exists():
             shutil.rmtree(dest)
