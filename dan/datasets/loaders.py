@@ -31,6 +31,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from dan.datasets.reader import DatasetReader
 from dan.errors import DanError
+from dan.sim.pomdp import step_all_actions
 from dan.sim.tasks import task_spec
 
 STEP_KEYS = ("state", "action", "reward", "collided", "next_state", "bits_all", "bits_walls", "action_values",
@@ -277,20 +278,28 @@ class IndependentTuples(_ShardStream):
     ``kind``: "vision" -> image, bits_all, bits_walls; "Z" -> state, bits, maps; "T" -> s, a,
     s', maps; "R" -> s, a, r, maps and goal. Maps are the env's ``occupied`` and ``walls``.
     ``task`` picks which trajectories supply the tuples (default B/C's; vision needs C or D).
+
+    ``all_actions`` (T and R): each tuple also carries the world's answer to every action at
+    its state, ``next_state_all`` and ``reward_all`` (B, A), from the env's true map
+    (``dan.sim.step_all_actions``). The expert never collides, so its own tuples never show a
+    blocked move.
     """
 
     def __init__(self, root: str | Path, kind: str, split: str = "train", task: str | None = None,
                  batch_size: int = 256, shuffle: bool = True, seed: int = 0, drop_last: bool = False,
-                 shards_in_memory: int = 2, verify: bool = True, envs: int | None = None):
+                 shards_in_memory: int = 2, verify: bool = True, envs: int | None = None,
+                 all_actions: bool = False):
         if kind not in TUPLE_KINDS:
             raise DanError(f"unknown tuple kind {kind!r}; choose one of {', '.join(TUPLE_KINDS)}")
+        if all_actions and kind not in ("T", "R"):
+            raise DanError(f"all_actions labels T and R tuples, not {kind!r} tuples")
         task = task or ("C" if kind == "vision" else "B")
         super().__init__(root, split, task, batch_size, shuffle, seed, shards_in_memory, verify, envs)
         if kind == "vision" and not self.spec.needs_images:
             raise DanError(f"task {task} stores no images; vision tuples come from task C or D")
         if kind == "vision" and not self.reader.has_images(self.kind):
             raise DanError(f"{self.reader.root} has no images for task {task} (generated with --no-images?)")
-        self.tuple_kind, self.drop_last = kind, drop_last
+        self.tuple_kind, self.drop_last, self.all_actions = kind, drop_last, all_actions
         self.keys = TUPLE_KINDS[kind]
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
@@ -309,10 +318,19 @@ class IndependentTuples(_ShardStream):
             order = rng.permutation(n) if self.shuffle else np.arange(n)
             full = n // self.batch_size * self.batch_size
             for j in range(0, full, self.batch_size):
-                yield self._to_torch(self._gather(parts, starts, order[j:j + self.batch_size]))
+                yield self._to_torch(self._label(self._gather(parts, starts, order[j:j + self.batch_size])))
             carry = self._gather(parts, starts, order[full:]) if full < n else None
         if carry is not None and not self.drop_last:
-            yield self._to_torch(carry)
+            yield self._to_torch(self._label(carry))
+
+    def _label(self, b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if self.all_actions:
+            nxt, _, reward = step_all_actions(b["occupied"], b["goal"], b["state"])
+            if self.tuple_kind == "T":
+                b["next_state_all"] = nxt
+            else:
+                b["reward_all"] = reward.astype(b["reward"].dtype)
+        return b
 
     def _part(self, b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         env_of_step = np.repeat(b["episode_env"], np.diff(np.concatenate([[0], b["episode_ends"]])))
@@ -342,5 +360,5 @@ class IndependentTuples(_ShardStream):
 
     @staticmethod
     def _to_torch(d: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return {k: torch.from_numpy(v.astype(np.int64) if k in ("state", "next_state", "action") else v)
+        return {k: torch.from_numpy(v.astype(np.int64) if k in ("state", "next_state", "next_state_all", "action") else v)
                 for k, v in d.items()}

@@ -69,6 +69,52 @@ def pack_bits(bits: np.ndarray) -> np.ndarray:
     return 4 * b[..., 0] + 2 * b[..., 1] + b[..., 2]
 
 
+def _dynamics(occupied: np.ndarray, goal: np.ndarray, rows: np.ndarray, states: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every action's (next state, collision, reward) at ``states``, state k in map ``rows[k]`` of
+    ``occupied`` (M, n, n) with goal ``goal[rows[k]]`` (x, y): (K, A) each. The one statement of
+    the rules, for a world's tables and for tuples drawn from many worlds."""
+    n = occupied.shape[-1]
+    xs, ys, ts = state_xyt(states, n)
+    valid = ~occupied[rows, ys, xs]
+    at_goal = (xs == goal[rows, 0]) & (ys == goal[rows, 1])
+    is_goal = valid & at_goal
+    K = len(states)
+    nxt = np.repeat(np.asarray(states, np.int64)[:, None], N_ACTIONS, axis=1)
+    nxt[:, LEFT] = state_index(xs, ys, (ts + 1) % 4, n)
+    nxt[:, RIGHT] = state_index(xs, ys, (ts + 3) % 4, n)
+    fx, fy = xs + HEADING_DXY[ts, 0], ys + HEADING_DXY[ts, 1]
+    inside = (fx >= 0) & (fx < n) & (fy >= 0) & (fy < n)
+    blocked = np.ones(K, dtype=bool)
+    blocked[inside] = occupied[rows[inside], fy[inside], fx[inside]]
+    nxt[:, FORWARD] = np.where(blocked, states, state_index(np.clip(fx, 0, n - 1), np.clip(fy, 0, n - 1), ts, n))
+    collision = np.zeros((K, N_ACTIONS), dtype=bool)
+    collision[:, FORWARD] = blocked
+    reward = np.where(collision, R_COLLISION, R_STEP)
+    nx, ny, _ = state_xyt(nxt, n)
+    enters = ~occupied[rows[:, None], ny, nx] & (nx == goal[rows, 0][:, None]) & (ny == goal[rows, 1][:, None])
+    reward[enters & ~is_goal[:, None]] = R_GOAL
+    # Terminal and invalid states are absorbing with no reward.
+    frozen = is_goal | ~valid
+    nxt[frozen] = np.asarray(states, np.int64)[frozen, None]
+    collision[frozen] = False
+    reward[frozen] = 0.0
+    return nxt, collision, reward
+
+
+def step_all_actions(occupied: np.ndarray, goal: np.ndarray, states: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The world's answer to every action at each of K states, each in its own world: state k
+    in ``occupied[k]`` (K, n, n) with goal ``goal[k]`` (x, y). Returns (K, A) next states,
+    collisions and rewards, exactly ``NavPOMDP.from_maps(occupied[k], ..., goal[k])``'s rows."""
+    occupied, goal = np.asarray(occupied, bool), np.asarray(goal, np.int64)
+    states = np.asarray(states, np.int64)
+    if occupied.ndim != 3 or goal.shape != (len(occupied), 2) or states.shape != (len(occupied),):
+        raise ValueError(f"need (K, n, n) maps, (K, 2) goals and (K,) states; got {occupied.shape}, "
+                         f"{goal.shape}, {states.shape}")
+    return _dynamics(occupied, goal, np.arange(len(states)), states)
+
+
 @dataclass(frozen=True, eq=False)
 class NavPOMDP:
     """Exact tables of one world's POMDP. Build with :meth:`from_world`."""
@@ -97,25 +143,7 @@ class NavPOMDP:
         xs, ys, ts = state_xyt(np.arange(S), n)
         valid = ~occupied[ys, xs]
         is_goal = valid & (xs == goal[0]) & (ys == goal[1])
-
-        nxt = np.repeat(np.arange(S)[:, None], N_ACTIONS, axis=1)
-        nxt[:, LEFT] = state_index(xs, ys, (ts + 1) % 4, n)
-        nxt[:, RIGHT] = state_index(xs, ys, (ts + 3) % 4, n)
-        fx, fy = xs + HEADING_DXY[ts, 0], ys + HEADING_DXY[ts, 1]
-        inside = (fx >= 0) & (fx < n) & (fy >= 0) & (fy < n)
-        blocked = np.ones(S, dtype=bool)
-        blocked[inside] = occupied[fy[inside], fx[inside]]
-        nxt[:, FORWARD] = np.where(blocked, np.arange(S), state_index(np.clip(fx, 0, n - 1), np.clip(fy, 0, n - 1), ts, n))
-        collision = np.zeros((S, N_ACTIONS), dtype=bool)
-        collision[:, FORWARD] = blocked
-
-        reward = np.where(collision, R_COLLISION, R_STEP)
-        reward[is_goal[nxt] & ~is_goal[:, None]] = R_GOAL
-        # Terminal and invalid states are absorbing with no reward.
-        frozen = is_goal | ~valid
-        nxt[frozen] = np.arange(S)[frozen, None]
-        collision[frozen] = False
-        reward[frozen] = 0.0
+        nxt, collision, reward = _dynamics(occupied[None], np.asarray(goal)[None], np.zeros(S, np.int64), np.arange(S))
         return cls(n=n, occ_all=occupied.copy(), occ_walls=walls.copy(), goal=tuple(goal), valid=valid,
                    is_goal=is_goal, next_state=nxt, collision=collision, reward=reward,
                    bits_all=_bits(occupied, xs, ys, ts), bits_walls=_bits(walls, xs, ys, ts))

@@ -32,6 +32,7 @@ MAX_WORKERS = 64            # as eval's --workers
 WORKERS_PER_CORE = 4        # as gen's --workers
 DEVICES = ("auto", "cpu", "cuda")
 UPDATES = ("segment", "trajectory")
+IND_ACTIONS = ("all", "taken")
 
 # The e2e defaults, here and nowhere else: the paper's per task (A's BPTT length is ours); the
 # unstructured baselines have their own. ``derived`` fills them in.
@@ -100,6 +101,8 @@ class TrainConfig:
     # --- independent regime (ours: the paper leaves these open) ---------------------------
     ind_batch_size: int = 256              # labelled tuples per batch
     ind_lr: float = 1e-3                   # Adam lr of the independently trained models
+    ind_actions: Literal["all", "taken"] = "all"  # (ours) T and R tuples: every action at each visited state,
+                                           # answered by the world, or only the expert's (it never collides)
     vision_l2: float = 1e-4                # L2 weight on the vision CNN's conv layers
     vision_dir: Path | None = None         # shared vision pre-training; None -> runs/vision__<data>__s<seed>
     # --- reuse of another row's trained part (D7 <- D5's C, D8 <- D6's C*; dan/training/reuse.py) ---
@@ -116,6 +119,8 @@ class TrainConfig:
             raise DanError(f"unknown regime {self.regime!r}; choose one of {', '.join(REGIMES)}")
         if self.device not in DEVICES:
             raise DanError(f"unknown device {self.device!r}; choose one of {', '.join(DEVICES)}")
+        if self.ind_actions not in IND_ACTIONS:
+            raise DanError(f"unknown {setting('ind_actions')} {self.ind_actions!r}; choose one of {', '.join(IND_ACTIONS)}")
         if self.update not in UPDATES:
             raise DanError(f"unknown update schedule {self.update!r}; choose one of {', '.join(UPDATES)}")
         _check_int("seed", self.seed, 0, MAX_SEED)

@@ -8,7 +8,14 @@ One linear loop, run once per model, each with its own early stop (a *phase* of 
     vision  (image, bits)     binary cross-entropy per head, plus L2 on the conv layers
 
 The map is the task's (full, or walls only in Task D) and Z reads the task's bit variant, so
-each model learns what it will be given when composed. The optimiser is Adam (ours,
+each model learns what it will be given when composed.
+
+T's and R's tuples (ours, ``ind_actions = "all"``): at each state the expert visited, every
+action, answered by the world (``dan.sim.step_all_actions`` on the env's true map), not only the
+action the expert took. The expert never collides, so its own tuples never show a blocked move:
+T trained on them alone put P(stay | forward into a wall) = 0.000 and VI planned through walls
+(A3 0.0 % success, 91.6 % collisions; B3 1.4 %). ``ind_actions = "taken"`` is the paper's
+reading, kept for the ablation. The optimiser is Adam (ours,
 ``ind_lr``); an epoch is ``epoch_batches`` batches of ``ind_batch_size`` tuples.
 
 Vision is pre-trained once per dataset, seed and head set (``vision_dir``) and reused by every
@@ -43,14 +50,17 @@ WINDOW = 5  # map window of the windowed T loss: covers any receptive field up t
 
 
 # --- per-model losses: (loss, number correct or None, batch size) ----------------------------
-def transition_log_probs(model: nn.Module, map_: Tensor, state: Tensor, action: Tensor) -> Tensor:
-    """(B, 36) log-probabilities of the kernel at (state, action) of each tuple, layout [θ', dy+1, dx+1]."""
+def transition_log_probs(model: nn.Module, map_: Tensor, state: Tensor, action: Tensor | None) -> Tensor:
+    """(B, 36) log-probabilities of the kernel at (state, action) of each tuple, layout [θ', dy+1, dx+1];
+    with ``action`` None, (B, A, 36): every action's kernel at the tuple's state."""
     n = map_.shape[-1]
     s = state.long()
     th, y, x = s // (n * n), (s // n) % n, s % n
     B = s.shape[0]
     rows = torch.arange(B, device=s.device)
     if hasattr(model, "kernels"):  # homogeneous: one kernel per (action, heading)
+        if action is None:
+            return model.kernels()[:, th].transpose(0, 1).flatten(2).clamp_min(1e-30).log()
         return model.kernels()[action.long(), th].flatten(1).clamp_min(1e-30).log()
     r = WINDOW // 2
     padded = F.pad(map_.float(), (r, r, r, r), value=1.0)   # beyond the grid = obstacle, as the model pads
@@ -58,6 +68,8 @@ def transition_log_probs(model: nn.Module, map_: Tensor, state: Tensor, action: 
     ix = x.view(B, 1, 1) + torch.arange(WINDOW, device=s.device).view(1, 1, WINDOW)
     win = padded[rows.view(B, 1, 1), iy, ix]                # (B, 5, 5) centred on (y, x)
     K = model(win)                                          # (B, A, 4, 5, 5, 4, 3, 3)
+    if action is None:
+        return K[rows, :, th, r, r].flatten(2).clamp_min(1e-30).log()
     return K[rows, action.long(), th, r, r].flatten(1).clamp_min(1e-30).log()
 
 
@@ -76,17 +88,30 @@ def _map(batch: dict, task: str) -> Tensor:
 
 
 def loss_T(net, batch: dict, task: str) -> tuple[Tensor, Tensor | None]:
+    """NLL of the successor; with ``next_state_all`` in the batch, of every action's successor
+    at the tuple's state (correct: states whose every action's likeliest successor is right)."""
     m = _map(batch, task)
+    if "next_state_all" in batch:
+        lp = transition_log_probs(net.models["transition"], m, batch["state"], None)   # (B, A, 36)
+        s = batch["state"].unsqueeze(1).expand_as(batch["next_state_all"])
+        target = successor_index(s, batch["next_state_all"], m.shape[-1])              # (B, A)
+        nll = -lp.gather(2, target.unsqueeze(2)).mean()
+        return nll, (lp.argmax(2) == target).all(1).sum()
     lp = transition_log_probs(net.models["transition"], m, batch["state"], batch["action"])
     target = successor_index(batch["state"], batch["next_state"], m.shape[-1])
     return F.nll_loss(lp, target), (lp.argmax(1) == target).sum()
 
 
 def loss_R(net, batch: dict, task: str) -> tuple[Tensor, Tensor | None]:
+    """Squared error of R(s, a); with ``reward_all`` in the batch, of every action's reward at s."""
     m = _map(batch, task)
     R = net.models["reward"](m, batch["goal"])              # (B, A, 4, n, n)
     B = R.shape[0]
-    pred = R.flatten(2)[torch.arange(B), batch["action"].long(), batch["state"].long()]
+    rows = torch.arange(B, device=R.device)
+    if "reward_all" in batch:
+        pred = R.flatten(2)[rows, :, batch["state"].long()]  # (B, A)
+        return (pred - batch["reward_all"].float()).pow(2).mean(), None
+    pred = R.flatten(2)[rows, batch["action"].long(), batch["state"].long()]
     return (pred - batch["reward"].float()).pow(2).mean(), None
 
 
@@ -154,7 +179,8 @@ def train_independent(ctx: RunContext, first_phase: int = 0) -> int:
         params = [p for p in model.parameters() if p.requires_grad]
         opt = torch.optim.Adam(params, lr=cfg.ind_lr)
         train_ds = IndependentTuples(cfg.data, kind, "train", task=task, batch_size=cfg.ind_batch_size,
-                                     seed=cfg.seed * 7919 + index, envs=cfg.envs)
+                                     seed=cfg.seed * 7919 + index, envs=cfg.envs,
+                                     all_actions=kind in ("T", "R") and cfg.ind_actions == "all")
         val = _val_batches(cfg, kind, task)
         ph = run.begin(Phase(index, name, opt, early_stopping(cfg), BatchStream(train_ds, cfg.workers), cfg.ind_lr))
         loss_fn = LOSSES[kind]
@@ -197,7 +223,8 @@ def _evaluate(net, batches, loss_fn, task, device, kind) -> dict[str, float]:
 
 def _val_batches(cfg, kind: str, task: str) -> list[dict]:
     ds = IndependentTuples(cfg.data, kind, "val", task=task, batch_size=4096, shuffle=False,
-                           envs=min(cfg.val_envs, n_envs(cfg.data, "val")))
+                           envs=min(cfg.val_envs, n_envs(cfg.data, "val")),
+                           all_actions=kind in ("T", "R") and cfg.ind_actions == "all")
     return list(ds)
 
 

@@ -10,7 +10,7 @@ from torch.utils.data import DataLoader
 from dan.datasets import DatasetReader
 from dan.datasets.loaders import IndependentTuples, TrajectorySegments, segments
 from dan.errors import DanError
-from dan.sim import NavPOMDP
+from dan.sim import FORWARD, N_ACTIONS, NavPOMDP
 
 
 def _episode_lookup(root, split, task):
@@ -91,6 +91,25 @@ def test_independent_tuples_are_consistent_with_the_model(sim_dataset, kind):
         n += len(b["state"])
     ep = DatasetReader(sim_dataset).episodes
     assert n == ep["length"][(ep["split"] == "train") & (ep["task"] == "BC")].sum()
+
+
+@pytest.mark.parametrize("kind", ["T", "R"])
+def test_all_action_labels_are_the_world_s_answers_and_hold_the_expert_s(sim_dataset, kind):
+    key = "next_state_all" if kind == "T" else "reward_all"
+    blocked = 0
+    for b in IndependentTuples(sim_dataset, kind, "train", batch_size=64, all_actions=True):
+        assert b[key].shape == (len(b["state"]), N_ACTIONS)
+        for j in range(len(b["state"])):
+            p = NavPOMDP.from_maps(b["occupied"][j].numpy(), b["walls"][j].numpy(), tuple(b["goal"][j].tolist()))
+            s, a = int(b["state"][j]), int(b["action"][j])
+            table = p.next_state if kind == "T" else p.reward
+            assert np.allclose(b[key][j].numpy(), table[s])
+            blocked += bool(p.collision[s, FORWARD])
+        taken = b[key][torch.arange(len(b["state"])), b["action"]]
+        assert torch.equal(taken, b["next_state"]) if kind == "T" else torch.allclose(taken, b["reward"])
+    assert blocked > 0  # the expert does face walls: its forward there is never taken
+    with pytest.raises(DanError, match="all_actions"):
+        IndependentTuples(sim_dataset, "Z", all_actions=True)
 
 
 def test_loaders_refuse_bad_input_and_damage(sim_dataset):

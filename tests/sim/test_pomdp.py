@@ -4,6 +4,7 @@ import pytest
 from dan.rng import make_rng
 from dan.sim import (FORWARD, LEFT, N_ACTIONS, R_COLLISION, R_GOAL, R_STEP, RIGHT, STAY, NavPOMDP, pack_bits,
                      state_index, state_xyt)
+from dan.sim.pomdp import step_all_actions
 from dan.worldgen import world_for
 
 
@@ -89,6 +90,24 @@ def test_reward_table(pomdps):
         assert into_goal.any()
         assert (p.reward[p.is_goal] == 0).all() and (p.next_state[p.is_goal] == np.flatnonzero(p.is_goal)[:, None]).all()
         assert (p.reward[live, STAY] == R_STEP).all()
+
+
+def test_every_action_at_states_of_many_worlds_is_each_world_s_table_row(worlds, pomdps):
+    rng = make_rng(3)
+    k = 40
+    occ = np.concatenate([np.repeat(w.occupied[None], k, 0) for w in worlds])
+    goal = np.concatenate([np.repeat(np.array(w.goal)[None], k, 0) for w in worlds])
+    # every world's goal state and a wall-facing start state among random ones (stepped, frozen, blocked)
+    states = np.concatenate([np.r_[np.flatnonzero(p.is_goal)[0], np.flatnonzero(p.collision[:, FORWARD] & p.valid)[0],
+                                   rng.integers(0, p.n_states, k - 2)] for p in pomdps])
+    nxt, collision, reward = step_all_actions(occ, goal, states)
+    rows = np.arange(len(states)) // k
+    for name, got in (("next_state", nxt), ("collision", collision), ("reward", reward)):
+        want = np.stack([getattr(pomdps[r], name)[s] for r, s in zip(rows, states)])
+        assert np.array_equal(got, want), name
+    assert collision.any() and (reward == R_GOAL).any()
+    with pytest.raises(ValueError, match="need"):
+        step_all_actions(occ[0], goal[:1], states[:1])
 
 
 def test_dense_and_sparse_tables(pomdps):

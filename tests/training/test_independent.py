@@ -63,35 +63,43 @@ def test_independent_T_and_R_recover_the_true_tables(toy_noimg_dataset, tmp_path
     net = build("A1")
     net.load_state_dict(load_checkpoint(tmp_path / "run" / "best.pt", arch="A1", model=net)["model"])
     net.eval()
-    # Unseen validation worlds, at the (s, a) the expert visits, against dan.sim's exact tables.
+    # Unseen validation worlds, at the states the expert visits, every action, against dan.sim's
+    # exact tables: forward into a wall included, which the expert never does.
     with torch.no_grad():
         b = next(iter(IndependentTuples(toy_noimg_dataset, "T", "val", task="A", batch_size=10**6, shuffle=False)))
-        p = transition_log_probs(net.models["transition"], b["occupied"], b["state"], b["action"]).exp()
+        p = transition_log_probs(net.models["transition"], b["occupied"], b["state"], None).exp()  # (N, A, 36)
         th, y, x = b["state"] // 361, (b["state"] // 19) % 19, b["state"] % 19
-        truth = torch.stack([torch.from_numpy(_true(b, j)[0]).flatten(-3)[b["action"][j], th[j], y[j], x[j]]
+        truth = torch.stack([torch.from_numpy(_true(b, j)[0]).flatten(-3)[:, th[j], y[j], x[j]]
                              for j in range(len(th))])
-        tv = 0.5 * (p - truth).abs().sum(1)
-        acc = (p.argmax(1) == truth.argmax(1)).float().mean()
+        tv = 0.5 * (p - truth).abs().sum(2)
+        acc = (p.argmax(2) == truth.argmax(2)).float().mean()
+        blocked = _blocked(b)
         r = next(iter(IndependentTuples(toy_noimg_dataset, "R", "val", task="A", batch_size=10**6, shuffle=False)))
         R = net.models["reward"](r["occupied"], r["goal"])
-        pred = R.flatten(2)[torch.arange(len(r["state"])), r["action"], r["state"]]
-        true_r = torch.tensor([float(_true(r, j)[1].reshape(4, -1)[r["action"][j], r["state"][j]])
-                               for j in range(len(r["state"]))])
+        pred = R.flatten(2)[torch.arange(len(r["state"])), :, r["state"]]                        # (N, A)
+        true_r = torch.stack([torch.from_numpy(_true(r, j)[1].reshape(4, -1)[:, r["state"][j]]).float()
+                              for j in range(len(r["state"]))])
         err = (pred - true_r).abs()
-    print(f"\nT: argmax accuracy {acc:.4f}, mean total variation {tv.mean():.2e}; "
-          f"R: mean |error| {err.mean():.4f}, max {err.max():.3f} ({len(tv)} val tuples)")
-    assert acc == 1.0 and tv.mean() < 0.02
-    assert torch.allclose(true_r, r["reward"])  # the oracle agrees with the stored rewards
-    assert err.mean() < 0.1 and err.max() < 2.0
+    print(f"\nT: argmax accuracy {acc:.4f}, mean total variation {tv.mean():.2e} "
+          f"(blocked moves {tv[blocked].mean():.2e}, {int(blocked.sum())}); "
+          f"R: mean |error| {err.mean():.4f}, max {err.max():.3f} ({len(tv)} val states x 4 actions)")
+    assert blocked.any() and acc == 1.0 and tv.mean() < 0.02 and tv[blocked].mean() < 0.1
+    taken = true_r[torch.arange(len(r["state"])), r["action"]]
+    assert torch.allclose(taken, r["reward"])  # the oracle agrees with the stored rewards
+    assert err.mean() < 0.1 and err.max() < 2.0 and err[_blocked(r)].mean() < 1.0
+
+
+def _blocked(b) -> torch.Tensor:
+    return torch.stack([torch.from_numpy(_true(b, j)[2][:, b["state"][j]]) for j in range(len(b["state"]))])
 
 
 _CACHE: dict = {}
 
 
 def _true(b, j):
-    """(true kernels, true reward map) of tuple j's world (from its stored maps and goal)."""
+    """(true kernels, true reward map, collision table (A, S)) of tuple j's world (from its stored maps and goal)."""
     key = (b["occupied"][j].numpy().tobytes(), tuple(b["goal"][j].tolist()))
     if key not in _CACHE:
         p = NavPOMDP.from_maps(b["occupied"][j].numpy(), b["walls"][j].numpy(), tuple(b["goal"][j].tolist()))
-        _CACHE[key] = (true_kernels(p), true_reward_map(p))
+        _CACHE[key] = (true_kernels(p), true_reward_map(p), p.collision.T)
     return _CACHE[key]
