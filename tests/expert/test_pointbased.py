@@ -249,8 +249,8 @@ def test_the_time_limit_bounds_the_setup_and_the_bounds_stay_valid():
     full = solve_pomdp(T, Z, R, 0.999, b0, time_limit=1e9, max_trials=0, clock="cpu")
     assert full.setup["upper"] == "fib converged" and full.setup["cpu_s"] > 0.5     # what the cut saves
     limit = 0.1
-    # The solver reads its clock between steps; a collection of the whole test process's heap
-    # in between is not one of its steps, so none runs here.
+    # The solver reads its clock between steps; a collection of the whole test process's heap is
+    # not one of them (one took 0.32 s of CPU inside this call late in a one-process suite run).
     gc.collect()
     gc.disable()
     try:
