@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up a bare machine: system GL libraries for off-screen MuJoCo, a virtual environment,
-# and the package with its test, ray and tensorboard extras (EXTRAS=... to choose others). Safe to rerun: each step is skipped when done.
+# and the package with its test, ray and tensorboard extras (EXTRAS=... to choose others) in .venv
+# (VENV=DIR for another). Safe to rerun: each step is skipped when done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -53,14 +54,17 @@ run_with_heartbeat() {
 PY=${PYTHON:-python3}
 "$PY" -c 'import sys; assert sys.version_info >= (3, 11), sys.version' \
     || { echo "setup: Python >= 3.11 is required (set PYTHON=...)" >&2; exit 1; }
-if [ ! -x .venv/bin/python ]; then
-    echo "setup: creating the virtual environment .venv" >&2
-    run_with_heartbeat "creating .venv" "$PY" -m venv .venv
+VENV=${VENV:-.venv}
+extras_given=${EXTRAS:-}
+EXTRAS=${EXTRAS:-test,ray,tensorboard}
+if [ ! -x "$VENV/bin/python" ]; then
+    echo "setup: creating the virtual environment $VENV" >&2
+    run_with_heartbeat "creating $VENV" "$PY" -m venv "$VENV"
 fi
-stamp=.venv/.danctl-installed
-want=$( (cat pyproject.toml scripts/constraints.txt; echo "${EXTRAS:-}") | sha256sum | cut -d' ' -f1)
+stamp=$VENV/.danctl-installed
+want=$( (cat pyproject.toml scripts/constraints.txt; echo "$extras_given") | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-    echo "setup: installing danctl and its dependencies into .venv (a few minutes on a fresh machine;" \
+    echo "setup: installing danctl and its dependencies into $VENV (a few minutes on a fresh machine;" \
          "pip's progress follows)" >&2
     # torch's CPU wheel, not PyPI's multi-GB CUDA build: PyTorch's CPU index as an index option,
     # when it answers within 5 s (TORCH_INDEX= to skip it; a machine without it uses pip's own sources).
@@ -75,10 +79,11 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     # Not -q: a silent install of torch, mujoco and the rest looked hung for minutes.
     # The ray extra too, so the tests of `danctl gen --executor ray` run (in CI as well).
     run_with_heartbeat "installing (pip is silent while it unpacks packages)" \
-        .venv/bin/python -m pip install --disable-pip-version-check --progress-bar on "${index_opt[@]}" \
-        -c scripts/constraints.txt -e ".[${EXTRAS:-test,ray,tensorboard}]" >&2 || true
-    .venv/bin/python -c "import dan, torch, mujoco, zarr, gymnasium, ray" \
-        || { echo "setup: installation failed" >&2; exit 1; }
-    .venv/bin/python -c "import torch; print('setup: torch', torch.__version__, 'CUDA build' if torch.version.cuda else 'CPU build')" >&2
+        "$VENV/bin/python" -m pip install --disable-pip-version-check --progress-bar on "${index_opt[@]}" \
+        -c scripts/constraints.txt -e ".[$EXTRAS]" >&2 || true
+    mods="dan, torch, mujoco, zarr, gymnasium"
+    case ",$EXTRAS," in *,ray,*) mods="$mods, ray" ;; esac
+    "$VENV/bin/python" -c "import $mods" || { echo "setup: installation failed" >&2; exit 1; }
+    "$VENV/bin/python" -c "import torch; print('setup: torch', torch.__version__, 'CUDA build' if torch.version.cuda else 'CPU build')" >&2
     echo "$want" > "$stamp"
 fi

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 
 import h5py
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -94,24 +96,93 @@ def test_lerobot_export_bad_input(gen_dataset, tmp_path):
 
 
 HAVE_LEROBOT = importlib.util.find_spec("lerobot") is not None
+# A fresh process (lerobot's import sets up logging and the hub's constants from the environment):
+# LeRobotDataset reads each export from its local root, every frame through its own __getitem__,
+# and once more with delta_timestamps, where it pads past the episode bounds it read from
+# meta/episodes. Frames go to an .npz beside the metadata it parsed, for the test to compare.
 LEROBOT_SCRIPT = """
 import json, sys
+import numpy as np, torch
+import lerobot
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-ds = LeRobotDataset("danctl/maze", root=sys.argv[1])
-item = ds[3]
-print(json.dumps({"n": len(ds), "episodes": ds.num_episodes, "fps": ds.fps, "keys": sorted(item),
-                  "map": list(item["observation.map"].shape), "task": item["task"],
-                  "episode": int(item["episode_index"]), "frame": int(item["frame_index"])}))
+out = {"version": lerobot.__version__, "datasets": []}
+for root, npz in zip(sys.argv[1::2], sys.argv[2::2]):
+    ds = LeRobotDataset("danctl/maze", root=root)
+    items = [ds[i] for i in range(len(ds))]
+    keys = [k for k, v in items[0].items() if isinstance(v, torch.Tensor)]
+    arrays = {k: torch.stack([it[k] for it in items]).numpy() for k in keys}
+    near = LeRobotDataset("danctl/maze", root=root, delta_timestamps={"action": [-0.25, 0.0, 0.25]})
+    arrays["near.action"] = torch.stack([near[i]["action"] for i in range(len(near))]).numpy()
+    arrays["near.action_is_pad"] = torch.stack([near[i]["action_is_pad"] for i in range(len(near))]).numpy()
+    for k, s in ds.meta.stats.items():
+        for q in ("mean", "std", "min", "max"):
+            arrays[f"stats.{k}.{q}"] = np.asarray(s[q])
+    np.savez(npz, **arrays)
+    out["datasets"].append({
+        "n": len(ds), "episodes": ds.num_episodes, "fps": ds.fps, "camera_keys": ds.meta.camera_keys,
+        "features": {k: [v["dtype"], list(v["shape"])] for k, v in ds.meta.features.items()},
+        "tasks": sorted({it["task"] for it in items}),
+        "bounds": [[int(e["dataset_from_index"]), int(e["dataset_to_index"])] for e in ds.meta.episodes]})
+print(json.dumps(out))
 """
 
 
-@pytest.mark.skipif(not HAVE_LEROBOT, reason="the lerobot package is not installed here (optional: pip install lerobot)")
-def test_lerobot_dataset_loads_the_export(gen_dataset, tmp_path):
-    out = tmp_path / "lr"
-    res = export_lerobot(gen_dataset, out, task="B", splits=("test500",), progress=False)
-    r = subprocess.run([sys.executable, "-c", LEROBOT_SCRIPT, str(out)], capture_output=True, text=True, timeout=300)
+def _lerobot_load(pairs: list[tuple], tmp_path) -> dict:
+    """Run LEROBOT_SCRIPT on (export dir, npz path) pairs, offline, its hub cache under tmp_path."""
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_HOME=str(tmp_path / "hf"), HF_DATASETS_OFFLINE="1")
+    r = subprocess.run([sys.executable, "-c", LEROBOT_SCRIPT, *(str(x) for p in pairs for x in p)],
+                       capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
-    got = json.loads(r.stdout.strip().splitlines()[-1])
-    assert got["n"] == res["steps"] and got["episodes"] == res["demos"] and got["fps"] == 4
-    assert {"observation.map", "observation.bits", "action", "task"} <= set(got["keys"])
-    assert got["map"] == [19, 19] and "occupancy bits" in got["task"]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _columns(root) -> dict[str, np.ndarray]:
+    """Every frame column of an export, read with plain pyarrow (the files in index order)."""
+    info, _, files = _frames(root)
+    t = pa.concat_tables(pq.read_table(f) for f in files).to_pydict()
+    return {k: (t[k] if info["features"][k]["dtype"] == "image" else np.array(t[k])) for k in info["features"]}
+
+
+@pytest.mark.skipif(not HAVE_LEROBOT, reason="the lerobot package is not installed here (its releases for Python "
+                                             "3.11 require a torch < 2.11: bash scripts/ecosystem_venv.sh DIR "
+                                             "makes an environment where this runs)")
+def test_lerobot_dataset_loads_the_export(gen_dataset, toy_image_dataset, tmp_path):
+    import cv2
+    b, d = tmp_path / "b", tmp_path / "d"
+    res = export_lerobot(gen_dataset, b, task="B", splits=("train", "val", "test500"), progress=False,
+                         frames_per_file=30)       # several data files
+    export_lerobot(toy_image_dataset, d, task="D", splits=("test500",), limit=3, progress=False)
+    got = _lerobot_load([(b, tmp_path / "b.npz"), (d, tmp_path / "d.npz")], tmp_path)
+    assert got["version"].startswith("0.4.")        # the 0.4 series reads format v3.0
+    for root, meta in zip((b, d), got["datasets"]):
+        info, eps, _ = _frames(root)
+        cols, arr = _columns(root), np.load(tmp_path / f"{root.name}.npz")
+        assert meta["n"] == info["total_frames"] and meta["episodes"] == info["total_episodes"] and meta["fps"] == 4
+        assert meta["features"] == {k: [v["dtype"], v["shape"]] for k, v in info["features"].items()}
+        assert meta["tasks"] == [pq.read_table(root / "meta" / "tasks.parquet").to_pylist()[0]["task"]]
+        assert meta["bounds"] == [[e["dataset_from_index"], e["dataset_to_index"]] for e in eps]
+        # every frame as LeRobot hands it to a policy equals the frame written
+        for k, v in cols.items():
+            if info["features"][k]["dtype"] == "image":
+                want = np.stack([cv2.imdecode(np.frombuffer(im["bytes"], np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+                                 for im in v])
+                assert meta["camera_keys"] == [k]
+                assert np.array_equal(np.rint(arr[k] * 255).astype(np.uint8).transpose(0, 2, 3, 1), want)
+            else:
+                assert np.array_equal(arr[k].reshape(v.shape), v), k
+        # episode bounds as LeRobot reads them: the neighbouring actions are padded exactly there
+        pad = arr["near.action_is_pad"]
+        assert np.array_equal(pad[:, 0], cols["frame_index"] == 0)
+        last = np.zeros(len(pad), bool)
+        last[[e["dataset_to_index"] - 1 for e in eps]] = True
+        assert np.array_equal(pad[:, 2], last) and not pad[:, 1].any()
+        inner = ~last
+        assert np.array_equal(arr["near.action"][inner, 2], cols["action"][1:][inner[:-1]])
+        # stats.json as LeRobot parsed it: the statistics of the frames it served
+        for k in ("action", "observation.belief", "observation.goal", "next.reward"):
+            x = arr[k].astype(np.float64).reshape(meta["n"], -1)
+            shape = arr[f"stats.{k}.mean"].shape
+            assert np.allclose(arr[f"stats.{k}.mean"], x.mean(0).reshape(shape), atol=1e-6), k
+            assert np.allclose(arr[f"stats.{k}.std"], x.std(0).reshape(shape), atol=1e-6), k
+            assert np.array_equal(arr[f"stats.{k}.max"], x.max(0).reshape(shape)), k
+    assert got["datasets"][0]["n"] == res["steps"]

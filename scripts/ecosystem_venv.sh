@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# A separate virtual environment with danctl beside LeRobot and robomimic, where the tests that
+# read our exports with those packages' own loaders run instead of skipping:
+#   tests/datasets/test_lerobot_export.py   LeRobotDataset loads `export --format lerobot`
+#   tests/eval/test_export_rollouts.py, tests/eval/test_gym_compat.py
+#                                           robomimic's create_env_from_metadata rolls out the HDF5 export
+# Usage: bash scripts/ecosystem_venv.sh DIR, then DIR/bin/python -m pytest -q those files.
+#
+# Neither package can be installed with its declared dependencies beside a CPU torch 2.13:
+# lerobot 0.4.4 (the last release for Python 3.11; the 0.4 series reads and writes dataset format
+# v3.0) requires torch<2.11 and torchvision<0.26, and on Linux PyPI's torch of those versions is
+# the CUDA build (several GB); robomimic 0.3.0 requires egl_probe (built with cmake against GL).
+# So both come with --no-deps, after the runtime dependencies their dataset and env modules import.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DIR=${1:?usage: bash scripts/ecosystem_venv.sh DIR}
+LEROBOT=${LEROBOT:-lerobot==0.4.4}
+ROBOMIMIC=${ROBOMIMIC:-robomimic==0.3.0}
+
+# danctl, its test extra and the CPU torch of scripts/constraints.txt, as scripts/setup.sh installs them
+VENV=$DIR EXTRAS=test bash scripts/setup.sh
+pip=("$DIR/bin/python" -m pip install --disable-pip-version-check -q -c scripts/constraints.txt)
+# torchvision: the release built for the constrained torch. The rest: lerobot's own ranges.
+"${pip[@]}" torchvision "datasets>=4,<5" "huggingface-hub>=0.34.2,<0.36" "accelerate>=1.10,<2" "av>=15,<16" \
+    "gym==0.26.2" termcolor
+"${pip[@]}" --no-deps "$LEROBOT" "$ROBOMIMIC"
+"$DIR/bin/python" - <<'EOF'
+import importlib.metadata as m, torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401
+import robomimic.utils.env_utils  # noqa: F401
+print("ecosystem venv:", ", ".join(f"{p} {m.version(p)}" for p in ("lerobot", "robomimic", "gym", "datasets", "torch")),
+      "(CUDA build)" if torch.version.cuda else "(CPU build)")
+EOF
