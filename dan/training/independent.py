@@ -59,18 +59,23 @@ def transition_log_probs(model: nn.Module, map_: Tensor, state: Tensor, action: 
     B = s.shape[0]
     rows = torch.arange(B, device=s.device)
     if hasattr(model, "kernels"):  # homogeneous: one kernel per (action, heading)
-        if action is None:
-            return model.kernels()[:, th].transpose(0, 1).flatten(2).clamp_min(1e-30).log()
-        return model.kernels()[action.long(), th].flatten(1).clamp_min(1e-30).log()
+        K = model.kernels()[:, th].transpose(0, 1)          # (B, A, 4, 3, 3)
+    else:
+        K = _windowed_kernels(model, map_, y, x, th)
+    lp = K.flatten(2).clamp_min(1e-30).log()               # (B, A, 36)
+    return lp if action is None else lp[rows, action.long()]
+
+
+def _windowed_kernels(model: nn.Module, map_: Tensor, y: Tensor, x: Tensor, th: Tensor) -> Tensor:
+    """(B, A, 4, 3, 3) kernels of a heterogeneous T at each tuple's cell, from its 5x5 map window."""
+    B = y.shape[0]
+    rows = torch.arange(B, device=y.device)
     r = WINDOW // 2
     padded = F.pad(map_.float(), (r, r, r, r), value=1.0)   # beyond the grid = obstacle, as the model pads
-    iy = y.view(B, 1, 1) + torch.arange(WINDOW, device=s.device).view(1, WINDOW, 1)
-    ix = x.view(B, 1, 1) + torch.arange(WINDOW, device=s.device).view(1, 1, WINDOW)
+    iy = y.view(B, 1, 1) + torch.arange(WINDOW, device=y.device).view(1, WINDOW, 1)
+    ix = x.view(B, 1, 1) + torch.arange(WINDOW, device=y.device).view(1, 1, WINDOW)
     win = padded[rows.view(B, 1, 1), iy, ix]                # (B, 5, 5) centred on (y, x)
-    K = model(win)                                          # (B, A, 4, 5, 5, 4, 3, 3)
-    if action is None:
-        return K[rows, :, th, r, r].flatten(2).clamp_min(1e-30).log()
-    return K[rows, action.long(), th, r, r].flatten(1).clamp_min(1e-30).log()
+    return model(win)[rows, :, th, r, r]                    # model: (B, A, 4, 5, 5, 4, 3, 3)
 
 
 def successor_index(state: Tensor, next_state: Tensor, n: int) -> Tensor:
