@@ -6,21 +6,24 @@ from __future__ import annotations
 import shlex
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
 from dan.errors import DanError
 
-# Flag defaults are the config's (dan/reproduce/run.py imports torch; its defaults are restated
+# Flag defaults and choices are the config's (dan/reproduce/run.py imports torch; they are restated
 # here and checked equal by tests/cli/test_reproduce.py).
 ROWS, SCALE, SEEDS, OUT, EVAL_ENVS = "all", "full", 1, Path("runs"), 500
+Scale = Literal["full", "reduced"]
+Device = Literal["auto", "cpu", "cuda"]
 
 
 def reproduce(
     rows: Annotated[str, typer.Option(help="A | B | C | D | U (blocks), all, or row ids, comma-separated "
                                            "(e.g. A4,B4)")] = ROWS,
-    scale: Annotated[str, typer.Option(help="full (A, B: the paper's; C, D on a CPU: capped) | reduced")] = SCALE,
+    scale: Annotated[Scale, typer.Option(help="full: A, B at the paper's scale, C, D on a CPU capped; reduced: a "
+                                              "tenth of the data, short stages")] = SCALE,
     seeds: Annotated[int, typer.Option(help="seeds 0..N-1 of every row")] = SEEDS,
     contrast_seeds: Annotated[int | None, typer.Option(help="seeds of the six DAN-versus-twin rows (A3-A8, B3, B4, "
                                                             "C3, C5, D4, D10) when more than --seeds")] = None,
@@ -30,7 +33,8 @@ def reproduce(
                                                                       "(<row>__<regime>__s<seed>) and the table")] = OUT,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="print the plan, in order, with each run's estimated "
                                                             "CPU time and state; run nothing")] = False,
-    device: Annotated[str, typer.Option(help="auto | cpu | cuda")] = "auto",
+    device: Annotated[Device, typer.Option(help="where to train (auto: cuda if present; the image rows' scale "
+                                                "follows it)")] = "auto",
     eval_envs: Annotated[int, typer.Option(help="test500 envs each run is evaluated in")] = EVAL_ENVS,
     eval_workers: Annotated[int, typer.Option(help="eval processes")] = 1,
     threads: Annotated[int, typer.Option(help="torch threads of training and of each eval process")] = 1,

@@ -1,11 +1,15 @@
 """The paper's claims as contrasts: each DAN row against its independently trained twin.
 
-For a pair (DAN, twin) the evaluated seeds of each row are pooled by test environment: a row's
-success is the mean, over its seeds and an environment's episodes, of success; its 95 % interval
-is the percentile bootstrap that resamples **whole environments** (every seed's episodes of a
+For a pair (DAN, twin), each evaluated seed of a row gives its success in every test
+environment (the mean over that environment's episodes); a row's success is the mean over its
+seeds and the environments both rows were evaluated in. Its 95 % interval is a percentile
+bootstrap of two stages: each draw resamples **whole environments** (every seed's episodes of a
 drawn environment go together, so seeds evaluated in the same worlds are not counted as
-independent). Both rows are resampled with the same draws, which also gives the interval of
-their difference. A contrast *holds* when the DAN's interval lies wholly above the twin's.
+independent worlds) and then each row's **seeds** (a seed is one training, and one unlucky
+training must widen the interval, not vanish into the pooled mean). The environments drawn are
+the same for both rows, which pairs their difference; their seeds are drawn apart (seed 0 of
+the DAN has nothing to do with seed 0 of its twin). With one seed the interval is the plain
+environment bootstrap. A contrast *holds* when the DAN's interval lies wholly above the twin's.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ class Contrast:
     dan_ci: tuple[float, float]
     twin_ci: tuple[float, float]
     diff_ci: tuple[float, float]            # DAN minus twin, paired over environments
+    dan_by_seed: tuple[float, ...] = ()     # percent, each seed's success in the common environments
+    twin_by_seed: tuple[float, ...] = ()
 
     @property
     def holds(self) -> bool:
@@ -69,8 +75,15 @@ def _episodes(summary_path: Path) -> dict[int, list[bool]]:
 
 
 def _per_env(seeds: list[dict[int, list[bool]]], envs: list[int]) -> np.ndarray:
-    """(envs,) mean success over seeds and episodes of each environment."""
-    return np.array([np.mean([x for s in seeds for x in s[e]]) for e in envs], np.float64)
+    """(seeds, envs): each seed's success in each environment (the mean over its episodes there)."""
+    return np.array([[np.mean(s[e]) for e in envs] for s in seeds], np.float64)
+
+
+def _draws(per_env: np.ndarray, env_idx: np.ndarray, seed_idx: np.ndarray) -> np.ndarray:
+    """(draws,) the row's success in each bootstrap draw: the environments ``env_idx`` (draws, envs)
+    of the seeds ``seed_idx`` (draws, seeds), both drawn with replacement."""
+    by_seed = per_env[:, env_idx].mean(-1)                         # (seeds, draws)
+    return by_seed[seed_idx, np.arange(len(env_idx))[:, None]].mean(-1)
 
 
 def contrast(dan: str, twin: str, by_row: dict[str, list[dict[int, list[bool]]]],
@@ -80,18 +93,21 @@ def contrast(dan: str, twin: str, by_row: dict[str, list[dict[int, list[bool]]]]
     if not envs:
         raise DanError(f"{dan} and {twin} were evaluated in no common test environment")
     a, b = _per_env(by_row[dan], envs), _per_env(by_row[twin], envs)
-    rng = make_rng(seed)
+    # Two streams: the environments' draws do not depend on how many seeds a row has, so a row
+    # of three identical seeds gets the same interval as one of them.
+    env_rng, seed_rng = make_rng([seed, 0]), make_rng([seed, 1])
     ma, mb = np.empty(resamples), np.empty(resamples)
     for lo in range(0, resamples, 1000):            # chunks keep memory small
         hi = min(resamples, lo + 1000)
-        idx = rng.integers(len(a), size=(hi - lo, len(a)))
-        ma[lo:hi], mb[lo:hi] = a[idx].mean(1), b[idx].mean(1)
+        idx = env_rng.integers(len(envs), size=(hi - lo, len(envs)))
+        ma[lo:hi] = _draws(a, idx, seed_rng.integers(len(a), size=(hi - lo, len(a))))
+        mb[lo:hi] = _draws(b, idx, seed_rng.integers(len(b), size=(hi - lo, len(b))))
 
     def ci(x: np.ndarray) -> tuple[float, float]:
         q = np.quantile(x, [0.025, 0.975]) * 100.0
         return (float(q[0]), float(q[1]))
-    return Contrast(dan, twin, len(by_row[dan]), len(by_row[twin]), len(envs), float(a.mean() * 100),
-                    float(b.mean() * 100), ci(ma), ci(mb), ci(ma - mb))
+    return Contrast(dan, twin, len(a), len(b), len(envs), float(a.mean() * 100), float(b.mean() * 100),
+                    ci(ma), ci(mb), ci(ma - mb), tuple(map(float, a.mean(1) * 100)), tuple(map(float, b.mean(1) * 100)))
 
 
 def contrasts(paths: list[Path], split: str = "test500") -> list[Contrast]:
@@ -125,7 +141,7 @@ def to_markdown(items: list[Contrast]) -> str:
     if not items:
         return "No contrast: no DAN row was evaluated beside its independent twin.\n"
     head = ("DAN", "twin", "seeds", "envs", "DAN success % [95 % CI]", "twin success % [95 % CI]",
-            "difference [95 % CI]", "holds beyond both intervals")
+            "per seed (min–max)", "difference [95 % CI]", "holds beyond both intervals")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in items:
         verdict = "yes" if c.holds else "no"
@@ -133,11 +149,13 @@ def to_markdown(items: list[Contrast]) -> str:
             verdict += f" (fewer than {MIN_SEEDS} seeds)"
         lines.append(f"| {c.dan} | {c.twin} | {c.dan_seeds} / {c.twin_seeds} | {c.envs} | "
                      f"{_pct(c.dan_success, c.dan_ci)} | {_pct(c.twin_success, c.twin_ci)} | "
+                     f"{_range(c.dan_by_seed)} / {_range(c.twin_by_seed)} | "
                      f"{c.dan_success - c.twin_success:+.1f} [{c.diff_ci[0]:+.1f}, {c.diff_ci[1]:+.1f}] | {verdict} |")
-    note = ("Success pooled over each row's seeds; 95 % intervals from a percentile bootstrap that resamples "
-            f"whole test environments ({BOOTSTRAP_RESAMPLES:,} draws, shared by both rows, so the difference is "
-            f"paired). A contrast holds when the DAN's interval lies wholly above its twin's; a claim needs "
-            f"{MIN_SEEDS} seeds of each row.")
+    note = ("Success: the mean over each row's seeds. 95 % intervals from a percentile bootstrap "
+            f"({BOOTSTRAP_RESAMPLES:,} draws) that resamples whole test environments, the same for both rows (so "
+            "the difference is paired), then each row's seeds (so one bad training widens the interval). A "
+            f"contrast holds when the DAN's interval lies wholly above its twin's; a claim needs {MIN_SEEDS} seeds "
+            "of each row.")
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 
@@ -145,11 +163,17 @@ def to_csv(items: list[Contrast]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["dan", "twin", "dan_seeds", "twin_seeds", "envs", "dan_success", "dan_ci_lo", "dan_ci_hi",
-                "twin_success", "twin_ci_lo", "twin_ci_hi", "diff_ci_lo", "diff_ci_hi", "holds", "enough_seeds"])
+                "twin_success", "twin_ci_lo", "twin_ci_hi", "diff_ci_lo", "diff_ci_hi", "holds", "enough_seeds",
+                "dan_by_seed", "twin_by_seed"])
     for c in items:
         w.writerow([c.dan, c.twin, c.dan_seeds, c.twin_seeds, c.envs, c.dan_success, *c.dan_ci, c.twin_success,
-                    *c.twin_ci, *c.diff_ci, int(c.holds), int(c.enough_seeds)])
+                    *c.twin_ci, *c.diff_ci, int(c.holds), int(c.enough_seeds),
+                    " ".join(f"{v:g}" for v in c.dan_by_seed), " ".join(f"{v:g}" for v in c.twin_by_seed)])
     return buf.getvalue()
+
+
+def _range(v: tuple[float, ...]) -> str:
+    return "—" if not v else f"{v[0]:.1f}" if len(v) == 1 else f"{min(v):.1f}–{max(v):.1f}"
 
 
 def _pct(v: float, ci: tuple[float, float]) -> str:

@@ -4,8 +4,10 @@ Each ``summary.json`` that ``danctl eval`` writes carries its table row (``summa
 task, map, observation, architecture, V, F, P, C, regime, seed, training scale) and its
 evaluation scale, so the table needs nothing but the summaries. Rows that differ only in their
 training seed are one table row: the mean over seeds and, with two or more seeds, the spread
-(sample standard deviation) and the seed count. A single-seed row shows the 95 % CI of its
-metrics instead (Wilson for rates, bootstrap for means: see ``dan.eval.metrics``).
+over seeds (the sample standard deviation, n - 1, and the range, lowest to highest seed) and the
+seed count. A single-seed row shows the 95 % CI of its metrics instead (Wilson for rates,
+bootstrap for means: see ``dan.eval.metrics``). Whether a DAN row beats its twin beyond the
+intervals is :mod:`dan.eval.contrasts`'.
 """
 
 from __future__ import annotations
@@ -144,6 +146,7 @@ def aggregate(summaries: list[dict]) -> list[dict]:
             v = [x * mult for x in v if x is not None]
             row[key] = float(np.mean(v)) if v else None
             row[key + "_sd"] = float(np.std(v, ddof=1)) if len(v) > 1 else None
+            row[key + "_range"] = [float(min(v)), float(max(v))] if len(v) > 1 else None
             ci = ss[0][key].get("ci95") if len(ss) == 1 else None
             row[key + "_ci"] = [c * mult if c is not None else None for c in ci] if ci else None
         out.append(row)
@@ -164,13 +167,15 @@ def _training(r: dict) -> str:
     return text + (f", {', '.join(extra)}" if extra else "")
 
 
-def _fmt(row: dict, key: str, digits: int) -> str:
+def _fmt(row: dict, key: str, digits: int, with_range: bool = False) -> str:
     v = row[key]
     if v is None:
         return "—"
     text = f"{v:.{digits}f}"
     if row[key + "_sd"] is not None:
-        return f"{text} ± {row[key + '_sd']:.{digits}f}"
+        lo, hi = row[key + "_range"]
+        span = f" ({lo:.{digits}f}–{hi:.{digits}f})" if with_range else ""
+        return f"{text} ± {row[key + '_sd']:.{digits}f}{span}"
     ci = row[key + "_ci"]
     if ci and None not in ci and not math.isclose(ci[0], ci[1]):
         return f"{text} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
@@ -183,7 +188,7 @@ HEADER = ("task", "map", "obs.", "id", "architecture", "V", "F", "P", "C", "succ
 
 def _cells(r: dict) -> list[str]:
     return [r["task"] or "", r["map"] or "", r["observation"] or "", r["id"] or "", r["architecture"] or "",
-            r["V"] or "", r["F"] or "", r["P"] or "", r["C"] or "", _fmt(r, "success_rate", 1), _fmt(r, "mean_steps", 1),
+            r["V"] or "", r["F"] or "", r["P"] or "", r["C"] or "", _fmt(r, "success_rate", 1, True), _fmt(r, "mean_steps", 1),
             _fmt(r, "collision_rate", 1), _fmt(r, "mean_discounted_return", 2),
             _training(r), r["eval_scale"], str(r["seeds"])]
 
@@ -194,26 +199,45 @@ def _cell(text: str) -> str:
     return " ".join(str(text).split()).replace("\\", "\\\\").replace("|", "\\|")
 
 
-def to_markdown(rows: list[dict]) -> str:
-    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
-    lines += ["| " + " | ".join(_cell(c) for c in _cells(r)) + " |" for r in rows]
+HEADLINE = ("task", "id", "architecture", "success %", "training", "seeds")
+
+
+def _headline_cells(r: dict) -> list[str]:
+    """The README's compact row: the architecture with its parts ("DAN(F+P), HF + VI")."""
+    parts = " + ".join(r[k] for k in ("V", "F", "P", "C") if r[k])
+    arch = ", ".join(x for x in (r["architecture"], parts) if x)
+    return [r["task"] or "", r["id"] or "", arch, _fmt(r, "success_rate", 1, True), _training(r), str(r["seeds"])]
+
+
+def to_markdown(rows: list[dict], layout: str = "full") -> str:
+    """The table as Markdown: ``full``, the paper's layout with every metric, or ``headline``,
+    success alone (the README's)."""
+    if layout not in ("full", "headline"):
+        raise ValueError(f"layout {layout!r}")
+    head, cells = (HEADER, _cells) if layout == "full" else (HEADLINE, _headline_cells)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(_cell(c) for c in cells(r)) + " |" for r in rows]
     note = ("Single-seed rows: value [95 % CI] (Wilson for rates, bootstrap for means); several seeds: "
-            "mean ± sd over seeds. Steps: successful episodes only. Collision: % of episodes with ≥ 1 collision.")
+            "mean ± sd over seeds (sample sd), success also with its range over seeds (lowest–highest). Steps: "
+            "successful episodes only. Collision: % of episodes with ≥ 1 collision.")
+    if layout == "headline":
+        note = ("Success in the test worlds; one seed: [95 % CI] (Wilson); several seeds: mean ± sd over seeds "
+                "(lowest–highest seed).")
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 
 def to_csv(rows: list[dict]) -> str:
     cols = list(ROW_KEYS) + ["regime", "train_scale", "eval_scale", "seeds", "device", "train_wall_s"]
     for key, _, _ in METRICS:
-        cols += [key, key + "_sd", key + "_ci_lo", key + "_ci_hi"]
+        cols += [key, key + "_sd", key + "_ci_lo", key + "_ci_hi", key + "_min", key + "_max"]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(cols)
     for r in rows:
         vals = [r[k] for k in cols[:len(ROW_KEYS) + 6]]
         for key, _, _ in METRICS:
-            ci = r[key + "_ci"] or [None, None]
-            vals += [r[key], r[key + "_sd"], ci[0], ci[1]]
+            ci, span = r[key + "_ci"] or [None, None], r[key + "_range"] or [None, None]
+            vals += [r[key], r[key + "_sd"], ci[0], ci[1], span[0], span[1]]
         w.writerow(["" if v is None else v for v in vals])
     return buf.getvalue()
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 from dan.errors import DanError
 from dan.eval.contrasts import CONTRASTS
@@ -25,7 +26,8 @@ from dan.training.train import admitted_regime
 # A block per task (its rows A1..., the baselines apart as U), named by the task's letter.
 BLOCKS = {t: [r for r in ARCHS if r[0] == t] for t in TASK_SPECS} | {"U": [r for r in ARCHS if r.startswith("U-")]}
 MAX_SEEDS = 100
-SCALES = ("full", "reduced")
+Scale = Literal["full", "reduced"]
+SCALES: tuple[str, ...] = get_args(Scale)
 
 
 @dataclass(frozen=True)
@@ -176,5 +178,5 @@ def build_plan(rows: list[str], seeds: int, out: Path, scale: str = "full", devi
     return steps
 
 
-__all__ = ["BLOCKS", "PROFILES", "RowScale", "Step", "SCALES", "parse_rows", "build_plan", "row_scale",
+__all__ = ["BLOCKS", "PROFILES", "RowScale", "Step", "Scale", "SCALES", "parse_rows", "build_plan", "row_scale",
            "vision_dir", "needs_images"]

@@ -19,13 +19,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 from dan.errors import DanError
 from dan.safeio import read_json
 from dan.reproduce.estimate import estimate, measured_rates
-from dan.reproduce.plan import Step, build_plan, needs_images, parse_rows
+from dan.reproduce.plan import SCALES, Scale, Step, build_plan, needs_images, parse_rows
 
 SPLIT = "test500"
+Device = Literal["auto", "cpu", "cuda"]
 OVERRIDES = ("envs", "max_epochs", "epoch_batches", "val_envs", "search_epochs", "search_envs", "search_grid")
 
 
@@ -34,12 +36,12 @@ class ReproduceConfig:
     """`danctl reproduce`. The overrides (None: the profile's) apply to every row of the plan."""
 
     rows: str = "all"                  # A, B, C, D, U, all or row ids, comma-separated
-    scale: str = "full"                # full | reduced (dan.reproduce.plan.PROFILES)
+    scale: Scale = "full"              # dan.reproduce.plan.PROFILES
     seeds: int = 1                     # seeds 0..N-1 of every row
     contrast_seeds: int | None = None  # seeds of the rows of the six contrasts, when more than ``seeds``
     data: Path | None = None           # the dataset every row trains on (danctl gen)
     out: Path = Path("runs")           # one run directory per row and seed, and the shared vision CNNs
-    device: str = "auto"               # auto | cpu | cuda (the image rows' profile follows it)
+    device: Device = "auto"            # the image rows' profile follows it
     eval_envs: int = 500               # test500 envs each row is evaluated in
     eval_workers: int = 1              # eval processes
     threads: int = 1                   # torch threads of training and of each eval process
@@ -56,6 +58,10 @@ class ReproduceConfig:
 
     def validate(self) -> None:
         from dan.eval.env import check_split
+        if self.scale not in SCALES:
+            raise DanError(f"--scale must be one of {', '.join(SCALES)}, got {self.scale!r}")
+        if self.device not in get_args(Device):
+            raise DanError(f"--device must be one of {', '.join(get_args(Device))}, got {self.device!r}")
         size = check_split(SPLIT)
         if not isinstance(self.eval_envs, int) or not 1 <= self.eval_envs <= size:
             raise DanError(f"--eval-envs must be an integer in 1..{size}, got {self.eval_envs!r}")
@@ -279,15 +285,17 @@ def write_tables(cfg: ReproduceConfig) -> bool:
     """The table (and contrasts) of every evaluated run under ``out``, as Markdown and CSV; False
     when there is none yet."""
     from dan.eval import contrasts as con
-    from dan.eval.table import results_table, to_csv, to_markdown
+    from dan.eval.table import results_table, to_csv
+    from dan.reproduce.blocks import Block, render
     runs = evaluated_runs(Path(cfg.out))
     if not runs:
         return False
     rows = results_table(runs)
     items = con.contrasts(runs, SPLIT)
-    md = "\n".join([f"# Results: `{cfg.command}`", "", metadata(cfg.command), "", to_markdown(rows).rstrip(), "",
-                    "## DAN against its independent twin", "", con.to_markdown(items).rstrip(), ""])
-    _write(cfg.markdown_path, md)
+    # The table is a block (dan.reproduce.blocks): `danctl table --check` finds it stale when a run
+    # changes, and `danctl table --write` puts the same block into another page.
+    block = Block("results", tuple(str(r) for r in runs), contrasts=True)
+    _write(cfg.markdown_path, f"# Results: `{cfg.command}`\n\n{render(block, cfg.command)}")
     _write(cfg.csv_path, to_csv(rows))
     _write(cfg.csv_path.with_name(cfg.csv_path.stem + "_contrasts.csv"), con.to_csv(items))
     return True

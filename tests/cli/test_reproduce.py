@@ -12,16 +12,26 @@ import time
 
 import pytest
 
+from dan.errors import DanError
 from dan.reproduce.run import ReproduceConfig
 from tests.conftest import one_error_line
 
 TOY = ["--max-epochs", "1", "--epoch-batches", "1", "--val-envs", "1", "--eval-envs", "1"]
 
 
-def test_the_flag_defaults_are_the_config_s():
+def test_the_flag_defaults_and_choices_are_the_config_s():
+    from typing import get_args
+
     from dan.cli import reproduce as cli
+    from dan.reproduce import run
     d = ReproduceConfig()
     assert (cli.ROWS, cli.SCALE, cli.SEEDS, cli.OUT, cli.EVAL_ENVS) == (d.rows, d.scale, d.seeds, d.out, d.eval_envs)
+    assert get_args(cli.Scale) == get_args(run.Scale) == ("full", "reduced")
+    assert get_args(cli.Device) == get_args(run.Device) == ("auto", "cpu", "cuda")
+    for bad, needle in (({"scale": "huge"}, "--scale must be one of full, reduced"),
+                        ({"device": "tpu"}, "--device must be one of auto, cpu, cuda")):
+        with pytest.raises(DanError, match=needle):
+            ReproduceConfig(**bad).validate()
 
 
 def test_dry_run_prints_every_requested_run_in_order_and_writes_nothing(tmp_path, danctl):
@@ -45,7 +55,8 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(toy_noimg_dataset, tmp_
                          (["--rows", ""], "--rows takes A, B, C, D, U, all or row ids"),
                          (["--rows", "C5"], "has no images (generated with --no-images); rows C5 need them"),
                          (["--rows", "A4", "--seeds", "0"], "--seeds must be an integer in 1..100"),
-                         (["--rows", "A4", "--scale", "huge"], "--scale must be one of full, reduced"),
+                         (["--rows", "A4", "--scale", "huge"], "'huge' is not one of 'full', 'reduced'"),
+                         (["--rows", "A4", "--device", "tpu"], "'tpu' is not one of 'auto', 'cpu', 'cuda'"),
                          (["--rows", "A4", "--eval-envs", "501"], "--eval-envs must be an integer in 1..500"),
                          (["--rows", "A4", "--search-grid", "3:x"], "--search-grid takes N:L:D")):
         code, stdout, err = danctl("reproduce", "--data", toy_noimg_dataset, "-o", out, *args)
@@ -67,8 +78,11 @@ def test_a_plan_finished_over_two_sittings_skips_what_is_done(toy_noimg_dataset,
     assert "[1/2] A3__independent__s0: training" in stdout
     assert (out / "A4__e2e__s0" / "best.pt").read_bytes() == best
     md = (out / "results.md").read_text()
-    assert md.splitlines()[2].startswith("*") and ", commit " in md.splitlines()[2]
-    assert "`danctl reproduce --rows A3,A4 --data " in md.splitlines()[2]
+    assert md.splitlines()[2].startswith("<!-- danctl table results: ") and md.splitlines()[2].endswith(" --contrasts -->")
+    assert md.splitlines()[3].startswith("*") and ", commit " in md.splitlines()[3]
+    assert "`danctl reproduce --rows A3,A4 --data " in md.splitlines()[3]
+    code, stdout, err = danctl("table", "--check", out / "results.md")   # the table is a block its runs rebuild
+    assert code == 0, err
     assert "| A3 |" in md and "| A4 |" in md and "| A4 | A3 | 1 / 1 | 1 |" in md
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert [r["id"] for r in rows] == ["A3", "A4"] and all(r["device"] == "cpu" for r in rows)

@@ -26,3 +26,12 @@ def test_bad_paths_are_one_line_and_write_nothing(tmp_path, danctl):
         code, out, err = danctl("table", *paths, "--csv", tmp_path / "t.csv")
         assert code == 2 and needle in one_error_line(err) and out == ""
     assert not (tmp_path / "t.csv").exists()
+
+
+def test_table_of_the_zoo_prints_every_shipped_row(danctl):
+    from pathlib import Path
+    zoo = sorted((Path(__file__).resolve().parents[2] / "zoo").iterdir())     # what `danctl table zoo/*` gets
+    code, out, err = danctl("table", *zoo)
+    assert code == 0, err
+    ids = [ln.split(" | ")[3] for ln in out.splitlines()[2:] if ln.startswith("| ")]   # past header and rule
+    assert ids == [p.name for p in zoo] and "| A4 | DAN(P) |" in out and "test500 500 envs × 1" in out

@@ -58,3 +58,16 @@ def test_bad_paths(tmp_path, evals):
     (bad / "summary.json").write_text("{}")
     with pytest.raises(DanError, match="not a danctl eval summary"):
         results_table([bad])
+
+
+def test_seeds_of_a_row_give_mean_sd_and_range(tmp_path):
+    from tests.eval.synthetic import pattern, write_eval
+    for seed, ones in enumerate((60, 70, 90)):
+        write_eval(tmp_path, "A4", seed, pattern(100, ones))
+    (row,) = results_table(sorted(tmp_path.iterdir()))
+    assert row["seeds"] == 3 and row["success_rate"] == pytest.approx(220 / 3)
+    assert row["success_rate_sd"] == pytest.approx(15.275, abs=1e-3) and row["success_rate_range"] == [60.0, 90.0]
+    assert "| 73.3 ± 15.3 (60.0–90.0) |" in to_markdown([row])
+    assert "| A4 | DAN(P), VI-short | 73.3 ± 15.3 (60.0–90.0) |" in to_markdown([row], "headline")
+    (line,) = csv.DictReader(io.StringIO(to_csv([row])))
+    assert (float(line["success_rate_min"]), float(line["success_rate_max"])) == (60.0, 90.0)
