@@ -9,7 +9,7 @@ A block is the text between two marker lines, which name it and record what it w
     <!-- /danctl table headline -->
 
 Writing replaces the block's text with the table the runs give now, headed by one line of
-metadata (:func:`dan.reproduce.run.metadata`). Checking rebuilds every block of a file from the
+metadata (:func:`metadata`). Checking rebuilds every block of a file from the
 paths and options on its first marker and calls it *stale* where the table differs from what is
 written, so a page whose figures were edited by hand, or whose runs gained a seed or were
 evaluated again, is found. The metadata line is left out of the comparison: the same runs give
@@ -20,8 +20,12 @@ as on the command line.
 from __future__ import annotations
 
 import glob
+import os
+import platform
 import re
 import shlex
+import subprocess
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -146,7 +150,6 @@ def table_text(block: Block) -> str:
 
 def render(block: Block, command: str) -> str:
     """The whole block: begin marker, metadata line, table, end marker."""
-    from dan.reproduce.run import metadata
     return f"{block.marker()}\n{metadata(command)}\n\n{table_text(block)}{block.end()}\n"
 
 
@@ -230,6 +233,40 @@ def _short(line: str, n: int = 120) -> str:
     return repr(line if len(line) <= n else line[:n - 1] + "…")
 
 
+def metadata(command: str) -> str:
+    """One line: date, commit, hardware, the command."""
+    import torch
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (f"*{time.strftime('%Y-%m-%d %H:%M %Z')}, commit {commit()}, {cpu_model()} ({os.cpu_count()} cores), "
+            f"{gpu}; `{command}`*")
+
+
+def commit() -> str:
+    """The short commit of the checkout danctl runs from (+ "with local changes"), or its version."""
+    import dan
+    root = Path(dan.__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return f"unknown (danctl {dan.__version__})"
+    if sha.returncode != 0 or not sha.stdout.strip():
+        return f"unknown (danctl {dan.__version__})"
+    return sha.stdout.strip() + (" with local changes" if dirty.stdout.strip() else "")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _replace_file(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     try:
@@ -241,4 +278,4 @@ def _replace_file(path: Path, text: str) -> None:
 
 
 __all__ = ["Block", "Stale", "LAYOUTS", "Layout", "check_name", "parse_marker", "table_text", "render", "write_block",
-           "check_file"]
+           "check_file", "metadata", "commit", "cpu_model"]

@@ -12,9 +12,6 @@ table of what it finished and the next sitting goes on from there.
 
 from __future__ import annotations
 
-import os
-import platform
-import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,6 +20,7 @@ from typing import Literal, get_args
 
 from dan.errors import DanError
 from dan.safeio import read_json
+from dan.reproduce.blocks import metadata
 from dan.reproduce.estimate import estimate, measured_rates
 from dan.reproduce.plan import SCALES, Scale, Step, build_plan, needs_images, parse_rows
 
@@ -245,40 +243,6 @@ def reproduce(cfg: ReproduceConfig, log: Callable[[str], None] = print) -> list[
 def evaluated_runs(out: Path) -> list[Path]:
     """Run directories under ``out`` with a test500 evaluation."""
     return sorted(p for p in Path(out).iterdir() if (p / f"eval_{SPLIT}" / "summary.json").is_file())
-
-
-def metadata(command: str) -> str:
-    """One line: date, commit, hardware, the command."""
-    import torch
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return (f"*{time.strftime('%Y-%m-%d %H:%M %Z')}, commit {commit()}, {cpu_model()} ({os.cpu_count()} cores), "
-            f"{gpu}; `{command}`*")
-
-
-def commit() -> str:
-    """The short commit of the checkout danctl runs from (+ "with local changes"), or its version."""
-    import dan
-    root = Path(dan.__file__).resolve().parents[1]
-    try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return f"unknown (danctl {dan.__version__})"
-    if sha.returncode != 0 or not sha.stdout.strip():
-        return f"unknown (danctl {dan.__version__})"
-    return sha.stdout.strip() + (" with local changes" if dirty.stdout.strip() else "")
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def write_tables(cfg: ReproduceConfig) -> bool:
