@@ -139,20 +139,37 @@ def _baseline_cpu():
 
 
 def _solver_at(rev: str):
-    """``solve_pomdp`` of dan/expert/pointbased.py as it was at git revision ``rev`` (e.g. main, to
-    measure a change against the code before it in the same run, on the same models and limits)."""
+    """``solve_pomdp`` of the point-based solver as it was at git revision ``rev`` (e.g. main, to
+    measure a change against the code before it in the same run, on the same models and limits):
+    the package ``dan/expert/pointbased/`` loaded as ``pointbased_rev``, or the single file
+    ``dan/expert/pointbased.py`` of revisions before the package."""
     import importlib.util
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
-    try:
-        src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:dan/expert/pointbased.py"], check=True,
-                             capture_output=True, text=True).stdout
-    except subprocess.CalledProcessError as e:
-        sys.exit(f"expert.py: error: --baseline-rev {rev}: {e.stderr.strip().splitlines()[-1] if e.stderr else e}")
-    path = Path(tempfile.mkdtemp(prefix="dan-rev-")) / "pointbased_rev.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("pointbased_rev", path)
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", "-C", str(root), *args], check=True, capture_output=True, text=True).stdout
+        except subprocess.CalledProcessError as e:
+            sys.exit(f"expert.py: error: --baseline-rev {rev}: {e.stderr.strip().splitlines()[-1] if e.stderr else e}")
+
+    tmp = Path(tempfile.mkdtemp(prefix="dan-rev-"))
+    package = subprocess.run(["git", "-C", str(root), "cat-file", "-t", f"{rev}:dan/expert/pointbased"],
+                             capture_output=True, text=True).stdout.strip() == "tree"
+    if package:
+        where = tmp / "pointbased_rev"
+        where.mkdir()
+        for name in git("ls-tree", "--name-only", f"{rev}:dan/expert/pointbased").split():
+            if name.endswith(".py"):   # its own modules under the new name; the rest of dan stays today's
+                src = git("show", f"{rev}:dan/expert/pointbased/{name}").replace("dan.expert.pointbased", "pointbased_rev")
+                (where / name).write_text(src)
+        spec = importlib.util.spec_from_file_location("pointbased_rev", where / "__init__.py",
+                                                      submodule_search_locations=[str(where)])
+    else:
+        path = tmp / "pointbased_rev.py"
+        path.write_text(git("show", f"{rev}:dan/expert/pointbased.py"))
+        spec = importlib.util.spec_from_file_location("pointbased_rev", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
@@ -438,7 +455,7 @@ def main() -> None:
     ap.add_argument("--shared", nargs="*", default=["Tiger", "Hallway"],
                     help="models from shared/pomdp beside the repository to solve (default Tiger Hallway)")
     ap.add_argument("--baseline-rev", metavar="REV",
-                    help="also run dan/expert/pointbased.py as of this git revision (e.g. main), same limits")
+                    help="also run the point-based solver as of this git revision (e.g. main), same limits")
     ap.add_argument("--b1-worlds", type=int, default=3, help="test500 worlds for the B1/C1 path on true models")
     ap.add_argument("--b1-run", type=Path, default=None,
                     help="a trained B1 run (danctl train --regime independent --arch B1): its learned models")

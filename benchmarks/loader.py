@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader
 from dan.datasets import DatasetReader, GenConfig, generate
 from dan.datasets.loaders import STEP_KEYS, TrajectorySegments, segments
 from dan.sim import task_spec
+from dan.training.config import TASK_BPTT
 
 
 def naive(root: Path, split: str, task: str, L: int, max_traj: int) -> tuple[int, float]:
@@ -53,7 +54,7 @@ def ours(root: Path, split: str, task: str, L: int, batch: int, workers: int) ->
     t0 = time.perf_counter()
     windows = 0
     for b in it:
-        for seg in segments(b):
+        for seg in segments(b, L):
             windows += int(seg["mask"].any(1).sum())  # windows holding at least one real step
     return windows, time.perf_counter() - t0
 
@@ -74,7 +75,7 @@ def main() -> None:
         root = tmp / "ds"
         generate(GenConfig(envs=args.envs, val=1, test=1, shard_envs=max(1, args.envs // 2), out=root))
     try:
-        L = task_spec(args.task).segment_len
+        L = TASK_BPTT[args.task]                      # the e2e rows' BPTT length (training's default)
         res = {"data": str(root), "task": args.task, "segment_len": L, "batch": args.batch}
         n_naive, t_naive = naive(root, "train", args.task, L, args.naive_traj)
         res["naive_windows_per_s"] = n_naive / t_naive

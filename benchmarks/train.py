@@ -56,11 +56,11 @@ def e2e_rate(arch: str, data: Path, n: int, update: str, stage_index: int, batch
     opt = torch.optim.RMSprop(params, lr=d.lr, alpha=0.9)
     ds = TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=1, group_envs=group)
     stream = BatchStream(ds, workers)
-    train_batch(net, next(stream.take(1)), stage, opt, params, cfg, spec.task)  # warm-up
+    train_batch(net, next(stream.take(1)), stage, opt, params, cfg, spec.task, bptt=d.bptt)  # warm-up
     t0, c0 = time.perf_counter(), time.process_time()
     trajs = steps = updates = 0
     for b in stream.take(n):
-        _, s, _, u, _ = train_batch(net, b, stage, opt, params, cfg, spec.task)
+        _, s, _, u, _ = train_batch(net, b, stage, opt, params, cfg, spec.task, bptt=d.bptt)
         trajs, steps, updates = trajs + len(b["length"]), steps + s, updates + u
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     lr = loader_rate(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt, seed=2),
@@ -104,10 +104,10 @@ def val_seconds(arch: str, data: Path, stage_index: int, batch: int) -> tuple[fl
     net = build(arch, seed=0)
     stage = net.spec.curriculum[stage_index]
     cfg = TrainConfig(arch=arch, data=data, progress=False)
-    val = list(TrajectorySegments(data, "val", net.spec.task, batch_size=batch, shuffle=False,
-                                  segment_len=derived(cfg, arch, net.spec.task).bptt))
+    bptt = derived(cfg, arch, net.spec.task, unstructured=net.spec.unstructured is not None).bptt
+    val = list(TrajectorySegments(data, "val", net.spec.task, batch_size=batch, shuffle=False, segment_len=bptt))
     t0 = time.perf_counter()
-    evaluate(net, val, stage, cfg, net.spec.task)
+    evaluate(net, val, stage, cfg, net.spec.task, bptt=bptt)
     return time.perf_counter() - t0, sum(len(b["length"]) for b in val)
 
 
@@ -127,7 +127,7 @@ def _frozen_step(arch: str, data: Path, weights: Path | None, n: int, batch: int
     it = iter(TrajectorySegments(data, "train", spec.task, batch_size=batch or d.batch_size, segment_len=d.bptt,
                                  seed=1, group_envs=group))
     batches = [next(it) for _ in range(n)]
-    return (lambda b: train_batch(net, b, stage, opt, params, cfg, spec.task)), batches
+    return (lambda b: train_batch(net, b, stage, opt, params, cfg, spec.task, bptt=d.bptt)), batches
 
 
 def denormal_rate(arch: str, data: Path, n: int, weights: Path | None, repeats: int = 2) -> dict:
@@ -223,20 +223,20 @@ def schedule_race(arch: str, data: Path, minutes: float, batch: int, every_s: fl
         stream = BatchStream(TrajectorySegments(data, "train", spec.task, batch_size=batch, segment_len=d.bptt,
                                                 seed=1, group_envs=group))
         val = list(TrajectorySegments(data, "val", spec.task, batch_size=batch, shuffle=False, envs=200, segment_len=d.bptt))
-        curve = [(0.0, 0, evaluate(net, val, stage, cfg, spec.task)["loss"], 0.0)]
+        curve = [(0.0, 0, evaluate(net, val, stage, cfg, spec.task, bptt=d.bptt)["loss"], 0.0)]
         clock, wall, next_eval, batches = 0.0, 0.0, every_s, 0
         while clock < minutes * 60:
             b = next(stream.take(1))
             net.train()
             t0, w0 = time.process_time(), time.perf_counter()
-            train_batch(net, b, stage, opt, params, cfg, spec.task)
+            train_batch(net, b, stage, opt, params, cfg, spec.task, bptt=d.bptt)
             clock += time.process_time() - t0
             wall += time.perf_counter() - w0
             batches += 1
             if clock >= next_eval:
-                curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"], wall))
+                curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task, bptt=d.bptt)["loss"], wall))
                 next_eval += every_s
-        curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task)["loss"], wall))
+        curve.append((clock, batches, evaluate(net, val, stage, cfg, spec.task, bptt=d.bptt)["loss"], wall))
         out[f"{update}/{'envs' if group else 'random'}"] = curve
         print(f"{arch} {update:10s} {'whole envs' if group else 'random':10s} val loss by training CPU time: "
               + ", ".join(f"{t / 60:.1f} min: {v:.4f}" for t, _, v, _ in curve)

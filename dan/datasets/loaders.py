@@ -226,21 +226,23 @@ class TrajectorySegments(_ShardStream):
         for k in ("init_belief", "occupied", "walls", "goal", "env", "traj"):
             out[k] = torch.from_numpy(np.stack([ep[k] for ep in eps]))
         out["map"] = self.spec.robot_map(out["occupied"], out["walls"])  # the map the task gives the robot
-        out["segment_len"] = torch.tensor(L)
         return out
 
 
-def segments(batch: dict[str, torch.Tensor]) -> Iterator[dict[str, torch.Tensor]]:
-    """Consecutive BPTT segments of a :class:`TrajectorySegments` batch, from the first step.
+def segments(batch: dict[str, torch.Tensor], segment_len: int) -> Iterator[dict[str, torch.Tensor]]:
+    """Consecutive BPTT segments of ``segment_len`` steps (the trainer's BPTT length, the one its
+    :class:`TrajectorySegments` pads to) of a batch, from the first step.
 
     Step tensors become (B, L, ...); ``first`` is True only for segment 0, which alone carries
     ``init_belief``; ``mask`` is False on padding after a trajectory's end. The trainer
     carries (detached) belief and LSTM state from one segment to the next.
     """
-    L = int(batch["segment_len"])
+    L = int(segment_len)
+    if L < 1:
+        raise DanError(f"segment_len must be >= 1, got {segment_len}")
     T = batch["mask"].shape[1]
     per_traj = ("occupied", "walls", "map", "goal", "env", "traj", "length")
-    step_keys = [k for k, v in batch.items() if k not in per_traj + ("init_belief", "segment_len")]
+    step_keys = [k for k in batch if k not in per_traj + ("init_belief",)]
     for i, t0 in enumerate(range(0, T, L)):
         seg = {k: batch[k][:, t0:t0 + L] for k in step_keys}
         seg.update({k: batch[k] for k in per_traj})

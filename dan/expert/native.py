@@ -1,5 +1,6 @@
 """The point-based solver's sawtooth kernel in C (``sawtooth.c``), called through ctypes; the numpy
-code in ``pointbased.PointBasedSolver._sawtooth`` is the fallback and the reference (same bounds, tested).
+code in ``dan.expert.pointbased.sawtooth.Sawtooth.bound_numpy`` is the fallback and the reference (same
+bounds, tested).
 
 Why (ours): on small models a trial step is a few dozen numpy calls on arrays of a handful of
 entries, and the sawtooth's twenty-odd were about half of it (network: ~100 us a call for five

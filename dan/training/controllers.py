@@ -68,16 +68,16 @@ def controller_values(net, state, seg: dict, prev: Tensor, fully_observed: bool)
 
 
 def controller_batch(net, batch: dict, fully_observed: bool, opt, params, cfg, dist: Dist = LOCAL,
-                     call=None) -> tuple[float, int, int, int]:
-    """One batch of whole trajectories: (loss sum, real steps, correct argmaxes, updates), this
-    rank's share. Under DDP (``call = dist.wrap(net)``) as the e2e loop: this rank's share of the
+                     call=None, *, bptt: int) -> tuple[float, int, int, int]:
+    """One batch of whole trajectories in BPTT segments of ``bptt`` steps: (loss sum, real steps,
+    correct argmaxes, updates), this rank's share. Under DDP (``call = dist.wrap(net)``) as the e2e loop: this rank's share of the
     batch, each loss normalised by the real steps of all ranks."""
     call = call or (lambda fn: fn(net))
     batch = longest_first(dist.shard(batch))  # longest first: only the trajectories still running are computed
     with torch.no_grad():
         state = net.reset(EpisodeContext.from_batch(batch, net.spec.task))
     prev_all = shift_actions(batch["action"])
-    segs = list(segments(batch))
+    segs = list(segments(batch, bptt))
     n_all = dist.sum([float(seg["mask"].sum()) for seg in segs])  # real steps per segment, all ranks
 
     def rollout(net_, i: int, state) -> Piece:
@@ -146,7 +146,7 @@ def train_controller(ctx: RunContext, first_phase: int) -> int:
         bar = tqdm(ph.stream.take(cfg.epoch_batches), total=cfg.epoch_batches or None, leave=False,
                    desc=f"{spec.id} {name} epoch {ph.stopping.epoch + 1}", disable=not (cfg.progress and dist.main))
         for batch in bar:
-            t, n, c, u = controller_batch(net, batch, fully, opt, params, cfg, dist, call)
+            t, n, c, u = controller_batch(net, batch, fully, opt, params, cfg, dist, call, bptt=d.bptt)
             tot, steps, correct = tot + t, steps + n, correct + c
             run.steps += u
             bar.set_postfix(loss=f"{tot / max(steps, 1):.4f}")

@@ -1,6 +1,8 @@
 """The one thin module that composes learned models (``dan.training.models``) with the fixed
 algorithms (``dan.training.algorithms``) into a DAN, and :func:`build`, the only reader of an
-:class:`~dan.training.archs.ArchSpec`.
+:class:`~dan.training.archs.ArchSpec`: a DAN for a structured row, an
+:class:`~dan.training.baseline.UnstructuredBaseline` for U-A … U-D, both behind one interface
+(:class:`~dan.training.network.Network`).
 
 A built DAN is a :class:`~dan.training.policy.Policy`. Per episode batch (:meth:`DAN.reset`):
 the map-only tensors — Z's map features, heterogeneous T kernels, R and Q — are computed once
@@ -14,37 +16,36 @@ filter's fused rollout, one LSTM call) and equals repeated steps (tested). VI-re
 change their planner state as they act, so their rollout steps.
 
 Which modules exist, what they read and what is trained follows from the spec's fields only.
-Parts outside ``DAN(...)`` of an e2e row are frozen here (``requires_grad=False``): the
-independent regime trains a module by switching it back on for itself.
+Parts outside ``DAN(...)`` of an e2e row are frozen by :func:`build` (``requires_grad=False``):
+the independent regime trains a module by switching it back on for itself.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from dan.errors import DanError
-from dan.render.settings import CAMERA, CameraSpec
+from dan.render.settings import CameraSpec
 from dan.sim import N_ACTIONS, task_spec
 from dan.training import algorithms as alg
 from dan.training.archs import ArchSpec, get_arch
+from dan.training.baseline import UnstructuredBaseline
 from dan.training.models import (HeterogeneousTransition, HomogeneousTransition, LSTMController, ObservationModel,
-                                 RewardModel, UnstructuredNet, VisionCNN)
+                                 RewardModel)
 from dan.training.models._grid import goal_channel
-from dan.training.policy import EpisodeContext, Stepwise, bit_heads
-
-FEATURES = 16   # CNN-f / f-HF / f-LSTM feature size
-PER_ROW_FEATURES = ("unstructured",)  # DANState.features kept per row; the others are per distinct map
+from dan.training.network import FEATURES, Network, Percept, vision_model
+from dan.training.policy import EpisodeContext, Stepwise
 
 
 @dataclass(frozen=True)
 class DANState:
     """Everything a DAN carries between steps (nothing is hidden in the module)."""
 
-    belief: Tensor | None              # (B, 4, n, n); None in Task A and in the unstructured baselines
+    belief: Tensor | None              # (B, 4, n, n); None in Task A
     lstm: tuple[Tensor, Tensor] | None  # (h, c), each (B, hidden)
     q: Tensor | None                   # (U, A, 4, n, n) cached Q, one per distinct map
     q_index: Tensor                    # (B,) long: each row's Q in ``q``
@@ -74,110 +75,46 @@ class DANState:
         if k == len(self.env_index):
             return self
         row = lambda x: None if x is None else x[:k]  # noqa: E731
-        feats = {name: (v[:k] if name in PER_ROW_FEATURES else v) for name, v in self.features.items()}
         return replace(self, belief=row(self.belief), lstm=None if self.lstm is None else (self.lstm[0][:k], self.lstm[1][:k]),
-                       q_index=self.q_index[:k], env_index=self.env_index[:k], features=feats, map=self.map[:k],
+                       q_index=self.q_index[:k], env_index=self.env_index[:k], map=self.map[:k],
                        goal=self.goal[:k], init_belief=self.init_belief[:k], last_action=self.last_action[:k],
                        sarsop=None if self.sarsop is None else self.sarsop[:k])
 
 
-@dataclass(frozen=True)
-class _Percept:
-    kind: str                    # "state" | "bits" | "image"
-    state: Tensor | None = None  # Task A
-    filt: Tensor | None = None   # what Z reads: bit probabilities (.., 3) or CNN-f features (.., 16)
-    ctrl: Tensor | None = None   # what control reads: all-obstacle bits (.., 3) or the "all" head's features
-    flat: Tensor | None = None   # the unstructured baseline's observation input
-
-
-class DAN(Stepwise, nn.Module):
+class DAN(Network):
     """A composed network; build it with :func:`build`."""
 
     def __init__(self, spec: ArchSpec, models: dict[str, nn.Module], parts: dict[str, frozenset[str]]):
-        nn.Module.__init__(self)
-        self.spec = spec
-        self.models = nn.ModuleDict(models)
-        self.parts_of = dict(parts)
-        self.heads = bit_heads(spec.task)
-        self.filter_head = 0                                  # the task's filter variant comes first (bit_heads)
-        self.ctrl_head = self.heads.index("all")
+        super().__init__(spec, models, parts)
         self.horizon = None if spec.horizon == "converge" else spec.horizon
 
-    # --- what is trained ------------------------------------------------------------------------
-    def used_modules(self, observation: str) -> tuple[str, ...]:
-        """Names of the models a step on ``observation`` ("state", "bits", "image") runs."""
-        m, out = self.models, []
-        for name in m:
-            if name == "vision":
-                use = observation == "image"
-            elif name == "z":
-                use = observation == "bits" or (observation == "image" and "z_f" not in m)
-            elif name == "z_f":
-                use = observation == "image"
-            elif name == "controller":
-                use = observation == "bits" or "controller_f" not in m
-            elif name == "controller_f":
-                use = observation == "image"
-            else:
-                use = True
-            if use:
-                out.append(name)
-        return tuple(out)
+    @classmethod
+    def from_spec(cls, spec: ArchSpec, camera: CameraSpec | None = None) -> "DAN":
+        if spec.unstructured is not None:
+            raise DanError(f"{spec.id} is an unstructured baseline, not a DAN")
+        models: dict[str, nn.Module] = {}
+        parts: dict[str, frozenset[str]] = {}
 
-    def trainable_modules(self, observation: str) -> dict[str, nn.Module]:
-        """The models inside ``DAN(...)`` that a step on ``observation`` trains."""
-        return {k: self.models[k] for k in self.used_modules(observation) if self.parts_of[k] & self.spec.joint}
+        def add(name: str, module: nn.Module, part: str) -> None:
+            models[name], parts[name] = module, frozenset(part)
 
-    def frozen_modules(self) -> dict[str, nn.Module]:
-        return {k: m for k, m in self.models.items() if self.parts_of[k] & self.spec.frozen
-                and not self.parts_of[k] & self.spec.joint}
-
-    def models_of(self, part: str) -> list[str]:
-        """Names of the models that belong to ``part`` (e.g. "C" -> controller, controller_f)."""
-        return [name for name in self.models if part in self.parts_of[name]]
-
-    def reused_models(self) -> set[str]:
-        """The models that the spec copies from another row's run (never trained by this run)."""
-        return {name for part, _ in self.spec.reused for name in self.models_of(part)}
-
-    def load_pretrained_vision(self, cnn: VisionCNN) -> None:
-        """Copy an independently trained CNN into this network: all of it for a CNN row;
-        the conv layers only for CNN-f (its last FC layers stay randomly initialised)."""
-        mine = self.models["vision"]
-        if cnn.heads != mine.heads:
-            raise DanError(f"pretrained vision has heads {cnn.heads}, {self.spec.id} needs {mine.heads}")
-        if mine.out == cnn.out:
-            mine.load_state_dict(cnn.state_dict())
-        else:
-            mine.conv.load_state_dict(cnn.conv.state_dict())
-
-    @property
-    def device(self) -> torch.device:
-        p = next(self.parameters(), None)
-        return p.device if p is not None else torch.device("cpu")
+        vision = vision_model(spec, camera)
+        if vision is not None:
+            add("vision", vision, "V")
+        _add_structured(spec, add, {st.observation for st in spec.curriculum})
+        return cls(spec, models, parts)
 
     # --- episode start ---------------------------------------------------------------------------
     def reset(self, ctx: EpisodeContext) -> DANState:
         s, m, dev = self.spec, self.models, self.device
-        if ctx.task is not None and ctx.task != s.task:
-            raise DanError(f"architecture {s.id} is for task {s.task}, not {ctx.task}")
-        B, n = ctx.batch, ctx.map.shape[-1]
-        map_, goal = ctx.map.to(dev).bool(), ctx.goal.to(dev).long()
-        b0 = ctx.init_belief.to(dev).float().reshape(B, 4, n, n)
-        ids = ctx.env_ids.to(dev).long() if ctx.env_ids is not None else torch.arange(B, device=dev)
-        _, env_index = torch.unique(ids, return_inverse=True)
-        U = int(env_index.max()) + 1
-        first = torch.full((U,), B, device=dev, dtype=torch.long).scatter_reduce(
-            0, env_index, torch.arange(B, device=dev), "amin")
-        map_u, goal_u = map_[first], goal[first]
-        if not (torch.equal(map_u[env_index], map_) and torch.equal(goal_u[env_index], goal)):
-            raise DanError("rows with the same env id have different maps or goals")
+        st = self._start(ctx)
+        B, env_index, map_u, goal_u, b0 = ctx.batch, st.env_index, st.map_u, st.goal_u, st.init_belief
         lstm = None
-        for k in ("controller", "controller_f", "unstructured"):
+        for k in ("controller", "controller_f"):
             if k in m:
                 lstm = m[k].initial_state(B, dev)
-        state = DANState(None if task_spec(s.task).observation == "state" or "unstructured" in m else b0, lstm, None, env_index.clone(),
-                         env_index, {"map_u": map_u, "goal_u": goal_u}, map_, goal, b0,
+        state = DANState(None if task_spec(s.task).observation == "state" else b0, lstm, None, env_index.clone(),
+                         env_index, {"map_u": map_u, "goal_u": goal_u}, st.map, st.goal, b0,
                          torch.full((B,), -1, device=dev, dtype=torch.long))
         state = self.refresh(state)
         if s.planner == "sarsop":
@@ -186,16 +123,12 @@ class DAN(Stepwise, nn.Module):
 
     def refresh(self, state: DANState) -> DANState:
         """Recompute everything that depends on the parameters and the given maps only (Z's map
-        features, T kernels, Q; the baseline's map encoding), keeping the recurrent part (belief,
+        features, T kernels, Q), keeping the recurrent part (belief,
         LSTM state, t): after an optimizer step between BPTT segments. VI-repl's map edits are
         dropped (it is never trained end to end)."""
         m = self.models
         map_u, goal_u = state.features["map_u"], state.features["goal_u"]
         feats = {"map_u": map_u, "goal_u": goal_u}
-        if "unstructured" in m:
-            if task_spec(self.spec.task).observation != "state":
-                feats["unstructured"] = m["unstructured"].encode_map(state.map, state.goal, state.init_belief)
-            return replace(state, features=feats)
         for k in ("z", "z_f"):
             if k in m:
                 feats[k] = m[k].map_features(map_u)
@@ -238,47 +171,11 @@ class DAN(Stepwise, nn.Module):
                 out.append(solved[key])
         return tuple(out)
 
-    # --- perception ------------------------------------------------------------------------------
-    def _perceive(self, obs: Tensor, seq: bool) -> _Percept:
-        s, m, lead = self.spec, self.models, 2 if seq else 1
-        if obs.dtype == torch.uint8 and obs.dim() == lead + 3:
-            kind = "image"
-        elif obs.dtype in (torch.int64, torch.int32, torch.int16) and obs.dim() == lead:
-            kind = "state"
-        else:
-            kind = "bits"
-        want = task_spec(s.task).observation
-        if kind != want and not (kind == "bits" and want == "image" and "unstructured" not in m):
-            raise DanError(f"architecture {s.id} (task {s.task}) observes {want}"
-                           f"{' or ground-truth bits' if want == 'image' else ''}, got {kind} of shape {tuple(obs.shape)}")
-        obs = obs.to(self.device)
-        if kind == "state":
-            return _Percept(kind, state=obs.long())
-        H = len(self.heads)
-        if kind == "image":
-            out = m["vision"](obs)                                         # (..., H, out)
-            if s.vision == "cnn":
-                out = out.sigmoid()
-                if s.binarize is not None:
-                    out = (out > s.binarize).to(out.dtype)
-        else:
-            out = obs.float()
-            if out.dim() == lead + 1:
-                out = out.unsqueeze(-2)
-            if out.shape[-2:] != (H, 3):
-                raise DanError(f"task {s.task} bits are (..., {H}, 3) {'[' + ', '.join(self.heads) + ']'}, "
-                               f"got {tuple(obs.shape)}")
-        flat = out[..., self.ctrl_head, :] if kind == "bits" else out.flatten(-2)
-        return _Percept(kind, filt=out[..., self.filter_head, :], ctrl=out[..., self.ctrl_head, :], flat=flat)
-
     # --- one step --------------------------------------------------------------------------------
     def step(self, state: DANState, obs: Tensor, prev_action: Tensor) -> tuple[Tensor, DANState]:
         prev_action = prev_action.to(self.device).long()
         pc = self._perceive(obs, seq=False)
         m = self.models
-        if "unstructured" in m:
-            v, st = self._unstructured(state, pc, prev_action.unsqueeze(1), seq=False)
-            return v.squeeze(1), st
         belief = state.belief
         if pc.kind == "state":
             values = alg.q_at_states(state.q, state.q_index, pc.state)     # (B, A)
@@ -317,7 +214,7 @@ class DAN(Stepwise, nn.Module):
             return K[a]
         return K[state.env_index, a]                                       # heterogeneous, per distinct map
 
-    def _control(self, values: Tensor, pc: _Percept, prev: Tensor, lstm, seq: bool):
+    def _control(self, values: Tensor, pc: Percept, prev: Tensor, lstm, seq: bool):
         c = self.spec.control
         if c is None:
             return values, lstm
@@ -360,8 +257,6 @@ class DAN(Stepwise, nn.Module):
             raise DanError("prev_actions may be -1 (no action yet) only at the first step of a segment")
         pc = self._perceive(obs_seq, seq=True)
         m = self.models
-        if "unstructured" in m:
-            return self._unstructured(state, pc, prev_actions, seq=True)
         belief = state.belief
         if pc.kind == "state":
             values = alg.q_at_states(state.q, state.q_index, pc.state)     # (B, L, A)
@@ -392,7 +287,7 @@ class DAN(Stepwise, nn.Module):
         control, or no fused kernels here — and the caller rolls out segment by segment."""
         s, m = self.spec, self.models
         if (state.t != 0 or state.belief is None or state.q is None or s.filter in (None, "hf_ml")
-                or s.control is not None or s.planner in ("vi_repl", "sarsop") or "unstructured" in m
+                or s.control is not None or s.planner in ("vi_repl", "sarsop")
                 or "kernels_f" in state.features or "z_table" not in state.features):
             return None
         K, P, Q = state.features["kernels"], state.features["z_table"], state.q
@@ -405,25 +300,6 @@ class DAN(Stepwise, nn.Module):
         return alg.hf_qmdp_trajectories(state.belief, K, P, idx, Q, state.q_index,
                                         prev_actions.to(self.device).long(), lengths.to(self.device), cut)
 
-    def _unstructured(self, state: DANState, pc: _Percept, prev: Tensor, seq: bool):
-        net = self.models["unstructured"]
-        if pc.kind == "state":
-            st = pc.state if seq else pc.state.unsqueeze(1)               # (B, L)
-            B, L = st.shape
-            rep = lambda x: x.unsqueeze(1).expand(B, L, *x.shape[1:]).flatten(0, 1)  # noqa: E731
-            feat = net.encode_map(rep(state.map), rep(state.goal), rep(state.init_belief), st.flatten()).view(B, L, -1)
-            obs = None
-        else:
-            L = prev.shape[1]
-            feat = state.features["unstructured"].unsqueeze(1).expand(-1, L, -1)
-            obs = pc.flat if seq else pc.flat.unsqueeze(1)
-        logits, lstm = net.rollout(feat, obs, prev, state.lstm)
-        return logits, replace(state, lstm=lstm, last_action=prev[:, -1], t=state.t + prev.shape[1])
-
-    def forward(self, state: DANState, obs_seq: Tensor, prev_actions: Tensor) -> tuple[Tensor, DANState]:
-        return self.rollout(state, obs_seq, prev_actions)
-
-
 def _embed(belief: np.ndarray, policy) -> np.ndarray:
     """A belief over the S real states as one over the solver's observe-first model (its extra
     "pre" states get 0)."""
@@ -433,44 +309,22 @@ def _embed(belief: np.ndarray, policy) -> np.ndarray:
 
 
 # --- the builder ---------------------------------------------------------------------------------
-def build(spec: ArchSpec | str, seed: int | None = None, camera: CameraSpec | None = None) -> DAN:
-    """The network of ``spec`` (a row id or a spec). ``seed`` fixes the initial weights; ``camera``
-    (the dataset's, from its manifest; default the default camera) sizes the vision input."""
+def build(spec: ArchSpec | str, seed: int | None = None, camera: CameraSpec | None = None) -> Network:
+    """The network of ``spec`` (a row id or a spec): a :class:`DAN`, or for an unstructured row an
+    :class:`~dan.training.baseline.UnstructuredBaseline`. ``seed`` fixes the initial weights;
+    ``camera`` (the dataset's, from its manifest; default the default camera) sizes the vision input."""
     spec = get_arch(spec) if isinstance(spec, str) else spec
     if not isinstance(spec, ArchSpec):
         raise DanError(f"expected an ArchSpec or a row id, got {type(spec).__name__}")
+    kind = UnstructuredBaseline if spec.unstructured is not None else DAN
     if seed is None:
-        return _assemble(spec, camera)
-    with torch.random.fork_rng(devices=[]):  # the weights' own stream: the caller's random state is untouched
-        torch.manual_seed(seed)
-        return _assemble(spec, camera)
-
-
-def _assemble(spec: ArchSpec, camera: CameraSpec | None) -> DAN:
-    """The models of ``spec`` initialised from the current torch random state, composed."""
-    heads = bit_heads(spec.task)
-    models: dict[str, nn.Module] = {}
-    parts: dict[str, frozenset[str]] = {}
-
-    def add(name: str, module: nn.Module, part: str) -> None:
-        models[name], parts[name] = module, frozenset(part)
-
-    if spec.vision is not None:
-        add("vision", VisionCNN(heads, out=3 if spec.vision == "cnn" else FEATURES,
-                                image_shape=(camera or CAMERA).image_shape), "V")
-    if spec.unstructured is not None:
-        u = spec.unstructured
-        kind = {"state": "state", "bits": "bits", "image": "features"}[task_spec(spec.task).observation]
-        add("unstructured", UnstructuredNet(kind, 3 if kind == "bits" else FEATURES * len(heads), u.n_conv, u.lstm,
-                                            u.hidden), "U")
+        net = kind.from_spec(spec, camera)
     else:
-        _add_structured(spec, add, {st.observation for st in spec.curriculum})
-    dan = DAN(spec, models, parts)
-    if spec.joint:
-        for name, mod in dan.models.items():
-            if not parts[name] & spec.joint:
-                mod.requires_grad_(False)
-    return dan
+        with torch.random.fork_rng(devices=[]):  # the weights' own stream: the caller's random state is untouched
+            torch.manual_seed(seed)
+            net = kind.from_spec(spec, camera)
+    net.freeze_outside_joint()
+    return net
 
 
 def _add_structured(spec: ArchSpec, add, stage_obs: set[str]) -> None:
@@ -492,4 +346,4 @@ def _add_structured(spec: ArchSpec, add, stage_obs: set[str]) -> None:
         add("controller_f", LSTMController(FEATURES), "C")
 
 
-__all__ = ["DAN", "DANState", "build", "FEATURES"]
+__all__ = ["DAN", "DANState", "build", "FEATURES", "Network", "UnstructuredBaseline"]

@@ -48,8 +48,10 @@ from dan.training.loop import (Piece, Tally, early_stopping, head_rows, imitatio
 from dan.training.policy import EpisodeContext, observations, shift_actions
 
 
-def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist = LOCAL, call=None) -> Tally:
-    """One batch of trajectories under the configured update schedule (``cfg.update``); its
+def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist = LOCAL, call=None, *,
+                bptt: int) -> Tally:
+    """One batch of trajectories under the configured update schedule (``cfg.update``), cut into
+    BPTT segments of ``bptt`` steps (the run's, ``Derived.bptt``: what its loader pads to); its
     :class:`~dan.training.loop.Tally` on this rank. Batches stay on the CPU: the DAN moves what
     it reads. Under DDP (``dist``, ``call = dist.wrap(net)``) this rank trains on its share of
     the batch and each loss is normalised by the real steps of all ranks."""
@@ -61,7 +63,7 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist
         return trajectory_update(lambda net_: [piece(observed_values(net_, batch, task), batch, w)], call, opt,
                                  params, cfg.clip_norm, dist.world, n_all)
     ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
-    segs = list(segments(batch))
+    segs = list(segments(batch, bptt))
     n_all = dist.sum([float(seg["mask"].sum()) for seg in segs])  # real steps per segment, all ranks
     if not segs:
         return Tally()
@@ -92,21 +94,19 @@ def train_batch(net, batch: dict, stage, opt, params, cfg, task: str, dist: Dist
         """The whole batch: in one fused call where the row has one (``DAN.trajectory_values``),
         else segment after segment from the batch's reset."""
         state = None
-        if getattr(net_, "trajectory_values", None) is not None:
-            state = net_.reset(ctx)
-            values = net_.trajectory_values(state, observations(batch, task, stage.observation),
-                                            shift_actions(batch["action"]), batch["length"],
-                                            int(batch["segment_len"]))
-            if values is not None:
-                return [piece(values, batch, w)]
+        state = net_.reset(ctx)
+        values = net_.trajectory_values(state, observations(batch, task, stage.observation),
+                                        shift_actions(batch["action"]), batch["length"], bptt)
+        if values is not None:
+            return [piece(values, batch, w)]
         return rollouts(net_, rollout, len(segs), state)
     return trajectory_update(forward, call, opt, params, cfg.clip_norm, dist.world, sum(n_all))
 
 
 @torch.no_grad()
-def evaluate(net, batches, stage, cfg, task: str, dist: Dist = LOCAL) -> dict[str, float]:
+def evaluate(net, batches, stage, cfg, task: str, dist: Dist = LOCAL, *, bptt: int) -> dict[str, float]:
     """Validation: each trajectory from its first step to its end; nothing is updated, so the
-    segments (those of training) change nothing but which rows are still computed. Under DDP
+    segments (those of training, ``bptt`` steps) change nothing but which rows are still computed. Under DDP
     each rank rolls out its share; the sums are over all ranks, the same on every rank."""
     net.eval()
     w = cfg.unexpected_weight
@@ -121,13 +121,12 @@ def evaluate(net, batches, stage, cfg, task: str, dist: Dist = LOCAL) -> dict[st
         state = net.reset(ctx)
         prev_all = shift_actions(batch["action"])
         values = net.trajectory_values(state, observations(batch, task, stage.observation), prev_all,
-                                       batch["length"], int(batch["segment_len"])) \
-            if getattr(net, "trajectory_values", None) is not None else None
+                                       batch["length"], bptt)
         if values is not None:                                   # the whole batch in one fused call
             loss_sum, n, ok = imitation(values, batch, w)
             tot, steps, correct = tot + loss_sum.item(), steps + int(n), correct + int(ok)
             continue
-        for seg in segments(batch):  # segments only to drop ended trajectories, as in training
+        for seg in segments(batch, bptt):  # segments only to drop ended trajectories, as in training
             alive = max(1, int((batch["length"] > seg["t0"]).sum()))  # >= 1: a DDP share may have ended
             seg, state, prev_all = head_rows(seg, alive), state.head(alive), prev_all[:alive]
             L = seg["mask"].shape[1]
@@ -197,7 +196,7 @@ def train_e2e(ctx: RunContext, first_phase: int = 0) -> int:
                        desc=f"{spec.id} {stage.name} epoch {ph.stopping.epoch + 1}",
                        disable=not (cfg.progress and dist.main))
             for batch in bar:
-                t, n, c, u, k = train_batch(net, batch, stage, opt, params, cfg, task, dist, call)
+                t, n, c, u, k = train_batch(net, batch, stage, opt, params, cfg, task, dist, call, bptt=d.bptt)
                 tot, steps, correct, skipped, taken = tot + t, steps + n, correct + c, skipped + k, taken + u
                 run.steps += u
                 bar.set_postfix(loss=f"{tot / max(steps, 1):.4f}")
@@ -206,7 +205,7 @@ def train_e2e(ctx: RunContext, first_phase: int = 0) -> int:
                                f"non-finite gradient ({skipped} skipped); the last checkpoint is kept")
             if skipped:
                 run.rd.info(f"{stage.name} epoch {ph.stopping.epoch + 1}: {skipped} updates skipped (non-finite gradient)")
-            val_m = evaluate(net, val, stage, cfg, task, dist)
+            val_m = evaluate(net, val, stage, cfg, task, dist, bptt=d.bptt)
             tot, steps, correct = dist.sum([tot, steps, correct])
             run.end_epoch(ph, {"loss": tot / max(steps, 1), "acc": correct / max(steps, 1), "skipped": skipped},
                           val_m, time.perf_counter() - t0)

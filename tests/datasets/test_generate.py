@@ -149,7 +149,7 @@ def test_image_loaders(image_dataset):
         L = 4 if task == "C" else 8
         batch = next(iter(TrajectorySegments(image_dataset, "train", task, batch_size=3, segment_len=L)))
         assert batch["image"].shape[2:] == (40, 80, 3) and batch["image"].shape[1] % L == 0
-        assert all(s["image"].shape[1] == L for s in segments(batch))
+        assert all(s["image"].shape[1] == L for s in segments(batch, L))
         if task == "D":
             assert torch_equal(batch["map"], batch["walls"])
     b = next(iter(IndependentTuples(image_dataset, "vision", batch_size=8)))

@@ -38,7 +38,8 @@ def test_segments_shapes_order_masks(sim_dataset, task, L):
         B, T = batch["mask"].shape
         assert T % L == 0 and T >= batch["length"].max() > T - L
         assert batch["init_belief"].shape == (B, 1444) and batch["map"].shape == (B, 19, 19)
-        segs = list(segments(batch))
+        assert "segment_len" not in batch        # the BPTT length is the trainer's own setting, not data
+        segs = list(segments(batch, L))
         assert len(segs) == T // L
         got = torch.cat([s["action"] for s in segs], 1)  # consecutive segments rebuild the trajectory
         for j in range(B):

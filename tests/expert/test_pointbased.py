@@ -443,6 +443,7 @@ def test_the_native_sawtooth_is_the_numpy_sawtooth():
     # Tiger-Grid solve's points, and along whole solves (the same bounds, backups and tree).
     from dan.expert import native
     from dan.expert.pointbased import PointBasedSolver
+    from dan.expert.pointbased.trials import trial
 
     if native.library() is None:
         pytest.skip(f"no sawtooth kernel: {native.reason()}")
@@ -451,10 +452,11 @@ def test_the_native_sawtooth_is_the_numpy_sawtooth():
     root = sv.node(np.flatnonzero(m.b0), m.b0[m.b0 > 0], 0)
     sv.refresh_self(root)
     for _ in range(15):
-        sv.trial(root, 0.9 * (sv.nU.a[root] - sv.nL.a[root]), 40)
-    assert sv.pts.n > 100
+        trial(sv, root, 0.9 * (sv.nU.a[root] - sv.nL.a[root]), 40)
+    saw = sv.saw
+    assert saw.pts.n > 100
     rng = np.random.default_rng(7)
-    S, pid = len(m.b0), np.arange(sv.pts.n)
+    S, pid = len(m.b0), np.arange(saw.pts.n)
     for trial in range(40):
         Uc = np.sort(rng.choice(S, size=int(rng.integers(2, S + 1)), replace=False))
         B = rng.dirichlet(np.full(len(Uc), 0.3), size=int(rng.integers(1, 9)))
@@ -462,13 +464,13 @@ def test_the_native_sawtooth_is_the_numpy_sawtooth():
         B = B[B.sum(1) > 0]
         B /= B.sum(1, keepdims=True)
         base = B @ sv.corner[Uc]
-        sub = sv.pts.a[pid][:, Uc]
+        sub = saw.pts.a[pid][:, Uc]
         pos = sub > 0
-        ok = (pos.sum(1) == sv.pnsup.a[pid]) & np.isin(sv.pmax.a[pid], Uc)
-        ref = sv._sawtooth(B, base, pid[ok], sub[ok], pos[ok], Uc) if ok.any() else \
+        ok = (pos.sum(1) == saw.pnsup.a[pid]) & np.isin(saw.pmax.a[pid], Uc)
+        ref = saw.bound_numpy(B, base, pid[ok], sub[ok], pos[ok], Uc) if ok.any() else \
             np.minimum(base, (B @ sv.Qup[Uc]).max(1))
         got = base.copy()
-        sv._sawtooth_native(B, Uc, pid, got)
+        saw.bound_native(B, Uc, pid, got)
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
     for name, k in (("network.pomdp", 60), ("hallway2.pomdp.gz", 15)):
         m = read_pomdp(CLASSIC / name)

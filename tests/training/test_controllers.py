@@ -21,7 +21,7 @@ def _batch(data):
 
 def test_C_reads_the_planner_at_the_true_state_and_C_star_the_fixed_filter(toy_image_dataset):
     batch = _batch(toy_image_dataset)
-    seg = next(segments(batch))
+    seg = next(segments(batch, 8))
     prev = shift_actions(batch["action"])[:, :seg["mask"].shape[1]]
     for arch, fully in (("D5", True), ("D6", False)):
         net = build(arch, seed=0)

@@ -40,11 +40,14 @@ def spec_of(aid: str):
     return dataclasses.replace(s, sarsop_seconds=TEST_SARSOP_SECONDS) if s.planner == "sarsop" else s
 
 
+L = 4   # the BPTT segment length of these tests' batches
+
+
 def _batches(root, size):
     out = {}
     for task in "ABCD":
-        b = next(iter(TrajectorySegments(root, "train", task, batch_size=size, shuffle=False, segment_len=4)))
-        out[task] = (b, list(segments(b)))
+        b = next(iter(TrajectorySegments(root, "train", task, batch_size=size, shuffle=False, segment_len=L)))
+        out[task] = (b, list(segments(b, L)))
     return out
 
 
@@ -66,7 +69,6 @@ def _two_segments(dan: DAN, batch, segs, kind=None, st=None):
     task = dan.spec.task
     ctx = EpisodeContext.from_batch(batch, task)
     prev = shift_actions(batch["action"])
-    L = int(batch["segment_len"])
     st = dan.reset(ctx) if st is None else st
     outs = []
     for i, seg in enumerate(segs[:2]):
@@ -79,7 +81,7 @@ def _two_segments(dan: DAN, batch, segs, kind=None, st=None):
 def test_every_spec_runs_a_batch_and_its_segments_equal_steps(aid, small):
     dan = build(spec_of(aid), seed=0)
     batch, segs = small[dan.spec.task]
-    B, L = batch["action"].shape[0], int(batch["segment_len"])
+    B = batch["action"].shape[0]
     with torch.no_grad():
         s0 = dan.reset(EpisodeContext.from_batch(batch, dan.spec.task))   # states are values: reused below
         ctx, prev, outs, st = _two_segments(dan, batch, segs, st=s0)
@@ -107,7 +109,7 @@ def test_image_rows_also_run_their_ground_truth_bits_stages(aid, small):
     batch, segs = small[dan.spec.task]
     with torch.no_grad():
         _, _, outs, _ = _two_segments(dan, batch, segs, "bits")
-    assert outs[0].shape == (2, int(batch["segment_len"]), 4) and torch.isfinite(outs[0]).all()
+    assert outs[0].shape == (2, L, 4) and torch.isfinite(outs[0]).all()
 
 
 @pytest.fixture(scope="module")

@@ -125,7 +125,7 @@ def test_controller_phase_under_two_process_torchrun_equals_one_process(toy_noim
 
 def _batch(B: int) -> dict:
     return {"mask": torch.ones(B, 8, dtype=torch.bool), "action": torch.arange(B * 8).view(B, 8),
-            "map": torch.zeros(B, 19, 19), "segment_len": torch.tensor(4)}
+            "map": torch.zeros(B, 19, 19)}
 
 
 def test_shard_deals_whole_environments_balanced_by_length_and_masks_an_empty_one():
@@ -133,7 +133,7 @@ def test_shard_deals_whole_environments_balanced_by_length_and_masks_an_empty_on
     env = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5])
     length = torch.tensor([9, 9, 8, 8, 7, 7, 2, 2, 1, 1, 1, 1])
     b = {"mask": torch.arange(10).view(1, 10) < length.view(-1, 1), "action": torch.arange(12 * 10).view(12, 10),
-         "env": env, "length": length, "segment_len": torch.tensor(4)}
+         "env": env, "length": length}
     rows = balanced_shares(b, 2)
     assert sorted(torch.cat(rows).tolist()) == list(range(12))
     assert all(r.tolist() == sorted(r.tolist()) for r in rows)                     # order kept within a share
@@ -144,7 +144,6 @@ def test_shard_deals_whole_environments_balanced_by_length_and_masks_an_empty_on
     assert sorted(loads) == [24, 32], loads        # the best split of 3 + 3 environments; contiguous: 48 vs 8
     shares = [Dist(rank=r, world=2).shard(b) for r in range(2)]
     assert [s["action"][:, 0].tolist() for s in shares] == [(rows[r] * 10).tolist() for r in range(2)]
-    assert all(int(s["segment_len"]) == 4 for s in shares)
     assert balanced_shares(b, 2)[0].tolist() == rows[0].tolist()                 # deterministic
     b = _batch(5)                                                                  # no env: each row its own group
     small = [Dist(rank=r, world=3).shard(_batch(2)) for r in range(3)]

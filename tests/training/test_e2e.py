@@ -81,7 +81,7 @@ def _full_rows_loss(net, batch, stage, task):
     ctx = EpisodeContext.from_batch(batch, task, certain=stage.belief == "true_state")
     prev = shift_actions(batch["action"])
     state, tot, steps = net.reset(ctx), 0.0, 0
-    for seg in segments(batch):
+    for seg in segments(batch, 4):
         if not seg["first"]:
             state = state.detach(recurrent_only=True)
         L = seg["mask"].shape[1]
@@ -110,7 +110,7 @@ def test_dropping_ended_trajectories_changes_neither_loss_nor_gradient(toy_noimg
     g_ref = [p.grad.clone() for p in params]
     opt = torch.optim.SGD(params, lr=0.0)      # lr 0: the step leaves the weights, the gradient is kept
     cfg = TrainConfig(arch=arch, update="trajectory", clip_norm=1e9)
-    loss, steps, _, _, _ = train_batch(net, batch, stage, opt, params, cfg, net.spec.task)
+    loss, steps, _, _, _ = train_batch(net, batch, stage, opt, params, cfg, net.spec.task, bptt=4)
     assert steps == n_ref and loss == pytest.approx(float(ref), rel=1e-5)
     for p, g in zip(params, g_ref):
         assert torch.allclose(p.grad, g, rtol=1e-4, atol=1e-6)
@@ -131,7 +131,7 @@ def test_validation_with_ended_rows_dropped_equals_whole_rollouts(toy_noimg_data
                                shift_actions(b["action"]))
             s, n, _ = imitation(v, b, None)
             tot, steps = tot + float(s), steps + int(n)
-    got = evaluate(net, batches, stage, TrainConfig(arch="B4"), "B")
+    got = evaluate(net, batches, stage, TrainConfig(arch="B4"), "B", bptt=4)
     assert got["loss"] == pytest.approx(tot / steps, rel=1e-5)
 
 
@@ -220,7 +220,7 @@ def test_fast_filter_and_planner_give_the_reference_loss_and_gradients_in_a_trai
             opt = torch.optim.SGD(params, lr=0.0)
             try:
                 loss, steps, *_ = train_batch(net, batch, stage, opt, params, TrainConfig(arch="B4", clip_norm=1e9),
-                                              net.spec.task)
+                                              net.spec.task, bptt=4)
             finally:
                 if dtype == torch.float64:
                     torch.set_default_dtype(torch.float32)
@@ -281,8 +281,8 @@ def test_the_fused_whole_batch_path_gives_the_segment_loop_s_loss_gradients_and_
         stage = net.spec.curriculum[stage_index]
         params = stage_parameters(net, stage)
         loss, steps, correct, *_ = train_batch(net, batch, stage, torch.optim.SGD(params, lr=0.0), params,
-                                               TrainConfig(arch="B4", clip_norm=1e9), "B")
-        return loss, steps, correct, [p.grad.clone() for p in params], evaluate(net, val, stage, TrainConfig(arch="B4"), "B")
+                                               TrainConfig(arch="B4", clip_norm=1e9), "B", bptt=4)
+        return loss, steps, correct, [p.grad.clone() for p in params], evaluate(net, val, stage, TrainConfig(arch="B4"), "B", bptt=4)
 
     for stage_index in (1, 2):                                   # certain, subsets (stage 0 runs no filter)
         n0 = len(calls)
@@ -363,7 +363,7 @@ def test_a_stage_with_the_state_observed_trains_the_planner_alone_on_q_at_the_tr
     params = stage_parameters(net, stage)
     assert {id(p) for p in params} == {id(p) for k in ("transition", "reward") for p in net.models[k].parameters()}
     loss, steps, correct, updates, skipped = train_batch(net, batch, stage, torch.optim.SGD(params, lr=0.0), params,
-                                                         TrainConfig(arch="B4", clip_norm=1e9), "B")
+                                                         TrainConfig(arch="B4", clip_norm=1e9), "B", bptt=4)
     with torch.no_grad():
         st = net.reset(EpisodeContext.from_batch(batch, "B"))
         v = alg.q_at_states(st.q, st.q_index, batch["state"])
