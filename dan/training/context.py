@@ -15,6 +15,7 @@ from dan.training.archs import ArchSpec
 from dan.training.config import Derived, TrainConfig
 from dan.training.distributed import LOCAL, Dist
 from dan.training.harness import Run
+from dan.training.network import Network
 
 
 @dataclass(frozen=True)
@@ -23,7 +24,7 @@ class RunContext:
 
     cfg: TrainConfig            # the run's configuration, as given
     spec: ArchSpec              # the architecture row it trains
-    net: torch.nn.Module        # the network (a DAN), on ``device``
+    net: Network                # the network (a DAN or an unstructured baseline), on ``device``
     run: Run                    # rows, checkpoints and the phase being trained
     device: torch.device        # where the network lives
     d: Derived                  # the settings resolved from the task and row (lr, batch size, BPTT, out)
