@@ -95,7 +95,7 @@ def test_every_spec_runs_a_batch_and_its_segments_equal_steps(aid, small):
             steps.append(v)
         assert torch.allclose(torch.stack(steps, 1), torch.cat(outs, 1), atol=1e-4, rtol=1e-4)
         assert s.t == st.t == 2 * L
-        if st.belief is not None:
+        if getattr(st, "belief", None) is not None:   # the baselines carry no belief
             assert torch.allclose(s.belief, st.belief, atol=1e-5)
             assert torch.allclose(st.belief.flatten(1).sum(1), torch.ones(B), atol=1e-4)
         if st.lstm is not None:
