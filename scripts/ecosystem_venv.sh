@@ -11,9 +11,11 @@
 # v3.0) requires torch<2.11 and torchvision<0.26, and on Linux PyPI's torch of those versions is
 # the CUDA build (several GB); robomimic 0.3.0 requires egl_probe (built with cmake against GL).
 # So both come with --no-deps, after the runtime dependencies their dataset and env modules import.
-# lerobot's dataset module imports torchvision, whose Linux wheels on PyPI are linked against CUDA
-# torch (libc10_cuda.so): its CPU build comes from PyTorch's CPU index, as torch's does in setup.sh.
-# Without that index lerobot does not import beside a CPU torch, and the script says so.
+# lerobot's dataset module imports torchvision, which must be built for the torch beside it: PyPI's
+# Linux torchvision wheels are linked against CUDA torch (libc10_cuda.so). Where PyTorch's CPU index
+# is reachable, its CPU torchvision goes beside danctl's CPU torch; elsewhere PyPI's matched pair
+# (TORCH_PAIR, torch 2.14.1 + torchvision 0.29.1: the CUDA build, about 5.5 GB in the venv, which
+# runs on the CPU) replaces the CPU torch in this venv.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DIR=${1:?usage: bash scripts/ecosystem_venv.sh DIR}
@@ -28,15 +30,20 @@ if [ -n "$TORCH_INDEX" ] && "$DIR/bin/python" -c 'import sys, urllib.request; ur
         "$TORCH_INDEX" >/dev/null 2>&1; then
     index_opt=(--extra-index-url "$TORCH_INDEX")
 fi
-pip=("$DIR/bin/python" -m pip install --disable-pip-version-check -q -c scripts/constraints.txt)
-# torchvision: the release built for the constrained torch. The rest: lerobot's own ranges.
-"${pip[@]}" "${index_opt[@]}" torchvision "datasets>=4,<5" "huggingface-hub>=0.34.2,<0.36" "accelerate>=1.10,<2" "av>=15,<16" \
-    "gym==0.26.2" termcolor
+pip=("$DIR/bin/python" -m pip install --disable-pip-version-check -q)
+if [ ${#index_opt[@]} -gt 0 ]; then
+    # torchvision: the release built for the constrained CPU torch
+    "${pip[@]}" -c scripts/constraints.txt "${index_opt[@]}" torchvision
+else
+    read -r -a pair <<< "${TORCH_PAIR:-torch==2.14.1 torchvision==0.29.1}"
+    "${pip[@]}" "${pair[@]}"
+fi
+# The rest: lerobot's own ranges (torch stays as installed above: each admits it)
+"${pip[@]}" "datasets>=4,<5" "huggingface-hub>=0.34.2,<0.36" "accelerate>=1.10,<2" "av>=15,<16" "gym==0.26.2" termcolor
 "${pip[@]}" --no-deps "$LEROBOT" "$ROBOMIMIC"
 "$DIR/bin/python" -c 'import torchvision' 2>/dev/null || {
-    echo "ecosystem_venv: torchvision does not load beside the CPU torch (PyPI's Linux wheel needs CUDA" \
-         "torch's libc10_cuda.so; PyTorch's CPU index at $TORCH_INDEX has the CPU build): lerobot cannot" \
-         "import here" >&2; exit 1; }
+    echo "ecosystem_venv: torchvision does not load beside torch $("$DIR/bin/python" -c 'import torch; print(torch.__version__)')" \
+         "(each must be built for the other): lerobot cannot import here" >&2; exit 1; }
 "$DIR/bin/python" - <<'EOF'
 import importlib.metadata as m, torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401

@@ -19,8 +19,9 @@ def table(paths: Annotated[list[Path] | None, typer.Argument(help="run dirs, eva
           contrasts: Annotated[bool, typer.Option("--contrasts", help="also each DAN row against its independent "
                                                                      "twin: intervals that resample whole test "
                                                                      "environments, then each row's seeds")] = False,
-          layout: Annotated[Literal["full", "headline"], typer.Option(
-              help="full: the paper's layout, every metric; headline: success alone, as in the README")] = "full",
+          layout: Annotated[Literal["full", "headline", "pairs"], typer.Option(
+              help="full: the paper's layout, every metric; headline: success alone; pairs: each DAN row beside "
+                   "its independent twin, success alone (the README's)")] = "full",
           write: Annotated[Path | None, typer.Option("--write", help="put the table, with its metadata line, into "
                                                                      "this Markdown file's --block (its text between "
                                                                      "the block's markers replaced)")] = None,
@@ -59,7 +60,11 @@ def table(paths: Annotated[list[Path] | None, typer.Argument(help="run dirs, eva
         except OSError as e:
             tmp.unlink(missing_ok=True)
             raise DanError(f"cannot write {csv}: {e.strerror}") from None
-    print(to_markdown(rows, layout), end="")
+    if layout == "pairs":
+        from dan.eval import contrasts as con
+        print(con.to_pairs(con.contrasts(paths), rows), end="")
+    else:
+        print(to_markdown(rows, layout), end="")
     if contrasts:
         from dan.eval import contrasts as con
         print("\n" + con.to_markdown(con.contrasts(paths)), end="")

@@ -24,7 +24,7 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.eval.metrics import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED
-from dan.eval.table import find_summaries, load
+from dan.eval.table import arch_text, find_summaries, load
 from dan.rng import make_rng
 from dan.safeio import read_regular
 
@@ -159,6 +159,31 @@ def to_markdown(items: list[Contrast]) -> str:
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 
+def to_pairs(items: list[Contrast], rows: list[dict]) -> str:
+    """The headline: each DAN row beside its independent twin, success alone (``danctl table
+    --layout pairs``). ``rows`` (``dan.eval.table.results_table`` of the same paths) name the
+    architectures."""
+    if not items:
+        return "No contrast: no DAN row was evaluated beside its independent twin.\n"
+    by_id = {r["id"]: r for r in rows if not r.get("reference")}
+    head = ("task", "DAN row", "success % [95 % CI]", "independent twin", "success % [95 % CI]", "seeds",
+            "DAN above twin beyond both intervals")
+
+    def name(rid: str) -> str:
+        r = by_id.get(rid)
+        return f"{rid} {arch_text(r)}" if r else rid
+
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in items:
+        task = (by_id.get(c.dan) or {}).get("task") or c.dan[0]
+        verdict = ("yes" if c.holds else "no") + ("" if c.enough_seeds else f" (fewer than {MIN_SEEDS} seeds)")
+        lines.append(f"| {task} | {name(c.dan)} | **{_pct(c.dan_success, c.dan_ci)}** | {name(c.twin)} | "
+                     f"{_pct(c.twin_success, c.twin_ci)} | {c.dan_seeds} / {c.twin_seeds} | {verdict} |")
+    note = ("Success in the test worlds, the mean over each row's seeds; 95 % intervals from a bootstrap that "
+            "resamples whole test worlds, then each row's seeds.")
+    return "\n".join(lines) + "\n\n" + note + "\n"
+
+
 def to_csv(items: list[Contrast]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -180,4 +205,4 @@ def _pct(v: float, ci: tuple[float, float]) -> str:
     return f"{v:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if all(map(math.isfinite, ci)) else f"{v:.1f}"
 
 
-__all__ = ["CONTRASTS", "MIN_SEEDS", "Contrast", "contrast", "contrasts", "to_markdown", "to_csv"]
+__all__ = ["CONTRASTS", "MIN_SEEDS", "Contrast", "contrast", "contrasts", "to_markdown", "to_pairs", "to_csv"]

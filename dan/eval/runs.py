@@ -119,16 +119,34 @@ def table_row(info: RunInfo) -> dict:
     cfg, scale = rec.get("config") or {}, rec.get("scale") or {}
     train_envs = scale.get("train_envs")
     train = (f"{train_envs} envs × {scale.get('traj_per_env', '?')}" if train_envs else "?")
+    trained = None if cfg.get("max_epochs") is not None else epochs_trained(info.path)
     if cfg.get("max_epochs") is not None:
         train += f", ≤ {cfg['max_epochs']} epochs"
+    elif trained is not None:                                    # no cap recorded: what metrics.csv says
+        train += f", {trained[0]} epochs"
     if isinstance(scale.get("epoch_batches"), int) and scale["epoch_batches"] != 100:  # 100: the default epoch
         train += f" of {scale['epoch_batches']} batches" if scale["epoch_batches"] else " of one pass"
+    if trained is not None and trained[1]:
+        train += ", to early stop"
     device = rec.get("device") if isinstance(rec.get("device"), str) else None
     if device is not None and isinstance(rec.get("world_size"), int) and rec["world_size"] > 1:
         device += f" × {rec['world_size']}"
     return {"task": task, "map": t.map, "observation": t.observation, "id": rid, "architecture": arch, "V": v,
             "F": f, "P": p, "C": c, "regime": cfg.get("regime", ""), "seed": cfg.get("seed"), "train_scale": train,
             "reference": False, "device": device, "train_wall_s": train_wall_s(info.path)}
+
+
+def epochs_trained(path: Path) -> tuple[int, bool] | None:
+    """(the most epochs any stage or model trained, whether an early stop ended one) from the run's
+    metrics.csv; None where it is missing or unreadable."""
+    from dan.training.rundir import read_metrics
+
+    try:
+        rows = read_metrics(path) if (path / "metrics.csv").is_file() else []
+        epochs = [int(r["epoch"]) for r in rows]
+    except (DanError, KeyError, TypeError, ValueError):
+        return None
+    return (max(epochs), any(r.get("event") == "stop" for r in rows)) if epochs else None
 
 
 def train_wall_s(path: Path) -> float | None:

@@ -202,11 +202,16 @@ def _cell(text: str) -> str:
 HEADLINE = ("task", "id", "architecture", "success %", "training", "seeds")
 
 
-def _headline_cells(r: dict) -> list[str]:
-    """The README's compact row: the architecture with its parts ("DAN(F+P), HF + VI")."""
+def arch_text(r: dict) -> str:
+    """A row's architecture with its parts, compact ("DAN(F+P), HF + VI")."""
     parts = " + ".join(r[k] for k in ("V", "F", "P", "C") if r[k])
-    arch = ", ".join(x for x in (r["architecture"], parts) if x)
-    return [r["task"] or "", r["id"] or "", arch, _fmt(r, "success_rate", 1, True), _training(r), str(r["seeds"])]
+    return ", ".join(x for x in (r["architecture"], parts) if x)
+
+
+def _headline_cells(r: dict) -> list[str]:
+    """The README's compact row."""
+    return [r["task"] or "", r["id"] or "", arch_text(r), _fmt(r, "success_rate", 1, True), _training(r),
+            str(r["seeds"])]
 
 
 def to_markdown(rows: list[dict], layout: str = "full") -> str:

@@ -32,8 +32,8 @@ from typing import Literal
 
 from dan.errors import DanError
 
-Layout = Literal["full", "headline"]
-LAYOUTS: tuple[str, ...] = ("full", "headline")
+Layout = Literal["full", "headline", "pairs"]
+LAYOUTS: tuple[str, ...] = ("full", "headline", "pairs")
 _NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}"
 _BEGIN = re.compile(rf"^<!-- danctl table (?P<name>{_NAME})(?:: (?P<args>.*?))? -->$")
 MAX_DOC_BYTES = 4 << 20
@@ -142,7 +142,10 @@ def table_text(block: Block) -> str:
     from dan.eval import contrasts as con
     from dan.eval.table import results_table, to_markdown
     paths = run_paths(block)
-    text = to_markdown(results_table(paths), block.layout).rstrip() + "\n"
+    if block.layout == "pairs":
+        text = con.to_pairs(con.contrasts(paths), results_table(paths)).rstrip() + "\n"
+    else:
+        text = to_markdown(results_table(paths), block.layout).rstrip() + "\n"
     if block.contrasts:
         text += "\n**Each DAN against its independent twin**\n\n" + con.to_markdown(con.contrasts(paths)).rstrip() + "\n"
     return text

@@ -82,3 +82,21 @@ def test_table_contrasts_on_the_command_line(tmp_path, danctl):
     assert "| 3 / 3 | 200 |" in line and "| 94.0–95.0 / 30.0–35.0 |" in line and line.endswith("| yes |")
     b4 = next(ln for ln in out.splitlines() if ln.startswith("| B | full | bits | B4 |"))
     assert "| 94.5 ± 0.5 (94.0–95.0) |" in b4        # mean ± sd over seeds (range) in the table
+
+
+def test_the_pairs_layout_puts_each_dan_beside_its_twin_with_the_contrast_s_intervals(tmp_path):
+    from dan.eval.contrasts import to_pairs
+    from dan.eval.table import results_table
+    for seed in range(3):
+        write_eval(tmp_path, "A4", seed, pattern(200, 190 - 10 * seed))   # 95, 90, 85 %
+        write_eval(tmp_path, "A3", seed, pattern(200, 60))                # 30 %
+    write_eval(tmp_path, "B4", 0, pattern(200, 100))                      # B3 never evaluated: no pair
+    paths = sorted(tmp_path.iterdir())
+    items = contrasts(paths)
+    text = to_pairs(items, results_table(paths))
+    (line,) = [ln for ln in text.splitlines() if ln.startswith("| A |")]
+    (c,) = items
+    assert line == (f"| A | A4 DAN(P), VI-short | **90.0 [{c.dan_ci[0]:.1f}, {c.dan_ci[1]:.1f}]** | A3 P, VI-short | "
+                    f"30.0 [{c.twin_ci[0]:.1f}, {c.twin_ci[1]:.1f}] | 3 / 3 | yes |")
+    assert "| B |" not in text
+    assert "No contrast" in to_pairs([], results_table(paths))

@@ -13,7 +13,7 @@ import pytest
 
 from dan.errors import DanError
 from dan.eval.evaluate import EvalConfig, evaluate
-from dan.eval.runs import open_run
+from dan.eval.runs import open_run, table_row
 
 
 def test_trained_row_evaluates_deterministically(b4_run, tmp_path):
@@ -23,6 +23,20 @@ def test_trained_row_evaluates_deterministically(b4_run, tmp_path):
     row = a.summary["row"]
     assert (row["id"], row["task"], row["regime"], row["reference"]) == ("B4", "B", "e2e", False)
     assert "envs" in row["train_scale"]
+
+
+def test_the_training_column_says_the_epochs_the_metrics_hold_where_no_cap_is_recorded(b4_run, tmp_path):
+    run = tmp_path / "B4__e2e__s0"
+    shutil.copytree(b4_run, run)
+    assert "≤ 1 epochs of 2 batches" in table_row(open_run(run))["train_scale"]
+    record = json.loads((run / "config.json").read_text())
+    record["config"]["max_epochs"] = None
+    (run / "config.json").write_text(json.dumps(record))
+    assert table_row(open_run(run))["train_scale"].endswith(", 1 epochs of 2 batches")
+    lines = (run / "metrics.csv").read_text().splitlines()
+    (run / "metrics.csv").write_text("\n".join(lines + [lines[-1].replace(",improved,", ",stop,").replace(",wait,", ",stop,")
+                                                         .replace(",1,", ",7,", 1)]) + "\n")
+    assert table_row(open_run(run))["train_scale"].endswith(", 7 epochs of 2 batches, to early stop")
 
 
 

@@ -399,21 +399,39 @@ def test_the_upper_bound_starts_at_the_fib_value_of_the_belief():
     assert fib - 1e-6 <= sol.upper_bound <= fib + 1e-5, (sol.upper_bound, fib)
 
 
-def test_the_upper_bound_leaves_the_fib_value_at_a_corner_b0():
+@pytest.mark.parametrize("native", [True, False], ids=["C", "numpy"])   # the suite prefers C: check both
+def test_the_upper_bound_leaves_the_fib_value_at_a_corner_b0(native):
     # MIT starts at one state, where the FIB is exact for one step: the bound at b0 falls below
     # it only once beliefs a few steps deep are bounded tighter, by their own FIB value (a
     # successor's belief mixes states) and their sawtooth points. Before (corner interpolation
     # below b0), 10 trials left it at the FIB value, 0.885191.
     m = read_pomdp(CLASSIC / "mit.pomdp.gz")
     fib = float((m.b0 @ _fib_q(m)).max())
-    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=10, graph=False)
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=10, graph=False, native=native)
     # Measured: FIB 0.885191, the bound after 10 trials 0.885019.
     assert sol.upper_bound <= fib - 1e-4, (sol.upper_bound, fib)
     assert sol.lower_bound <= sol.upper_bound
 
 
+def test_new_successors_upper_bounds_start_at_their_fib_value():
+    # Each belief the tree adds starts at max_a b.Q_a (its FIB value), not at the corners'
+    # interpolation b.max_a Q_a, which is looser wherever b mixes states of different best actions.
+    from dan.expert.pointbased import PointBasedSolver
+
+    m = read_pomdp(CLASSIC / "mit.pomdp.gz")
+    sv = PointBasedSolver(m.T, m.Z, m.R, m.gamma)
+    root = sv.node(np.flatnonzero(m.b0), m.b0[m.b0 > 0], 0)
+    sv.expand(sv.nodes[root])
+    kids = [k for k in np.unique(sv.nodes[root].kids) if k != root]
+    fib = np.array([(sv.nodes[k].p @ sv.Qup[sv.nodes[k].idx]).max() for k in kids])
+    corners = np.array([sv.nodes[k].p @ sv.Qup[sv.nodes[k].idx].max(1) for k in kids])
+    assert len(kids) > 10 and np.allclose(sv.nU.a[kids], fib, atol=1e-9)
+    assert (fib < corners - 1e-6).any()      # the claim is not vacuous here
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["C", "numpy"])
 @pytest.mark.parametrize("p", [0.5, 0.3, 0.12, 0.8, 0.03])
-def test_the_sawtooth_over_fib_planes_stays_an_upper_bound(p):
+def test_the_sawtooth_over_fib_planes_stays_an_upper_bound(p, native):
     # Tiger from beliefs across the simplex, after 1-8 trials (the sawtooth points then decide
     # the successors' bounds; Tiger's two states have different best FIB actions, open left /
     # open right, where the FIB planes are tighter than the corners): the exact value lies in
@@ -422,16 +440,17 @@ def test_the_sawtooth_over_fib_planes_stays_an_upper_bound(p):
     b = np.array([p, 1 - p])
     exact = float(np.max(_exact_two_state_alphas(m, 300) @ b))
     for k in (1, 2, 4, 8):
-        sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, b, time_limit=1e9, max_trials=k)
+        sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, b, time_limit=1e9, max_trials=k, native=native)
         assert sol.lower_bound - 1e-6 <= exact <= sol.upper_bound + 1e-6, (k, sol.lower_bound, exact, sol.upper_bound)
 
 
-def test_the_sawtooth_over_fib_planes_tightens_hallway2():
+@pytest.mark.parametrize("native", [True, False], ids=["C", "numpy"])
+def test_the_sawtooth_over_fib_planes_tightens_hallway2(native):
     # Hallway2's beliefs spread over many states with different best actions: bounding the rest
     # of a belief (b - r b_j) by the FIB planes, max_a (b - r b_j).Q_a, rather than by the
     # corners, (b - r b_j).max_a Q_a, lowers the bound at b0 after the same trials.
     m = read_pomdp(CLASSIC / "hallway2.pomdp.gz")
-    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40, graph=False)
+    sol = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, time_limit=1e9, max_trials=40, graph=False, native=native)
     # Measured: 0.88770 after 40 trials, 0.89822 with the corners (73c9634).
     assert sol.upper_bound <= 0.892, sol.upper_bound
     assert sol.lower_bound >= 0.25, sol.lower_bound

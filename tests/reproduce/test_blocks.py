@@ -89,3 +89,13 @@ def test_table_write_and_check_on_the_command_line(tmp_path, monkeypatch, danctl
                          ([], "give run dirs, eval dirs or summary.json files")):
         code, out, err = danctl("table", *args)
         assert code == 2 and needle in one_error_line(err), (args, err)
+
+
+def test_the_readme_s_headline_is_the_table_of_the_shipped_runs(monkeypatch):
+    # README.md's results table is a block over zoo/: a run added, evaluated again or a figure
+    # edited by hand in the README fails here, with the command that rewrites it.
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    monkeypatch.chdir(root)
+    assert "<!-- danctl table headline: 'zoo/*' --layout pairs -->" in (root / "README.md").read_text()
+    assert check_file(Path("README.md")) == []
