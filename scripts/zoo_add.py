@@ -2,7 +2,7 @@
 test500 result, with the machine's absolute paths made relative (data/<dataset>, runs/<run>).
 
     python scripts/zoo_add.py runs/A4__e2e__s0            # -> zoo/A4
-    python scripts/zoo_add.py runs/A4__e2e__s0 --row A4
+    python scripts/zoo_add.py runs/A4__e2e__s1            # -> zoo/A4__s1 (another seed of the row)
 
 Refuses a run without eval_test500/ over all 500 test envs, and an existing zoo/<row> unless
 --replace is given (the old one is then removed only after the new one is complete).
@@ -37,14 +37,15 @@ def _relative(node, paths: dict[str, str]):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
-    ap.add_argument("--row", help="zoo folder name (default: the run's arch id)")
+    ap.add_argument("--row", help="zoo folder name (default: the run's arch id, <id>__s<seed> for a seed other than 0)")
     ap.add_argument("--replace", action="store_true", help="replace an existing zoo/<row>")
     a = ap.parse_args(argv)
     cfg = json.loads((a.run / "config.json").read_text())
     summary = json.loads((a.run / "eval_test500" / "summary.json").read_text())
     if summary.get("split") != "test500" or summary.get("scale", {}).get("eval_envs") != 500:
         sys.exit(f"zoo_add: error: {a.run}/eval_test500 is not an evaluation on all 500 test envs")
-    row = a.row or cfg["spec"]["id"]
+    seed = cfg["config"].get("seed", 0)
+    row = a.row or (cfg["spec"]["id"] if seed == 0 else f"{cfg['spec']['id']}__s{seed}")
     dest = ZOO / row
     if dest.exists() and not a.replace:
         sys.exit(f"zoo_add: error: {dest} exists (pass --replace)")

@@ -23,7 +23,7 @@ def test_the_zoo_holds_b4():
 def test_a_zoo_run_reproduces_its_stored_test500_episodes(row, tmp_path):
     run = ZOO / row
     info = open_run(run)
-    assert info.spec.id == row
+    assert info.spec.id == row.split("__")[0]       # zoo/<id> (seed 0) and zoo/<id>__s<seed>
     stored = {(int(r["env"]), int(r["episode"])): r for r in csv.DictReader((run / "eval_test500" / "episodes.csv").open())}
     assert len(stored) == 500
     envs = 12

@@ -140,6 +140,8 @@ class RunDir:
                 raise DanError(f"--out {self.path} now holds a run started meanwhile; choose another --out")
             doc = {"format": RUN_FORMAT, "identity": self.identity, **record}
             write_text_atomic(self.path / CONFIG, json.dumps(doc, indent=2, sort_keys=True) + "\n")
+        else:
+            self._record_cap(record)
         self.log = logging.getLogger(f"danctl.train.{id(self)}")
         self.log.propagate = False
         self.log.setLevel(logging.INFO)
@@ -158,6 +160,16 @@ class RunDir:
             self.wb = wb.init(project=os.environ.get("WANDB_PROJECT", "danctl"), name=self.path.name,
                               dir=str(self.path), mode=os.environ.get("WANDB_MODE", "offline"),
                               config=json.loads(json.dumps(record, default=str)))
+
+    def _record_cap(self, record: dict[str, Any]) -> None:
+        """A resume under another epoch cap (``--max-epochs`` may change between sittings) records
+        the cap in force, so config.json says how the run's stages were bounded."""
+        cap = (record.get("config") or {}).get("max_epochs", None)
+        doc = self._read_config(self.path / CONFIG)
+        saved = doc.get("config")
+        if isinstance(saved, dict) and "max_epochs" in (record.get("config") or {}) and saved.get("max_epochs") != cap:
+            saved["max_epochs"] = cap
+            write_text_atomic(self.path / CONFIG, json.dumps(doc, indent=2, sort_keys=True) + "\n")
 
     def _lock(self) -> None:
         """Hold ``.lock`` (an exclusive flock) until :meth:`close` or the process's end: a second

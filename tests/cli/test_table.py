@@ -34,4 +34,5 @@ def test_table_of_the_zoo_prints_every_shipped_row(danctl):
     code, out, err = danctl("table", *zoo)
     assert code == 0, err
     ids = [ln.split(" | ")[3] for ln in out.splitlines()[2:] if ln.startswith("| ")]   # past header and rule
-    assert ids == [p.name for p in zoo] and "| A4 | DAN(P) |" in out and "test500 500 envs × 1" in out
+    rows = list(dict.fromkeys(p.name.split("__")[0] for p in zoo))             # a row's seeds are one table row
+    assert ids == rows and "| A4 | DAN(P) |" in out and "test500 500 envs × 1" in out

@@ -74,6 +74,21 @@ def test_resume_needs_the_same_identity_and_a_checkpoint(tmp_path):
     assert json.loads((out / CONFIG).read_text())["identity"] == IDENT
 
 
+def test_a_resume_under_another_epoch_cap_records_the_cap_in_force(tmp_path):
+    # a run started uncapped and resumed with --max-epochs 30 was bounded by 30: config.json says so
+    out = tmp_path / "run"
+    rd = RunDir(out, IDENT, resume=False)
+    rd.start({"config": {"seed": 0, "max_epochs": None}, "device": "cpu"})
+    rd.close()
+    (out / LAST).write_bytes(b"")
+    for cap in (30, 30, None):
+        rd = RunDir(out, IDENT, resume=True)
+        rd.start({"config": {"seed": 0, "max_epochs": cap}, "device": "cpu"})
+        rd.close()
+        doc = json.loads((out / CONFIG).read_text())
+        assert doc["config"] == {"seed": 0, "max_epochs": cap} and doc["identity"] == IDENT
+
+
 def test_empty_out_directory_is_accepted(tmp_path):
     (tmp_path / "run").mkdir()
     _start(tmp_path / "run").close()
