@@ -119,15 +119,21 @@ def table_row(info: RunInfo) -> dict:
     cfg, scale = rec.get("config") or {}, rec.get("scale") or {}
     train_envs = scale.get("train_envs")
     train = (f"{train_envs} envs × {scale.get('traj_per_env', '?')}" if train_envs else "?")
-    trained = None if cfg.get("max_epochs") is not None else epochs_trained(info.path)
-    if cfg.get("max_epochs") is not None:
-        train += f", ≤ {cfg['max_epochs']} epochs"
-    elif trained is not None:                                    # no cap recorded: what metrics.csv says
-        train += f", {trained[0]} epochs"
-    if isinstance(scale.get("epoch_batches"), int) and scale["epoch_batches"] != 100:  # 100: the default epoch
-        train += f" of {scale['epoch_batches']} batches" if scale["epoch_batches"] else " of one pass"
-    if trained is not None and trained[1]:
-        train += ", to early stop"
+    cap = cfg.get("max_epochs")
+    if cap is not None:
+        epochs = f"≤ {cap} epochs"
+    elif (trained := epochs_trained(info.path)) is not None:
+        # no cap recorded: what metrics.csv says (no count after an early stop: seeds stop apart)
+        epochs = "to early stop" if trained[1] else f"{trained[0]} epochs"
+    else:
+        epochs = ""
+    b = scale.get("epoch_batches")
+    if isinstance(b, int) and b != 100:                          # 100: the default epoch
+        per = f"{b} batches" if b else "one pass"
+        epochs = f"{epochs} of {per}" if epochs.endswith("epochs") else \
+            ", ".join(x for x in (epochs, f"epochs of {per}") if x)
+    if epochs:
+        train += f", {epochs}"
     device = rec.get("device") if isinstance(rec.get("device"), str) else None
     if device is not None and isinstance(rec.get("world_size"), int) and rec["world_size"] > 1:
         device += f" × {rec['world_size']}"

@@ -36,7 +36,7 @@ def test_the_training_column_says_the_epochs_the_metrics_hold_where_no_cap_is_re
     lines = (run / "metrics.csv").read_text().splitlines()
     (run / "metrics.csv").write_text("\n".join(lines + [lines[-1].replace(",improved,", ",stop,").replace(",wait,", ",stop,")
                                                          .replace(",1,", ",7,", 1)]) + "\n")
-    assert table_row(open_run(run))["train_scale"].endswith(", 7 epochs of 2 batches, to early stop")
+    assert table_row(open_run(run))["train_scale"].endswith(", to early stop, epochs of 2 batches")
 
 
 
