@@ -41,6 +41,9 @@ def table(paths: Annotated[list[Path] | None, typer.Argument(help="run dirs, eva
         raise DanError("give run dirs, eval dirs or summary.json files (e.g. runs/*), or --check FILE")
     if (write is None) != (block is None):
         raise DanError("--write FILE and --block NAME go together")
+    if write is None:          # a quoted pattern ('zoo/*') is expanded here as in a block
+        from dan.reproduce.blocks import expand
+        paths = expand(paths)
     if csv is not None:
         check_writable(csv)
     if write is not None:

@@ -120,18 +120,25 @@ def _read(file: Path) -> str:
         raise DanError(f"{file} is not UTF-8 text") from None
 
 
-def run_paths(block: Block) -> list[Path]:
-    """The block's paths, a pattern (``zoo/*``, quoted on the command line) expanded, sorted, each
-    time the block is built: a run added to ``zoo/`` is then a stale block."""
+def expand(paths, where: str = "") -> list[Path]:
+    """Paths with each pattern (``zoo/*``, quoted on the command line) expanded and sorted; a
+    pattern that matches nothing is one line (``where`` names whose pattern it is)."""
     out: list[Path] = []
-    for p in block.paths:
-        if glob.has_magic(p):
+    for p in map(str, paths):
+        if glob.has_magic(p) and not Path(p).exists():
             hits = sorted(glob.glob(p))
             if not hits:
-                raise DanError(f"block {block.name}: {p} matches nothing")
+                raise DanError(f"{where}{p} matches nothing")
             out += map(Path, hits)
         else:
             out.append(Path(p))
+    return out
+
+
+def run_paths(block: Block) -> list[Path]:
+    """The block's paths, patterns expanded each time the block is built: a run added to ``zoo/``
+    is then a stale block."""
+    out = expand(block.paths, f"block {block.name}: ")
     if not out:
         raise DanError(f"block {block.name} names no runs")
     return out
@@ -280,5 +287,5 @@ def _replace_file(path: Path, text: str) -> None:
         raise DanError(f"cannot write {path}: {e.strerror}") from None
 
 
-__all__ = ["Block", "Stale", "LAYOUTS", "Layout", "check_name", "parse_marker", "table_text", "render", "write_block",
+__all__ = ["Block", "Stale", "LAYOUTS", "Layout", "check_name", "parse_marker", "expand", "table_text", "render", "write_block",
            "check_file", "metadata", "commit", "cpu_model"]

@@ -36,3 +36,14 @@ def test_table_of_the_zoo_prints_every_shipped_row(danctl):
     ids = [ln.split(" | ")[3] for ln in out.splitlines()[2:] if ln.startswith("| ")]   # past header and rule
     rows = list(dict.fromkeys(p.name.split("__")[0] for p in zoo))             # a row's seeds are one table row
     assert ids == rows and "| A4 | DAN(P) |" in out and "test500 500 envs × 1" in out
+
+
+def test_a_quoted_pattern_is_expanded_as_the_shell_would(tmp_path, danctl, monkeypatch):
+    from tests.eval.synthetic import pattern, write_eval
+    monkeypatch.chdir(tmp_path)
+    write_eval(tmp_path / "runs", "B4", 0, pattern(20, 18))
+    write_eval(tmp_path / "runs", "B3", 0, pattern(20, 5))
+    code, out, err = danctl("table", "runs/*", "--layout", "headline")
+    assert code == 0 and "| B | B3 |" in out and "| B | B4 |" in out, err
+    code, out, err = danctl("table", "runs/Q*")
+    assert code == 2 and "runs/Q* matches nothing" in one_error_line(err) and out == ""
