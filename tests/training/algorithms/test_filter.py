@@ -186,8 +186,9 @@ def test_gradcheck_fast_rollout():
     assert torch.autograd.gradcheck(lambda b0, K, Z: hf_rollout(b0, K, Z, prev, first), (b0, K, Z), fast_mode=True)
 
 
+@pytest.mark.parametrize("path", ["c", "torch"])       # the suite prefers C: the torch backward too
 @pytest.mark.parametrize("kind", ["hom", "het"])
-def test_a_vanished_belief_is_zero_and_passes_no_gradient_on_both_paths(kind):
+def test_a_vanished_belief_is_zero_and_passes_no_gradient_on_both_paths(kind, path):
     """Row 1's observation is impossible everywhere (Z = 0): its belief becomes zero from that step
     on, its gradients are zero, not inf/NaN (float32, as training runs), and row 0 is untouched:
     the fast homogeneous rollout and the step loop agree."""
@@ -201,7 +202,9 @@ def test_a_vanished_belief_is_zero_and_passes_no_gradient_on_both_paths(kind):
     prev = torch.randint(0, A, (B, L), generator=g)
     logits = torch.randn((A, 4, 36) if kind == "hom" else (B, A, 4, n, n, 36), generator=g, requires_grad=True)
     K = logits.softmax(-1).view(*logits.shape[:-1], 4, 3, 3)
-    out = hf_rollout(b0, K, Z, prev, False)
+    from dan.training.algorithms import choice
+    with choice.forced(path):
+        out = hf_rollout(b0, K, Z, prev, False)
     rows = torch.arange(B)
     b, ref = b0, []
     for t in range(L):
@@ -212,7 +215,8 @@ def test_a_vanished_belief_is_zero_and_passes_no_gradient_on_both_paths(kind):
     assert torch.all(out[1, 2:] == 0) and torch.all(ref[1, 2:] == 0)
     torch.testing.assert_close(out[0].sum((1, 2, 3)), torch.ones(L))
     W = torch.randn(out.shape, generator=g)
-    g_fast = torch.autograd.grad((out * W).sum(), (b0, Z, logits), retain_graph=True)
+    with choice.forced(path):
+        g_fast = torch.autograd.grad((out * W).sum(), (b0, Z, logits), retain_graph=True)
     g_loop = torch.autograd.grad((ref * W).sum(), (b0, Z, logits))
     assert all(bool(torch.isfinite(x).all()) for x in g_fast + g_loop)
     assert torch.all(g_fast[1][1, 2:] == 0)  # nothing flows through row 1's zero belief
