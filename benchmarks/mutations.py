@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-COPIED = ("dan", "tests", "docs", "benchmarks", "scripts", "pyproject.toml", "README.md")
+COPIED = ("dan", "tests", "docs", "benchmarks", "scripts", "zoo", "pyproject.toml", "README.md")
 
 
 @dataclass(frozen=True)
