@@ -56,13 +56,8 @@ def table(paths: Annotated[list[Path] | None, typer.Argument(help="run dirs, eva
     from dan.eval.table import results_table, to_csv, to_markdown
     rows = results_table(paths)
     if csv is not None:
-        tmp = csv.with_name(f".{csv.name}.tmp")
-        try:
-            tmp.write_text(to_csv(rows))
-            tmp.replace(csv)
-        except OSError as e:
-            tmp.unlink(missing_ok=True)
-            raise DanError(f"cannot write {csv}: {e.strerror}") from None
+        from dan.reproduce.blocks import replace_file
+        replace_file(csv, to_csv(rows))
     if layout == "pairs":
         from dan.eval import contrasts as con
         print(con.to_pairs(con.contrasts(paths), rows), end="")

@@ -169,7 +169,7 @@ def write_block(file: Path, block: Block, command: str) -> str:
     text = render(block, command)          # every run read before the file is touched
     file = Path(file)
     if not file.exists():
-        _replace_file(file, text)
+        replace_file(file, text)
         return f"wrote {file} with block {block.name}"
     lines = _read(file).splitlines(keepends=True)
     span = next(((i, j) for b, i, j in _spans([ln.rstrip("\n") for ln in lines], file) if b.name == block.name), None)
@@ -178,7 +178,7 @@ def write_block(file: Path, block: Block, command: str) -> str:
                        f"the table goes, then run this again")
     i, j = span
     new = lines[:i] + [text] + (lines[j + 1:] if j is not None else lines[i + 1:])
-    _replace_file(file, "".join(new))
+    replace_file(file, "".join(new))
     return f"rewrote block {block.name} of {file}"
 
 
@@ -277,7 +277,8 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _replace_file(path: Path, text: str) -> None:
+def replace_file(path: Path, text: str) -> None:
+    """Write ``path`` through a temp file beside it; an OSError is one line."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         tmp.write_text(text)
@@ -288,4 +289,4 @@ def _replace_file(path: Path, text: str) -> None:
 
 
 __all__ = ["Block", "Stale", "LAYOUTS", "Layout", "check_name", "parse_marker", "expand", "table_text", "render", "write_block",
-           "check_file", "metadata", "commit", "cpu_model"]
+           "check_file", "metadata", "commit", "cpu_model", "replace_file"]

@@ -20,7 +20,7 @@ from typing import Literal, get_args
 
 from dan.errors import DanError
 from dan.safeio import read_json
-from dan.reproduce.blocks import metadata
+from dan.reproduce.blocks import metadata, replace_file
 from dan.reproduce.estimate import estimate, measured_rates
 from dan.reproduce.plan import SCALES, Scale, Step, build_plan, needs_images, parse_rows
 
@@ -259,20 +259,10 @@ def write_tables(cfg: ReproduceConfig) -> bool:
     # The table is a block (dan.reproduce.blocks): `danctl table --check` finds it stale when a run
     # changes, and `danctl table --write` puts the same block into another page.
     block = Block("results", tuple(str(r) for r in runs), contrasts=True)
-    _write(cfg.markdown_path, f"# Results: `{cfg.command}`\n\n{render(block, cfg.command)}")
-    _write(cfg.csv_path, to_csv(rows))
-    _write(cfg.csv_path.with_name(cfg.csv_path.stem + "_contrasts.csv"), con.to_csv(items))
+    replace_file(cfg.markdown_path, f"# Results: `{cfg.command}`\n\n{render(block, cfg.command)}")
+    replace_file(cfg.csv_path, to_csv(rows))
+    replace_file(cfg.csv_path.with_name(cfg.csv_path.stem + "_contrasts.csv"), con.to_csv(items))
     return True
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(text)
-        tmp.replace(path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise DanError(f"cannot write {path}: {e.strerror}") from None
 
 
 __all__ = ["ReproduceConfig", "make_plan", "describe", "reproduce", "status", "evaluated", "write_tables",
