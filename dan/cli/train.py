@@ -67,6 +67,9 @@ def train(ctx: typer.Context,
                                                                "point (default: as --envs)")] = _D.search_envs,
           search_grid: Annotated[str | None, typer.Option(help="unstructured rows: N:L:D comma lists, e.g. "
                                                                "3,4,5:128,256,512:512,1024,2048 (the paper's grid)")] = _D.search_grid,
+          snapshots: Annotated[bool, typer.Option("--snapshots", help="also keep every epoch's model in <out>/snapshots/ "
+                                                              "(for danctl select: choose by closed-loop success)")]
+          = _D.snapshots,
           ddp: Annotated[bool, typer.Option("--ddp", help="data parallel over the processes torchrun starts (automatic "
                                                         "under torchrun with more than one)")] = _D.ddp,
           config: Annotated[Path | None, typer.Option("--config", help="a JSON or TOML file of train config fields "

@@ -50,7 +50,7 @@ BPTT_UNSTRUCTURED = 8
 FLAGS = frozenset({
     "arch", "arch_file", "regime", "data", "out", "device", "seed", "envs", "val_envs", "max_epochs", "resume",
     "workers", "threads", "progress", "ddp", "batch_size", "lr", "bptt", "update", "group_envs", "epoch_batches",
-    "flush_denormal", "wandb", "reuse", "search_epochs", "search_envs", "search_grid"})
+    "flush_denormal", "wandb", "reuse", "search_epochs", "search_envs", "search_grid", "snapshots"})
 MAX_CONFIG_BYTES = 1 << 20
 
 
@@ -80,6 +80,7 @@ class TrainConfig:
     progress: bool = True                  # tqdm bars per epoch (off in tests and background runs' logs)
     wandb: bool = False                    # also log each epoch to Weights & Biases (offline unless WANDB_MODE is set)
     ddp: bool = False                      # data parallel over torchrun's processes (on by itself when torchrun starts > 1)
+    snapshots: bool = False                # (ours) also keep every epoch's model in snapshots/, for `danctl select`
     # --- e2e optimisation -------------------------------------------------------
     batch_size: int | None = None          # trajectories per batch; None: 100 (unstructured 64)
     lr: float | None = None                # RMSProp lr; None: 1e-3, Task D 5e-4 (unstructured 5e-4)
@@ -233,7 +234,7 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     # fingerprint. search_*: the unstructured search's scale enters as the identity's "search"
     # (runner.prepare); other rows ignore these fields, and runs started before they existed resume.
     for k in ("resume", "device", "threads", "out", "max_epochs", "progress", "wandb", "reuse", "search_epochs",
-              "search_envs", "search_grid", "ddp"):
+              "search_envs", "search_grid", "ddp", "snapshots"):
         d.pop(k, None)
     return json.loads(json.dumps(d))
 

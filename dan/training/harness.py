@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 
 from dan.procs import die_with_parent
 from dan.training.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from dan.training.rundir import BEST, LAST, RunDir
+from dan.training.rundir import BEST, LAST, SNAPSHOTS, RunDir
 from dan.training.schedule import EarlyStopping
 
 
@@ -105,8 +105,9 @@ class Run:
     """A run's rows, best model and checkpoints over its phases. ``net``: the whole module."""
 
     def __init__(self, rundir: RunDir, arch: str, net: torch.nn.Module, max_epochs: int | None,
-                 np_rng: np.random.Generator | None = None, writer: bool = True):
+                 np_rng: np.random.Generator | None = None, writer: bool = True, snapshots: bool = False):
         self.rd, self.arch, self.net, self.max_epochs, self.np_rng = rundir, arch, net, max_epochs, np_rng
+        self.snapshots = snapshots  # keep each epoch's whole model (snapshots/<phase>-<epoch>.pt)
         self.writer = writer        # False on DDP ranks other than 0: they keep the same state, write nothing
         self.rows: list[dict[str, Any]] = []
         self.steps = 0              # optimizer updates so far (all phases)
@@ -175,6 +176,13 @@ class Run:
         if event == "improved" and self.writer:
             save_checkpoint(self.rd.path / BEST, {"model": phase.best_state, "stage": phase.name,
                                                   "epoch": es.epoch}, self.arch, kind="best")
+        if self.snapshots and self.writer:
+            # the whole module as this epoch left it: in the last phase a complete model (the earlier
+            # phases' best states are loaded), which `danctl select` can drive in closed loop
+            (self.rd.path / SNAPSHOTS).mkdir(exist_ok=True)
+            save_checkpoint(self.rd.path / SNAPSHOTS / snapshot_name(phase.name, es.epoch),
+                            {"model": _cpu_copy(self.net.state_dict()), "stage": phase.name, "epoch": es.epoch,
+                             "val_loss": float(val["loss"])}, self.arch, kind="best")
         done = not self.epochs_left(phase)
         if done:
             self._finish(phase)
@@ -231,6 +239,11 @@ class Run:
 
     def cpu_s(self) -> float:
         return self.cpu + (time.process_time() - self._c_start)
+
+
+def snapshot_name(phase: str, epoch: int) -> str:
+    """File name of phase ``phase``'s model after epoch ``epoch`` under snapshots/."""
+    return f"{phase}-{epoch:04d}.pt"
 
 
 def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -42,6 +42,7 @@ CONFIG = "config.json"
 METRICS = "metrics.csv"
 BEST = "best.pt"
 LAST = "last.pt"
+SNAPSHOTS = "snapshots"  # <phase>-<epoch>.pt: the whole model after each epoch (--snapshots)
 LOG = "train.log"
 TB = "tb"
 LOCK = ".lock"

@@ -140,7 +140,7 @@ def execute(p: Prepared, started: bool = False) -> dict[str, Any]:
     rd.info(f"{'resume' if cfg.resume else 'start'} {spec.id} --regime {cfg.regime} on {cfg.data} ({device}"
             f"{f', {dist.world} DDP processes' if dist.world > 1 else ''})")
     rd.info(f"kernels: {choice.summary(p.record['kernels'])}")
-    run = Run(rd, spec.id, net, cfg.max_epochs, writer=dist.main)
+    run = Run(rd, spec.id, net, cfg.max_epochs, writer=dist.main, snapshots=cfg.snapshots)
     ranks = {"rank": dist.rank, "world_size": dist.world}
     try:
         if cfg.resume and (rd.path / LAST).is_file():
