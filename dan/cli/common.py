@@ -52,6 +52,8 @@ EXAMPLES = {
               "danctl train --regime e2e --arch B4 --data data/toy --max-epochs 3 --no-progress"],
     "eval": ["danctl eval --run runs/B4__e2e__s0 --envs 10 --video 1",
              "danctl eval --policy expert --task B --envs 10 -o runs/ref_expert_B/eval_test500"],
+    "select": ["danctl train --arch A4 --data data/toy --max-epochs 3 --snapshots -o runs/A4_snap",
+               "danctl select --run runs/A4_snap --envs 100 && danctl eval --run runs/A4_snap"],
     "table": ["danctl table runs/* --contrasts",
               "danctl table 'zoo/*' --layout headline --write README.md --block headline",
               "danctl table --check README.md --check docs/results.md"],

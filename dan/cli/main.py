@@ -47,6 +47,8 @@ def _register() -> None:
     app.command("train", epilog=epilog("train"))(train_cli.train)
     from dan.cli import eval as eval_cli
     app.command("eval", epilog=epilog("eval"))(eval_cli.eval_cmd)
+    from dan.cli import select as select_cli
+    app.command("select", epilog=epilog("select"))(select_cli.select_cmd)
     from dan.cli import table as table_cli
     app.command("table", epilog=epilog("table"))(table_cli.table)
     from dan.cli import reproduce as reproduce_cli

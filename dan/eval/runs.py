@@ -19,6 +19,7 @@ from dan.render.settings import CameraSpec, SceneOptions
 from dan.sim import task_spec
 
 CONFIG, BEST = "config.json", "best.pt"
+SELECTION = "select_{split}"       # `danctl select`'s record (dan.eval.select): best.pt chosen by closed-loop success
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,8 @@ def table_row(info: RunInfo) -> dict:
             ", ".join(x for x in (epochs, f"epochs of {per}") if x)
     if epochs:
         train += f", {epochs}"
+    if (sel := selection_of(info.path)) is not None:
+        train += f", chosen by success on {sel.get('envs', '?')} val envs"
     device = rec.get("device") if isinstance(rec.get("device"), str) else None
     if device is not None and isinstance(rec.get("world_size"), int) and rec["world_size"] > 1:
         device += f" × {rec['world_size']}"
@@ -171,3 +174,12 @@ def train_wall_s(path: Path) -> float | None:
         if last is not None and math.isfinite(last) and last >= 0:
             total, seen = total + last, True
     return round(total, 1) if seen else None
+
+
+def selection_of(path: Path, split: str = "val") -> dict | None:
+    """The record of `danctl select` that chose the run's best.pt, or None (the validation loss chose it)."""
+    p = Path(path) / SELECTION.format(split=split) / "selection.json"
+    if p.is_symlink() or not p.is_file():
+        return None
+    s = read_json(p, "selection record")
+    return s if isinstance(s, dict) else None

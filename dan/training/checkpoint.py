@@ -39,7 +39,8 @@ MAX_BYTES = 4 << 30          # a checkpoint without a model to size it by (the l
 # Everything a checkpoint holds besides the tensors' bytes: pickled rows, RNG states, zip headers.
 SLACK_BYTES = 64 << 20
 # The keys best.pt holds (harness.Run writes them); anything else is refused, not ignored.
-KEYS = {"best": frozenset({"format", "version", "arch", "kind", "model", "stage", "epoch"})}
+# (a snapshot, snapshots/<phase>-<epoch>.pt, is a best-kind file that also records its val loss)
+KEYS = {"best": frozenset({"format", "version", "arch", "kind", "model", "stage", "epoch", "val_loss"})}
 # last.pt holds the model, the phase's best copy and the optimizer's state (Adam: 2 tensors a parameter)
 COPIES = {"best": 1, "last": 5}
 
