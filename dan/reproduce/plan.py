@@ -43,13 +43,18 @@ class RowScale:
     search_grid: str | None = None   # None: the paper's 27 points
 
 
-# (ours) The profiles. "full": Task A and B rows at the paper's scale, to their early stops; the
+# (ours) The profiles. "full": Task A and B rows at the paper's scale, to their early stops (the
+# independently trained models at most INDEPENDENT_CAP epochs each); the
 # image rows (C, D) on a CPU capped at 10 epochs of 20 batches a stage (an image batch is 10-16
 # CPU s, an early stop at least 17 CPU hours a row: docs/training.md), at the paper's scale on a
 # GPU; the unstructured search on 8 of its 27 points, 5 epochs each, on at most 1,000 envs (the
 # chosen point is then retrained like the DAN rows). "reduced": a tenth of the data and short
 # stages everywhere (the scale of docs/results.md's ablation).
 _GRID8 = "3,5:128,512:512,2048"
+# (ours) Independently trained T, R and Z never reach their early stop at full scale: their
+# validation NLL keeps halving (T's 5e-5 at epoch 30), so patience never runs out and a row would
+# train for days; 30 epochs a model is what the shipped zoo's independent rows had.
+INDEPENDENT_CAP = 30
 PROFILES: dict[tuple[str, str], RowScale] = {
     ("full", "nonimage"): RowScale(None, None, search_epochs=5, search_envs=1000, search_grid=_GRID8),
     ("full", "image-cpu"): RowScale(None, 10, epoch_batches=20, val_envs=50, search_epochs=3, search_envs=200,
@@ -123,6 +128,8 @@ def row_scale(spec: ArchSpec, scale: str, device: str, overrides: dict | None = 
         raise DanError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
     kind = "nonimage" if not needs_images(spec) else ("image-gpu" if device == "cuda" else "image-cpu")
     s = PROFILES[(scale, kind)]
+    if s.max_epochs is None and admitted_regime(spec) == "independent":
+        s = dataclasses.replace(s, max_epochs=INDEPENDENT_CAP)
     s = dataclasses.replace(s, **{k: v for k, v in (overrides or {}).items() if v is not None})
     if train_envs is not None:   # never more than the dataset holds (the row records what it had)
         s = dataclasses.replace(s, envs=None if s.envs is None or s.envs >= train_envs else s.envs,
@@ -178,5 +185,5 @@ def build_plan(rows: list[str], seeds: int, out: Path, scale: str = "full", devi
     return steps
 
 
-__all__ = ["BLOCKS", "PROFILES", "RowScale", "Step", "Scale", "SCALES", "parse_rows", "build_plan", "row_scale",
+__all__ = ["BLOCKS", "INDEPENDENT_CAP", "PROFILES", "RowScale", "Step", "Scale", "SCALES", "parse_rows", "build_plan", "row_scale",
            "vision_dir", "needs_images"]

@@ -11,7 +11,8 @@ import pytest
 from dan.errors import DanError
 from dan.eval.contrasts import CONTRASTS, contrast
 from dan.reproduce.estimate import estimate, measured_rates, phases
-from dan.reproduce.plan import BLOCKS, build_plan, parse_rows
+from dan.reproduce.plan import BLOCKS, INDEPENDENT_CAP, build_plan, parse_rows
+from dan.training.train import admitted_regime
 from dan.training.archs import ARCHS
 
 ZOO = Path(__file__).resolve().parents[2] / "zoo"
@@ -61,9 +62,12 @@ def test_full_scale_trains_a_and_b_at_the_paper_s_scale_and_caps_image_rows_on_a
     cpu = {s.row: s.scale for s in build_plan(parse_rows("all"), 1, tmp_path, "full", "cpu")}
     gpu = {s.row: s.scale for s in build_plan(parse_rows("all"), 1, tmp_path, "full", "cuda")}
     for r in BLOCKS["A"] + BLOCKS["B"]:
-        assert (cpu[r].envs, cpu[r].max_epochs, cpu[r].epoch_batches) == (None, None, 100)
+        cap = INDEPENDENT_CAP if admitted_regime(ARCHS[r]) == "independent" else None   # their early stop never fires
+        assert (cpu[r].envs, cpu[r].max_epochs, cpu[r].epoch_batches) == (None, cap, 100), r
+    assert cpu["A3"].max_epochs == 30 and cpu["A4"].max_epochs is None
     for r in BLOCKS["C"] + BLOCKS["D"]:
-        assert cpu[r].max_epochs is not None and gpu[r].max_epochs is None
+        cap = INDEPENDENT_CAP if admitted_regime(ARCHS[r]) == "independent" else None
+        assert cpu[r].max_epochs is not None and gpu[r].max_epochs == cap
     assert cpu["U-B"].search_grid is not None                      # the search reduced, and recorded
     small = {s.row: s.scale for s in build_plan(["A4"], 1, tmp_path, "reduced", train_envs=300,
                                                  overrides={"max_epochs": 2})}
