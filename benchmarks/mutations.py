@@ -513,6 +513,10 @@ MUTATIONS: list[Mutation] = [
       "    if False:\n", "a small deflated best.pt that unpacks to far more than the model is refused",
       ("tests/eval/test_untrusted_inputs.py::test_a_deflated_best_pt_that_unpacks_to_far_more_than_the_model_is_refused",)),
     # --- reproduce: the results table as one resumable command (danctl reproduce) --------------------
+    M("reproduce", "full-independent-uncapped", "dan/reproduce/plan.py",
+      "        s = dataclasses.replace(s, max_epochs=INDEPENDENT_CAP)\n", "        pass\n",
+      "the full profile caps the independently trained models (their early stop never fires)",
+      ("tests/reproduce/test_plan.py::test_full_scale_trains_a_and_b_at_the_paper_s_scale_and_caps_image_rows_on_a_cpu",)),
     M("reproduce", "plan-reused-row-left-out", "dan/reproduce/plan.py",
       "for _, dep in spec.reused)", "for _, dep in ())",
       "a row that reuses another's run brings that run in, placed before it (B1 before C1, D5 before D7, D6 before D8)",
