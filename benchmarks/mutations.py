@@ -347,6 +347,9 @@ MUTATIONS: list[Mutation] = [
       ("tests/training/test_config.py",)),
 
     # --- eval: closed-loop evaluation (danctl eval) ---------------------------------------------
+    M("eval", "curves-success-upside-down", "dan/eval/curves.py", "y = int(round(height - B - (height - B - T) * s))",
+      "y = int(round(T + (height - B - T) * s))", "show curves puts 100 % val success at the top of its scale",
+      ("tests/eval/test_curves.py::test_select_s_closed_loop_success_is_drawn_on_its_own_scale",)),
     M("eval", "select-by-validation-loss", "dan/eval/select.py",
       'key = lambda r: (-r["success_rate"], -r["mean_discounted_return"],',
       'key = lambda r: (0, 0,', "select chooses the snapshot that succeeds most in closed loop, not the lowest loss",

@@ -1,6 +1,8 @@
 """Training curves as a picture: each run's validation loss (thick) and training loss (thin) per
 epoch, stages one after another, on a log scale; the best epoch of each stage as a dot and each
-learning-rate decay as a tick. ``danctl show curves RUN [RUN ...] -o curves.png``.
+learning-rate decay as a tick; where ``danctl select`` has driven the run's snapshots in closed
+loop (``select_val/candidates.csv``), each epoch's val success as a small square on a 0-100 %
+scale at the right, the chosen one ringed. ``danctl show curves RUN [RUN ...] -o curves.png``.
 
 A run's ``metrics.csv`` is read as untrusted text: the columns are checked, numbers parsed one
 by one (a value that is not a finite number leaves a gap), the row count bounded.
@@ -37,6 +39,8 @@ class Curve:
     train: tuple[float, ...]
     val: tuple[float, ...]
     event: tuple[str, ...]
+    success: tuple[float, ...] = ()      # per row: closed-loop val success in [0, 1] (nan: not evaluated)
+    chosen: int | None = None            # the row `danctl select` chose
 
 
 def read_curve(run: Path, label: str | None = None) -> Curve:
@@ -68,9 +72,36 @@ def read_curve(run: Path, label: str | None = None) -> Curve:
         epoch = tuple(int(r["epoch"]) for r in rows)
     except ValueError as e:
         raise DanError(f"{path}: an epoch is not an integer ({e})") from None
-    return Curve(label or Path(run).name, tuple(r["stage"] for r in rows), epoch,
+    stage = tuple(r["stage"] for r in rows)
+    success, chosen = _selection(Path(run), stage, epoch)
+    return Curve(label or Path(run).name, stage, epoch,
                  tuple(_num(r["train/loss"]) for r in rows), tuple(_num(r["val/loss"]) for r in rows),
-                 tuple(r["event"] for r in rows))
+                 tuple(r["event"] for r in rows), success, chosen)
+
+
+def _selection(run: Path, stage: tuple[str, ...], epoch: tuple[int, ...]) -> tuple[tuple[float, ...], int | None]:
+    """Each row's val success from ``select_val/candidates.csv`` (nan where none) and the row chosen
+    (``selection.json``); ((), None) for a run ``danctl select`` has not seen."""
+    path = run / "select_val" / "candidates.csv"
+    if path.is_symlink() or not path.is_file():
+        return (), None
+    from dan.eval.runs import selection_of
+
+    try:
+        text = read_regular(path, MAX_BYTES, "select candidates").decode("utf-8")
+        got = {}
+        for n, r in enumerate(csv.DictReader(io.StringIO(text, newline=""))):
+            if n >= MAX_ROWS:
+                raise DanError(f"{path}: more than {MAX_ROWS} rows")
+            v = float(r["success_rate"])
+            got[(str(r["stage"]), int(r["epoch"]))] = v if 0 <= v <= 1 else math.nan
+    except (UnicodeDecodeError, csv.Error, KeyError, TypeError, ValueError):
+        raise DanError(f"{path} is damaged (stage, epoch and success_rate per row expected)") from None
+    row = {k: i for i, k in enumerate(zip(stage, epoch))}
+    sel = selection_of(run) or {}
+    c = sel.get("chosen") if isinstance(sel.get("chosen"), dict) else {}
+    chosen = row.get((c.get("stage"), c.get("epoch")))
+    return tuple(got.get(k, math.nan) for k in zip(stage, epoch)), chosen
 
 
 def _num(s: str) -> float:
@@ -122,9 +153,15 @@ def draw_curves(curves: list[Curve], width: int = 960, height: int = 540, title:
     for e in [1] + list(range(step, n + 1, step)):  # 1-based row numbers: 1, step, 2·step, ...
         cv2.putText(img, str(e), (X(e - 1) - 6, height - B + 16), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
     cv2.rectangle(img, (L, T), (width - R, height - B), (120, 120, 120), 1)
-    cv2.putText(img, "epoch (all stages in order); thick: validation, thin: training", (L, height - 14), font,
-                0.45, (40, 40, 40), 1, cv2.LINE_AA)
+    caption = "epoch (all stages in order); thick: validation, thin: training"
+    if any(c.success for c in curves):
+        caption += "; squares: closed-loop val success (right scale)"
+    cv2.putText(img, caption, (L, height - 14), font, 0.45, (40, 40, 40), 1, cv2.LINE_AA)
     cv2.putText(img, "loss", (6, T - 8), font, 0.45, (40, 40, 40), 1, cv2.LINE_AA)
+    if any(c.success for c in curves):
+        for frac in (0.0, 0.5, 0.9, 1.0):
+            y = int(round(height - B - (height - B - T) * frac))
+            cv2.putText(img, f"{100 * frac:.0f}%", (width - R - 34, y + 4), font, 0.35, (110, 110, 110), 1, cv2.LINE_AA)
     for k, c in enumerate(curves):
         color = COLORS[k % len(COLORS)]
         light = tuple(int(255 - (255 - ch) * 0.45) for ch in color)
@@ -135,6 +172,12 @@ def draw_curves(curves: list[Curve], width: int = 960, height: int = 540, title:
                 cv2.line(img, (X(i), Y(c.val[i]) - 7), (X(i), Y(c.val[i]) + 7), color, 1)
         for i in _best_per_stage(c):
             cv2.circle(img, (X(i), Y(c.val[i])), 4, color, -1, cv2.LINE_AA)
+        for i, s in enumerate(c.success):   # closed-loop val success, 0 % at the bottom, 100 % at the top
+            if s == s:
+                y = int(round(height - B - (height - B - T) * s))
+                cv2.rectangle(img, (X(i) - 1, y - 1), (X(i) + 1, y + 1), color, -1)
+                if i == c.chosen:
+                    cv2.circle(img, (X(i), y), 6, color, 1, cv2.LINE_AA)
         # the legend sits in the right margin, outside the axes, so it never hides a curve
         y = T + 10 + 18 * k
         cv2.line(img, (width - R + 6, y), (width - R + 26, y), color, 2)

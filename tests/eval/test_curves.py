@@ -3,6 +3,7 @@ bad run directories are one line."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -60,3 +61,25 @@ def test_show_curves_draws_a_trained_run_and_refuses_what_is_not_one(b4_run, tmp
         code, _, err = danctl("show", "curves", run, "-o", tmp_path / "c.png")
         assert code == 2 and needle in one_error_line(err), err
     assert not (tmp_path / "c.png").exists()
+
+
+def test_select_s_closed_loop_success_is_drawn_on_its_own_scale(tmp_path):
+    run = tmp_path / "run"
+    (run / "select_val").mkdir(parents=True)
+    (run / "metrics.csv").write_text("stage,epoch,train/loss,val/loss,event\n"
+                                     + "".join(f"full,{e},0.5,0.4,wait\n" for e in (1, 2, 3, 4)))
+    (run / "select_val" / "candidates.csv").write_text(
+        "checkpoint,stage,epoch,success_rate\nsnapshots/full-0002.pt,full,2,0.0\nsnapshots/full-0004.pt,full,4,1.0\n")
+    (run / "select_val" / "selection.json").write_text('{"chosen": {"stage": "full", "epoch": 4}}')
+    c = read_curve(run)
+    assert c.success[1] == 0.0 and c.success[3] == 1.0 and math.isnan(c.success[0]) and c.chosen == 3
+    img = draw_curves([c], width=400, height=300)
+    L, R, T, B, n = 78, 40 + 8 * len(c.label), 44, 56, 4
+    xs = [int(round(L + (400 - L - R) * (i + 0.5) / n)) for i in range(n)]
+    assert 300 - B in _val_rows(img, xs[1]) or 300 - B - 1 in _val_rows(img, xs[1])   # 0 % at the bottom
+    assert T in _val_rows(img, xs[3]) or T + 1 in _val_rows(img, xs[3])                 # 100 % at the top
+    plain = draw_curves([dataclasses.replace(c, success=(), chosen=None)], width=400, height=300)
+    assert T not in _val_rows(plain, xs[3]) and T + 1 not in _val_rows(plain, xs[3])
+    (run / "select_val" / "candidates.csv").write_text("stage,epoch\nfull,x\n")
+    with pytest.raises(DanError, match="candidates.csv is damaged"):
+        read_curve(run)
