@@ -500,6 +500,10 @@ MUTATIONS: list[Mutation] = [
       "read = alg.readout_ml(belief)", "a B row given the true T, Z and R is QMDP on the exact belief",
       ("tests/training/test_true_models.py",)),
     # --- untrusted: the learning half against run directories, arch files and summaries from elsewhere ---
+    M("untrusted", "published-dir-leaves-its-temp", "dan/safeio.py",
+      "        shutil.rmtree(tmp, ignore_errors=True)\n        raise\n", "        raise\n",
+      "an eval or select that fails midway leaves nothing beside its output",
+      ("tests/eval/test_evaluate.py::test_a_failure_midway_leaves_nothing",)),
     M("untrusted", "safeio-follows-links", "dan/safeio.py", 'flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) |',
       "flags = os.O_RDONLY |", "a link inside a run directory is refused, not followed",
       ("tests/eval/test_untrusted_inputs.py::test_a_linked_run_file_is_refused_not_followed",)),

@@ -16,6 +16,8 @@ import json
 import os
 import stat
 from pathlib import Path
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, BinaryIO
 
 from dan.errors import DanError
@@ -123,6 +125,29 @@ def release_temp_dir(tmp: Path, fd: int) -> None:
         (Path(tmp) / TEMP_LOCK).unlink(missing_ok=True)
     finally:
         os.close(fd)
+
+
+@contextmanager
+def published_dir(out: Path, parent: Path | None = None) -> Iterator[Path]:
+    """A claimed temp dir beside ``out`` (in ``parent``, default ``out``'s) to write into; when the
+    block ends it replaces ``out`` by rename (an earlier ``out`` removed first); when it raises, the
+    temp dir is removed and ``out`` is left as it was."""
+    import shutil
+
+    out = Path(out)
+    tmp, claim = claim_temp_dir(out.parent if parent is None else parent, f".{out.name}.tmp-")
+    try:
+        yield tmp
+        if out.exists():
+            shutil.rmtree(out)
+        release_temp_dir(tmp, claim)
+        claim = None
+        os.replace(tmp, out)
+    except BaseException:
+        if claim is not None:
+            release_temp_dir(tmp, claim)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def _abandoned(d: Path) -> bool:

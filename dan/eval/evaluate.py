@@ -24,7 +24,6 @@ import csv
 import dataclasses
 import json
 import os
-import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -37,7 +36,7 @@ import torch
 import dan
 from dan.errors import DanError
 from dan.procs import die_with_parent
-from dan.safeio import claim_temp_dir, release_temp_dir
+from dan.safeio import published_dir
 from dan.eval.config import EvalConfig
 from dan.eval.reference import reference_policy
 from dan.eval.env import MazeVectorEnv
@@ -200,34 +199,28 @@ def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
     order = [p for b in batches for p in b]
     video_pairs = frozenset(order[:cfg.video])
     parent, made = _prepare_out(out)
-    # claimed (flock) while we run: a later eval removes what a killed one left beside --out
-    tmp, claim = claim_temp_dir(parent, f".{out.name}.tmp-")
     try:
-        vdir = tmp / "videos"
-        if cfg.video:
-            vdir.mkdir()
-        t0 = time.perf_counter()
-        results = _run_all(cfg, batches, str(vdir), video_pairs, progress)
-        wall = time.perf_counter() - t0
-        rows = [r for rs, _ in results for r in rs]
-        frames = sum(f for _, f in results)
-        summary = _summary(cfg, rows, wall, frames)
-        with open(tmp / "episodes.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
-            w.writeheader()
-            for r in rows:
-                w.writerow({**r, "success": int(r["success"]), "discounted_return": f"{r['discounted_return']:.6f}"})
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        (tmp / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)                    # an earlier eval's results (checked above)
-        release_temp_dir(tmp, claim)
-        claim = None
-        os.replace(tmp, out)
+        # claimed (flock) while we run: a later eval removes what a killed one left beside --out;
+        # an earlier eval's results in --out (checked above) are replaced at the end
+        with published_dir(out, parent) as tmp:
+            vdir = tmp / "videos"
+            if cfg.video:
+                vdir.mkdir()
+            t0 = time.perf_counter()
+            results = _run_all(cfg, batches, str(vdir), video_pairs, progress)
+            wall = time.perf_counter() - t0
+            rows = [r for rs, _ in results for r in rs]
+            frames = sum(f for _, f in results)
+            summary = _summary(cfg, rows, wall, frames)
+            with open(tmp / "episodes.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+                w.writeheader()
+                for r in rows:
+                    w.writerow({**r, "success": int(r["success"]),
+                                "discounted_return": f"{r['discounted_return']:.6f}"})
+            (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            (tmp / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
     except BaseException:
-        if claim is not None:
-            release_temp_dir(tmp, claim)
-        shutil.rmtree(tmp, ignore_errors=True)
         for d in made:                            # parents this run created, innermost first
             try:
                 d.rmdir()

@@ -33,9 +33,9 @@ from dan.errors import DanError
 from dan.eval.config import EvalConfig
 from dan.eval.runs import BEST, SELECTION, open_run
 from dan.procs import die_with_parent
-from dan.safeio import claim_temp_dir, release_temp_dir
+from dan.training.rundir import SNAPSHOTS
+from dan.safeio import published_dir
 
-SNAPSHOTS = "snapshots"
 BEST_LOSS = "best_loss.pt"
 MAX_CANDIDATES = 10_000                     # bounded before any is loaded
 _NAME = re.compile(r"^(?P<phase>[A-Za-z0-9_]+)-(?P<epoch>\d{4,6})\.pt$")
@@ -179,8 +179,7 @@ def _publish(run: Path, out: Path, table: list[dict], selection: dict, chosen: C
     """candidates.csv and selection.json into ``out`` (temp dir, then renamed); then best.pt."""
     from dan.training.checkpoint import load_checkpoint, save_checkpoint
 
-    tmp, claim = claim_temp_dir(run, f".{out.name}.tmp-")
-    try:
+    with published_dir(out) as tmp:
         with open(tmp / "candidates.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=COLUMNS)
             w.writeheader()
@@ -190,16 +189,6 @@ def _publish(run: Path, out: Path, table: list[dict], selection: dict, chosen: C
         if not (run / BEST_LOSS).exists():     # the loss's choice, kept before best.pt changes
             shutil.copyfile(run / BEST, tmp / BEST_LOSS)
             os.replace(tmp / BEST_LOSS, run / BEST_LOSS)
-        if out.exists():
-            shutil.rmtree(out)
-        release_temp_dir(tmp, claim)
-        claim = None
-        os.replace(tmp, out)
-    except BaseException:
-        if claim is not None:
-            release_temp_dir(tmp, claim)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     ck = load_checkpoint(chosen.path, kind="best")
     arch = ck["arch"]
     save_checkpoint(run / BEST, {"model": ck["model"], "stage": chosen.stage, "epoch": chosen.epoch}, arch,
