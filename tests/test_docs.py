@@ -105,7 +105,7 @@ def _rules(path: list[str], params: dict) -> str | None:
         from dan.eval.config import EvalConfig
         from dan.errors import DanError
         try:
-            EvalConfig(**{k: v for k, v in params.items() if k != "progress"}).validate()
+            EvalConfig(**{k: v for k, v in params.items() if k not in ("progress", "restart")}).validate()
         except DanError as e:
             return str(e)
     return None

@@ -28,6 +28,8 @@ def eval_cmd(
     seed: Annotated[int, typer.Option(help="seed of the random policy")] = _D.seed,
     threads: Annotated[int, typer.Option(help="torch threads per process")] = _D.threads,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="a progress bar on stderr")] = True,
+    restart: Annotated[bool, typer.Option("--restart", help="discard what a killed eval of this output finished "
+                                                             "(by default a rerun resumes it)")] = False,
 ) -> None:
     """Evaluate a trained run or a reference policy in closed loop; per-episode CSV + summary JSON."""
     from dan.eval.evaluate import evaluate
@@ -35,13 +37,14 @@ def eval_cmd(
     cfg = EvalConfig(split=split, task=task, policy=policy, run=run, envs=envs, episodes_per_env=episodes_per_env,
                      workers=workers, batch=batch, video=video, out=out, seed=seed,
                      threads=threads)
-    res = evaluate(cfg, progress=progress)
+    res = evaluate(cfg, progress=progress, restart=restart)
     s = res.summary
 
     def pct(m):
         return "n/a" if s[m]["value"] is None else f"{100 * s[m]['value']:.1f}%"
 
     steps = s["mean_steps"]["value"]
-    print(f"wrote {res.out}: {len(res.rows)} episodes, success {pct('success_rate')}, "
+    resumed = f" ({s['resumed_episodes']} of them from a killed eval)" if s.get("resumed_episodes") else ""
+    print(f"wrote {res.out}: {len(res.rows)} episodes{resumed}, success {pct('success_rate')}, "
           f"steps {'n/a' if steps is None else f'{steps:.1f}'}, collisions {pct('collision_rate')}, "
           f"reward {s['mean_discounted_return']['value']:.2f} in {s['wall_s']:.1f} s")

@@ -20,12 +20,13 @@ counts the subset of those where the expert changed its action, so for the exper
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -37,6 +38,7 @@ import dan
 from dan.errors import DanError
 from dan.procs import die_with_parent
 from dan.safeio import published_dir
+from dan.eval import journal
 from dan.eval.config import EvalConfig
 from dan.eval.reference import reference_policy
 from dan.eval.env import MazeVectorEnv
@@ -188,38 +190,49 @@ def _prepare_out(out: Path) -> tuple[Path, list[Path]]:
     return parent, made
 
 
-def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
-    """Run the evaluation and publish its files into ``cfg.out_dir()``."""
+def evaluate(cfg: EvalConfig, progress: bool = False, restart: bool = False) -> EvalResult:
+    """Run the evaluation and publish its files into ``cfg.out_dir()``. A killed eval's finished
+    episodes are kept (``dan.eval.journal``) and a rerun with the same settings evaluates only the
+    rest; ``restart`` discards them."""
     cfg.validate()
     if cfg.run is not None:
         cfg = cfg.resolved()                      # a bad run dir fails before anything is written
         _build_policy(cfg)                        # and so do weights that do not fit the row
     out = cfg.out_dir()
-    batches = plan_batches(cfg)
-    order = [p for b in batches for p in b]
+    order = [p for b in plan_batches(cfg) for p in b]
     video_pairs = frozenset(order[:cfg.video])
     parent, made = _prepare_out(out)
     try:
-        # claimed (flock) while we run: a later eval removes what a killed one left beside --out;
-        # an earlier eval's results in --out (checked above) are replaced at the end
-        with published_dir(out, parent) as tmp:
-            vdir = tmp / "videos"
-            if cfg.video:
-                vdir.mkdir()
-            t0 = time.perf_counter()
-            results = _run_all(cfg, batches, str(vdir), video_pairs, progress)
-            wall = time.perf_counter() - t0
-            rows = [r for rs, _ in results for r in rs]
-            frames = sum(f for _, f in results)
-            summary = _summary(cfg, rows, wall, frames)
-            with open(tmp / "episodes.csv", "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
-                w.writeheader()
-                for r in rows:
-                    w.writerow({**r, "success": int(r["success"]),
-                                "discounted_return": f"{r['discounted_return']:.6f}"})
-            (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-            (tmp / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
+        with _journal(cfg, out, set(order), restart) as jr:
+            todo = [p for p in order if jr is None or p not in jr.done]
+            batches = _rebatch(todo, cfg.batch)
+            # claimed (flock) while we run: a later eval removes what a killed one left beside --out;
+            # an earlier eval's results in --out (checked above) are replaced at the end
+            with published_dir(out, parent) as tmp:
+                vdir = tmp / "videos"
+                if cfg.video:
+                    vdir.mkdir()
+                t0 = time.perf_counter()
+                results = _run_all(cfg, batches, str(vdir), video_pairs, progress,
+                                   resumed=len(order) - len(todo), keep=jr.add if jr is not None else None)
+                wall = time.perf_counter() - t0
+                got = {(r["env"], r["episode"]): r for rs, _ in results for r in rs}
+                if jr is not None:
+                    got.update(jr.done)
+                rows = [got[p] for p in order]
+                frames = sum(f for _, f in results) + (jr.frames if jr is not None else 0)
+                summary = _summary(cfg, rows, wall, frames)
+                summary["resumed_episodes"] = len(order) - len(todo)
+                with open(tmp / "episodes.csv", "w", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+                    w.writeheader()
+                    for r in rows:
+                        w.writerow({**r, "success": int(r["success"]),
+                                    "discounted_return": f"{r['discounted_return']:.6f}"})
+                (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+                (tmp / "config.json").write_text(json.dumps(cfg.to_json(), indent=2) + "\n")
+            if jr is not None:
+                journal.discard(out)
     except BaseException:
         for d in made:                            # parents this run created, innermost first
             try:
@@ -230,15 +243,41 @@ def evaluate(cfg: EvalConfig, progress: bool = False) -> EvalResult:
     return EvalResult(out, rows, summary)
 
 
-def _run_all(cfg, batches, vdir, video_pairs, progress):
+def _journal(cfg: EvalConfig, out: Path, wanted: set, restart: bool):
+    """The eval's journal (``dan.eval.journal``); none with videos (they would not be resumed)."""
+    if cfg.video:
+        return contextlib.nullcontext(None)
+    files = {} if cfg.run is None else {"best.pt": Path(cfg.run) / "best.pt", "config.json": Path(cfg.run) / "config.json"}
+    ident = journal.identity(cfg.to_json(), files, getattr(dan, "__version__", None))
+    return journal.open_journal(out, ident, wanted, restart)
+
+
+def _rebatch(pairs: list[tuple[int, int]], batch: int) -> list[list[tuple[int, int]]]:
+    """``pairs`` (in order) cut into batches of at most ``batch`` whole envs."""
+    out, envs = [], []
+    for p in pairs:
+        if not envs or (p[0] != envs[-1] and len(envs) == batch):
+            out.append([])
+            envs = []
+        if not envs or envs[-1] != p[0]:
+            envs.append(p[0])
+        out[-1].append(p)
+    return out
+
+
+def _run_all(cfg, batches, vdir, video_pairs, progress, resumed=0, keep=None):
+    """Each batch's (rows, frames), in order; ``keep(rows, frames)`` is called as each finishes."""
     from tqdm import tqdm
     n = sum(len(b) for b in batches)
-    bar = tqdm(total=n, unit="ep", disable=not progress, desc=f"eval {cfg.policy or cfg.run} task {cfg.task}")
+    bar = tqdm(total=n + resumed, initial=resumed, unit="ep", disable=not progress,
+               desc=f"eval {cfg.policy or cfg.run} task {cfg.task}")
+    keep = keep or (lambda rows, frames: None)
     try:
-        if cfg.workers == 1 or len(batches) == 1:
+        if cfg.workers == 1 or len(batches) <= 1:
             out = []
             for b in batches:
                 out.append(run_batch(cfg, b, vdir, video_pairs))
+                keep(*out[-1])
                 bar.update(len(b))
             return out
         pool = ProcessPoolExecutor(min(cfg.workers, len(batches)), mp_context=get_context("spawn"),
@@ -246,10 +285,10 @@ def _run_all(cfg, batches, vdir, video_pairs, progress):
                                    initargs=(os.getpid(),))
         try:
             futs = [pool.submit(run_batch, cfg, b, vdir, video_pairs) for b in batches]
-            out = []
-            for f in futs:                        # in order: results independent of scheduling
-                out.append(f.result())
-                bar.update(out[-1][0].__len__())
+            for f in as_completed(futs):          # kept as they finish; returned in order
+                keep(*f.result())
+                bar.update(len(f.result()[0]))
+            out = [f.result() for f in futs]
         except BaseException:                     # an error, Ctrl-C or SIGTERM: stop the workers now
             for proc in list((getattr(pool, "_processes", None) or {}).values()):
                 proc.terminate()

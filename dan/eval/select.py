@@ -31,6 +31,7 @@ import numpy as np
 
 from dan.errors import DanError
 from dan.eval.config import EvalConfig
+from dan.eval.journal import journal_dir
 from dan.eval.runs import BEST, SELECTION, open_run
 from dan.procs import die_with_parent
 from dan.training.rundir import SNAPSHOTS
@@ -127,6 +128,9 @@ def select(run: str | Path, envs: int = 100, episodes_per_env: int = 1, split: s
     if (run / "eval_test500").exists():
         raise DanError(f"{run}/eval_test500 holds the results of the model best.pt holds now; move it away "
                        f"before select changes best.pt")
+    if journal_dir(run / "eval_test500").exists():
+        raise DanError(f"{journal_dir(run / 'eval_test500')} holds part of a test500 eval of best.pt; "
+                       f"finish it or remove it before select changes best.pt")
     if (run / BEST_LOSS).is_symlink() or (run / BEST).is_symlink():
         raise DanError(f"{run}: {BEST} or {BEST_LOSS} is a link; select writes only regular files in the run")
     cands = candidates(run)

@@ -142,7 +142,12 @@ def solve_world(T: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, tim
     sol = solve_pomdp(model.T, model.Z, model.R, model.gamma, model.b0,
                       time_limit=max(time_limit - spent - build, 1e-3), epsilon=epsilon, clock=clock, **solver_options)
     used = spent + (tick() - t0)
-    stats = {"time_limit": float(time_limit), "clock": clock, "used_s": used, "convert_s": spent + build,
+    max_trials = solver_options.get("max_trials")
+    stats = {"time_limit": float(time_limit), "max_trials": max_trials, "clock": clock, "used_s": used,
+             # the budget was the trials but the time bound ended the solve: the plan depends on the machine
+             "time_bound_hit": bool(max_trials is not None and sol.trials < max_trials and used >= time_limit
+                                    and sol.upper_bound - sol.lower_bound > epsilon),
+             "convert_s": spent + build,
              "setup_s": sol.setup["cpu_s" if clock == "cpu" else "wall_s"], "upper_init": sol.setup["upper"],
              "solve_cpu_s": sol.cpu_time, "solve_wall_s": sol.solve_time, "trials": sol.trials,
              "backups": sol.backups, "nodes": sol.nodes, "alphas": int(len(sol.alphas)),

@@ -19,6 +19,7 @@ from pathlib import Path
 from dan.errors import DanError
 from dan.safeio import read_json
 from dan.sim import task_spec
+from dan.training.archs import DEFAULT_SARSOP_TRIALS
 from dan.training.rundir import read_metrics
 
 from dan.reproduce.plan import Step
@@ -41,7 +42,10 @@ BENCHMARKS: dict[str, tuple[float, str]] = {
 }
 # Eval CPU s per test environment (one episode): (figure, source); SARSOP rows add their solve time.
 EVAL_PER_ENV: dict[str, tuple[float, str]] = {"state": (0.02, "benchmark"), "bits": (0.02, "benchmark"),
-                                              "image": (0.6, "assumed")}
+                                              "image": (2.4, "benchmark")}   # image: D1-D6 on test500, 20-28 min
+# B1/C1's solve per test env at the default budget (DEFAULT_SARSOP_TRIALS): B1's learned model,
+# median over the first test500 worlds (docs/architectures.md); other budgets scale it linearly.
+SARSOP_CPU_PER_ENV = 60.0
 
 
 @dataclass(frozen=True)
@@ -152,11 +156,20 @@ def estimate(step: Step, rates: dict[tuple[str, str], float], eval_envs: int) ->
             train += _grid_points(step) * sc.search_epochs * batches * rate
     obs = task_spec(spec.task).observation
     per_env, eval_src = EVAL_PER_ENV[obs]
-    ev = eval_envs * (per_env + (spec.sarsop_seconds or 0.0))
+    ev = eval_envs * (per_env + _solve_seconds(spec))
     if (step.out / "eval_test500" / "summary.json").is_file():
         ev = 0.0
     basis = "assumed" if "assumed" in bases else ("benchmark" if "benchmark" in bases else "measured")
     return Estimate(train, ev, basis, eval_src, sum(done.values()))
+
+
+def _solve_seconds(spec) -> float:
+    """CPU seconds of one env's SARSOP solve (B1, C1): the budget's, within the time bound."""
+    if spec.planner != "sarsop":
+        return 0.0
+    if not spec.sarsop_trials:
+        return spec.sarsop_seconds
+    return min(spec.sarsop_seconds, SARSOP_CPU_PER_ENV * spec.sarsop_trials / DEFAULT_SARSOP_TRIALS)
 
 
 def _grid_points(step: Step) -> int:

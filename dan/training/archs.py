@@ -51,7 +51,11 @@ PLANNERS: dict[str, tuple[str, int | str] | None] = {
 }
 VI_IN_DAN, VI_INDEPENDENT = ("hom", 76), ("het", "converge")
 DEFAULT_TEMPERATURE = 0.1     # (ours) = dan.training.algorithms.SOFTMAX_TEMPERATURE (checked by a test)
-DEFAULT_SARSOP_SECONDS = 60.0  # (ours) per-environment time limit of B1/C1's solver
+# (ours) B1/C1's solver budget per environment, in trials: the plan, and so every episode, is a
+# pure function of the weights on any machine. About what 60 s of CPU buys on the reference CPU
+# (docs/architectures.md); the time limit is only a bound (its hit is recorded in the solve's stats).
+DEFAULT_SARSOP_TRIALS = 400
+DEFAULT_SARSOP_SECONDS = 600.0  # (ours) the CPU bound on one solve (a budget alone where sarsop_trials = 0)
 C1_THRESHOLD = 0.5            # (ours) C1 binarises the CNN's bits at 0.5
 
 NAMES = {  # how the paper writes each variant (the --list table)
@@ -148,6 +152,7 @@ def unstructured_curriculum(observation: str) -> tuple[Stage, ...]:
 UNSTRUCTURED_MAX = {"n_conv": 32, "lstm": 8192, "hidden": 16384}
 MAX_HORIZON = 10_000
 MAX_SARSOP_SECONDS = 3600.0
+MAX_SARSOP_TRIALS = 100_000
 # An id names the run directory (runs/<id>__<regime>__s<seed>): one path component, no "..".
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
 
@@ -205,7 +210,8 @@ class ArchSpec:
     # one cell, turns rotate, stay stays) at probability 0.9, or "uniform" over the 36 successors
     # (QMDP-net's). From uniform, B4's T stayed within 0.04 of uniform through 6,000 updates.
     transition_init: TransitionInit = "motion"
-    sarsop_seconds: float | None = None           # B1/C1: per-environment solver time limit
+    sarsop_seconds: float | None = None           # B1/C1: per-environment solver CPU bound (s)
+    sarsop_trials: int | None = None              # B1/C1: per-environment solver budget (0: time alone)
     binarize: float | None = None                 # C1: threshold the CNN's bits before SARSOP's filter
     curriculum: tuple[Stage, ...] | None = None   # None -> the task's
     unstructured: Unstructured | None = None      # U rows only
@@ -389,6 +395,13 @@ def _validate_and_resolve(s: ArchSpec) -> None:  # noqa: C901 - one linear list 
             raise DanError(f"arch {s.id}: sarsop_seconds must be in (0, {MAX_SARSOP_SECONDS:g}], got {seconds!r}")
     elif seconds is not None:
         raise DanError(f"arch {s.id}: sarsop_seconds is for the SARSOP planner")
+    trials = s.sarsop_trials
+    if s.planner == "sarsop":
+        trials = DEFAULT_SARSOP_TRIALS if trials is None else trials
+        if not (_is_int(trials) and 0 <= trials <= MAX_SARSOP_TRIALS):
+            raise DanError(f"arch {s.id}: sarsop_trials must be an integer in 0..{MAX_SARSOP_TRIALS}, got {trials!r}")
+    elif trials is not None:
+        raise DanError(f"arch {s.id}: sarsop_trials is for the SARSOP planner")
     if s.binarize is not None and (s.vision != "cnn" or not (isinstance(s.binarize, (int, float)) and 0 < s.binarize < 1)):
         raise DanError(f"arch {s.id}: binarize is a threshold in (0, 1) on the CNN's bits")
 
@@ -407,6 +420,7 @@ def _validate_and_resolve(s: ArchSpec) -> None:  # noqa: C901 - one linear list 
         raise DanError(f"arch {s.id}: an unstructured baseline observes only {ts.observation}")
     _set(s, frozen=frozen, reused=reused, transition=transition, horizon=horizon, backup=backup,
          temperature=float(temperature), sarsop_seconds=None if seconds is None else float(seconds),
+         sarsop_trials=None if trials is None else int(trials),
          curriculum=curriculum, architecture=_architecture(s))
 
 
@@ -496,7 +510,8 @@ def format_table(specs=None) -> str:
 
 # --- arch files ------------------------------------------------------------------------------------
 _FIELDS = {f.name: f for f in dataclasses.fields(ArchSpec)}
-DERIVED = ("frozen", "transition", "horizon", "backup", "temperature", "sarsop_seconds", "curriculum", "architecture")
+DERIVED = ("frozen", "transition", "horizon", "backup", "temperature", "sarsop_seconds", "sarsop_trials", "curriculum",
+           "architecture")
 
 
 def load_arch_file(path: str | Path) -> ArchSpec:

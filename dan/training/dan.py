@@ -167,6 +167,7 @@ class DAN(Network):
                     # α-vectors are read at this DAN's own belief (step), so it stays a value.
                     solved[key], _ = sarsop.solve_kernels_world(K[u], Z[u], R[u], b,
                                                                 time_limit=self.spec.sarsop_seconds,
+                                                                max_trials=self.spec.sarsop_trials or None,
                                                                 terminal=term[u])
                 out.append(solved[key])
         return tuple(out)

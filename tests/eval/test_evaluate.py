@@ -128,7 +128,7 @@ def test_video_is_written(tmp_path):
     assert sorted(p.name for p in (tmp_path / "ev" / "videos").iterdir()) == ["env000_ep0.png", "env000_ep0.webm"]
 
 
-def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
+def test_a_failure_midway_leaves_no_output_only_the_finished_batches_to_resume(tmp_path, monkeypatch):
     import dan.eval.evaluate as ev
 
     real = ev.run_batch
@@ -143,7 +143,8 @@ def test_a_failure_midway_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(ev, "run_batch", failing)
     with pytest.raises(RuntimeError, match="disk on fire"):
         evaluate(EvalConfig(policy="stay", task="B", envs=4, batch=2, out=tmp_path / "a" / "b" / "ev"))
-    assert list(tmp_path.iterdir()) == []
+    assert [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_dir()] == \
+        ["a", "a/b", "a/b/.ev.partial"]                      # no output; the journal (test_journal.py)
 
 
 def test_exact_belief_is_the_experts_belief_at_every_step_of_the_stored_test500_episodes(gen_dataset):

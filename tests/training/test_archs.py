@@ -9,7 +9,7 @@ import pytest
 
 from dan.errors import DanError
 from dan.training import algorithms as alg
-from dan.training.archs import (ARCHS, DEFAULT_TEMPERATURE, ArchSpec, Stage, get_arch, load_arch_file,
+from dan.training.archs import (ARCHS, DEFAULT_SARSOP_TRIALS, DEFAULT_TEMPERATURE, ArchSpec, Stage, get_arch, load_arch_file,
                                 spec_from_dict)
 
 # The paper's table, cell for cell (id, task, architecture, V, F, P, C).
@@ -78,6 +78,7 @@ def test_training_structure_of_the_rows():
     assert [st.observation for st in ARCHS["U-C"].curriculum] == ["image"]
     assert DEFAULT_TEMPERATURE == alg.SOFTMAX_TEMPERATURE
     assert ARCHS["B1"].sarsop_seconds > 0 and ARCHS["B4"].sarsop_seconds is None
+    assert ARCHS["C1"].sarsop_trials == ARCHS["B1"].sarsop_trials == DEFAULT_SARSOP_TRIALS and ARCHS["B4"].sarsop_trials is None
 
 
 @pytest.mark.parametrize("aid", list(ARCHS))
@@ -122,6 +123,9 @@ def test_a_toml_file_of_the_same_fields(tmp_path):
      '[{"name": "s", "belief": "given", "observation": "image"}]}', "cannot observe"),
     ('{"id": "X", "task": "B", "planner": "vi", "filter": "hf", "joint": "FP", "curriculum": '
      '[{"name": "s", "belief": "true_state", "observation": "bits"}]}', "last curriculum stage"),
+    ('{"base": "B1", "id": "X", "sarsop_trials": -1}', "sarsop_trials must be an integer"),
+    ('{"base": "B1", "id": "X", "sarsop_trials": 2.5}', "sarsop_trials must be an integer"),
+    ('{"base": "B4", "id": "X", "sarsop_trials": 10}', "sarsop_trials is for the SARSOP planner"),
     ('{"base": "Z9", "id": "X"}', "unknown architecture"),
     ('{"base": "B4"}', "its own id"),
     ('{"task": "B"}', "at least id and task"),

@@ -22,12 +22,14 @@ from dan.training.dan import DAN, build
 from dan.training.policy import EpisodeContext, normalise_belief, observations, shift_actions
 from dan.worldgen import world_for
 
-TEST_SARSOP_SECONDS = 1.0   # B1/C1 otherwise solve for a minute per env; every other field is the row's
+# B1/C1 otherwise solve for ~a minute per env; every other field is the row's. Under a trial budget
+# the time bound is checked between trials (a trial runs whole: the plan stays the budget's).
+TEST_SARSOP_SECONDS, TEST_SARSOP_TRIALS = 1.0, 1
 
 
 def rows(*slow: str) -> list:
-    """All 33 ids; ``slow`` ones marked slow. (The SARSOP rows run with TEST_SARSOP_SECONDS: the
-    solver's time limit bounds its whole call, setup included, so they are fast too.)"""
+    """All 33 ids; ``slow`` ones marked slow. (The SARSOP rows run with TEST_SARSOP_SECONDS and
+    TEST_SARSOP_TRIALS: the time bound cuts the solver's setup, so they are fast too.)"""
     return [pytest.param(a, marks=pytest.mark.slow) if a in slow else a for a in ARCHS]
 
 
@@ -37,7 +39,8 @@ def _id(a) -> str:
 
 def spec_of(aid: str):
     s = ARCHS[aid]
-    return dataclasses.replace(s, sarsop_seconds=TEST_SARSOP_SECONDS) if s.planner == "sarsop" else s
+    return dataclasses.replace(s, sarsop_seconds=TEST_SARSOP_SECONDS, sarsop_trials=TEST_SARSOP_TRIALS) \
+        if s.planner == "sarsop" else s
 
 
 L = 4   # the BPTT segment length of these tests' batches
@@ -153,7 +156,8 @@ def test_every_spec_takes_closed_loop_steps_in_the_simulator(aid, renderer):
     assert st.t == 2 and int(st.last_action[0]) == taken[0]
     if dan.spec.planner == "sarsop":          # the row's limit bounds its whole solve (CPU s), setup included
         stats = st.sarsop[0].stats
-        assert stats["time_limit"] == TEST_SARSOP_SECONDS and stats["used_s"] <= TEST_SARSOP_SECONDS + 0.3, stats
+        assert stats["time_limit"] == TEST_SARSOP_SECONDS and stats["max_trials"] == TEST_SARSOP_TRIALS, stats
+        assert stats["trials"] <= TEST_SARSOP_TRIALS and stats["used_s"] <= TEST_SARSOP_SECONDS + 2.0, stats
 
 
 E2E = [a for a, s in ARCHS.items() if s.e2e]

@@ -126,3 +126,21 @@ def test_the_goal_is_terminal_for_a_learned_model(small):
     assert farmed.lower_bound > truth.upper_bound + 20       # measured: 63 vs 17 after 3 s
     with pytest.raises(DanError, match="terminal must mark"):
         solve_kernels_world(K, Zm, R, b0, time_limit=1.0, terminal=np.zeros(5, bool))
+
+
+def test_a_trial_budget_makes_the_plan_a_function_of_the_model_alone(small):
+    """B1/C1 solve under ``sarsop_trials``: the same noisy learned model gives the same α-vectors
+    and the same actions however fast the machine (here: however much CPU each solve may take),
+    with exactly the budget's trials; a time limit alone does not promise that."""
+    p, Zm = small
+    rng = np.random.default_rng(1)
+    logits = rng.normal(size=(4, 4, 9, 9, 36)) + 4 * true_kernels(p).reshape(4, 4, 9, 9, 36)
+    K = (np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)).reshape(4, 4, 9, 9, 4, 3, 3)
+    b0 = p.start_states / p.start_states.sum()
+    a, sa = solve_kernels_world(K, Zm, true_reward_map(p), b0, time_limit=600.0, max_trials=12)
+    b, sb = solve_kernels_world(K, Zm, true_reward_map(p), b0, time_limit=300.0, max_trials=12)
+    assert sa["trials"] == sb["trials"] == 12 and not sa["time_bound_hit"]
+    np.testing.assert_array_equal(a.solution.alphas, b.solution.alphas)
+    np.testing.assert_array_equal(a.solution.alpha_actions, b.solution.alpha_actions)
+    runs = [[rollout(pol, p, int(s), max_steps=60) for s in np.flatnonzero(p.start_states)] for pol in (a, b)]
+    assert runs[0] == runs[1]
