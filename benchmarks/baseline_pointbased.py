@@ -1,4 +1,4 @@
-"""The point-based solver as landed before issue 13 (main at 542cb06, dan/expert/pointbased.py),
+"""The earlier point-based solver (commit 542cb06, dan/expert/pointbased.py),
 kept verbatim below this note (its module docstring replaced by it) as the baseline that
 benchmarks/expert.py times beside the new one. Not part of the package; never import it from dan."""
 

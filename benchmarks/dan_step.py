@@ -404,7 +404,7 @@ def main() -> None:
     report("A4 ours", t["a4"], t["a4_vi20"], 0.0)
     try:
         built = {row: Built(row) for row in ("B4", "A4")}
-    except ImportError as e:                                  # before dan.training's DAN landed
+    except ImportError as e:                                  # before dan.training had its DAN
         print(f"(no dan.training.build: {e})")
     else:
         tb = run_interleaved({row: (lambda b=b: b.ours(d)) for row, b in built.items()}, args.reps)

@@ -12,7 +12,7 @@ episode at reset, so its solve time is in both figures; ``random`` stresses the 
 ``--run DIR`` evaluates a trained row instead (its task only). ``--baseline-envs N`` runs the
 one-at-a-time baseline on the first N envs only (it can take hours for a trained row) and
 compares seconds per episode; the episodes it shares with the lockstep run must be identical.
-Targets (issue 12): Task B <= 2 min, Task D with rendering <= 10 min for all 500 envs.
+Targets: Task B <= 2 min, Task D with rendering <= 10 min for all 500 envs.
 """
 
 from __future__ import annotations

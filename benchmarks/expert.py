@@ -1,4 +1,4 @@
-"""Expert quality and speed on test500 (issue 4), ours beside QMDP on the same episodes.
+"""Expert quality and speed on test500, ours beside QMDP on the same episodes.
 
     python benchmarks/expert.py [--envs 50] [--kinds full subset] [--pomdp-time 60] [--out bench_expert.json]
 
@@ -8,11 +8,11 @@ and upper bound, then its success rate and mean steps over *every* start in b0 (
 rolled out; not timed); the same for the one-pass rollout expert and for QMDP (its exact value
 with the 238-step cut). Claims: median <= 0.5 s, p99 <= 5 s, 100 % success, gap reported.
 
-Then the generic point-based solver (issue 13), per model -- Tiger and Hallway from
+Then the generic point-based solver, per model -- Tiger and Hallway from
 ``shared/pomdp`` beside the repository, the classic problems bundled in ``tests/data/pomdp``
 (``--classic``; Hallway2, Tiger-Grid, MIT, Pentagon, ...), and the navigation POMDP exported from the first
 ``--nav-worlds`` test500 worlds (full and subset b0): lower / upper bound at b0 after 1, 10 and
-60 (navigation: 30) s of CPU, ours and the landed solver's (``baseline_pointbased.py``) in the
+60 (navigation: 30) s of CPU, ours and the earlier solver's (``baseline_pointbased.py``) in the
 same run, SARSOP's when a ``pomdpsol`` binary is on PATH (else "skipped"); for navigation also
 the expert's value, the CPU time to reach 1 % of it and our policy's success from every start.
 Then the B1/C1 path (``dan.expert.learned``) on the true models of ``--b1-worlds`` worlds.
@@ -125,7 +125,7 @@ def _shared_pomdp() -> Path | None:
 
 
 def _baseline_cpu():
-    """The landed solver (benchmarks/baseline_pointbased.py) with its time limit read from the
+    """The earlier solver (benchmarks/baseline_pointbased.py) with its time limit read from the
     process CPU clock instead of the wall clock, so both solvers get equal CPU on a shared machine."""
     import importlib.util
     import types
@@ -268,7 +268,7 @@ def pomdp_models(nav_worlds: int, classic_names=CLASSIC_NAMES,
 def classic(seconds: float, nav_worlds: int, nav_seconds: float, old: bool = True,
             classic_names=CLASSIC_NAMES, shared_names=("Tiger", "Hallway"), baseline_rev: str | None = None) -> dict:
     """Per model: lower/upper bound at b0 after 1, 10 and ``seconds`` of single-threaded CPU, ours
-    (one solve, read from its trace) and the landed solver's (one solve per mark); SARSOP's when
+    (one solve, read from its trace) and the earlier solver's (one solve per mark); SARSOP's when
     ``pomdpsol`` is on PATH. Navigation models: ``nav_seconds``, the expert's value beside, the
     CPU time to reach 1 % of it, and our policy rolled out from every start of b0. With
     ``baseline_rev``, the solver as it was at that git revision too, same limits, one solve
@@ -387,10 +387,11 @@ def b1_true_models(n_worlds: int, seconds: float) -> dict:
     return out
 
 
-def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",)) -> dict:
-    """Issue 13 deliver 3 on learned models: the B1 row's planner path (``DAN.reset`` ->
+def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",), trials: int = 0) -> dict:
+    """The B1 row's planner path on learned models (``DAN.reset`` ->
     ``sarsop.solve_kernels_world`` on the run's learned T, Z, R, ``seconds`` of CPU per world,
-    conversion and setup included) on the first ``n_worlds`` test500 worlds, its policy rolled
+    conversion and setup included; ``trials`` > 0: that trial budget within the bound, as the row
+    runs) on the first ``n_worlds`` test500 worlds, its policy rolled
     out with its own filter from every start of b0 in the true world; beside it the same path on
     the true models (``solve_world``, same limit) and the expert's success."""
     import dataclasses
@@ -405,7 +406,8 @@ def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",)) -> d
     info = open_run(run, "B")
     if info.spec.planner != "sarsop":
         raise SystemExit(f"{run} is a run of {info.spec.id}, not a SARSOP row")
-    net = load_policy(RunInfo(info.path, info.record, dataclasses.replace(info.spec, sarsop_seconds=seconds)))
+    net = load_policy(RunInfo(info.path, info.record, dataclasses.replace(info.spec, sarsop_seconds=seconds,
+                                                                          sarsop_trials=trials)))
     out = {}
     for i in range(n_worlds):
         for kind in kinds:
@@ -436,6 +438,7 @@ def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",)) -> d
                 "expert_success": float(ex_ok)}
             lr, tr = r["learned"], r["true"]
             print(f"| B1, test500/{i} {kind} ({len(members)} starts) | learned: {lr['used_s']:.1f} s of {seconds:g}, "
+                  f"{lr['trials']} trials{f' of {trials}' if trials else ''}, "
                   f"[{lr['lower_bound']:.2f}, {lr['upper_bound']:.2f}], success {100 * lr['success']:.0f} %, "
                   f"{lr['collisions']} collisions | true: {tr['used_s']:.1f} s, [{tr['lower_bound']:.2f}, "
                   f"{tr['upper_bound']:.2f}], success {100 * tr['success']:.0f} % | expert {100 * ex_ok:.0f} % |", flush=True)
@@ -449,7 +452,7 @@ def main() -> None:
     ap.add_argument("--pomdp-time", type=float, default=60.0, help="CPU seconds for Tiger and Hallway (SARSOP's time); 0 skips")
     ap.add_argument("--nav-worlds", type=int, default=3, help="test500 worlds whose exported POMDP (full, subset) is solved")
     ap.add_argument("--nav-time", type=float, default=30.0, help="CPU seconds per navigation model")
-    ap.add_argument("--no-old", action="store_true", help="skip the landed solver (the baseline)")
+    ap.add_argument("--no-old", action="store_true", help="skip the earlier solver (the baseline)")
     ap.add_argument("--classic", nargs="*", default=list(CLASSIC_NAMES),
                     help="bundled classic problems (tests/data/pomdp) to solve; none: only Tiger, Hallway")
     ap.add_argument("--shared", nargs="*", default=["Tiger", "Hallway"],
@@ -460,11 +463,12 @@ def main() -> None:
     ap.add_argument("--b1-run", type=Path, default=None,
                     help="a trained B1 run (danctl train --regime independent --arch B1): its learned models")
     ap.add_argument("--b1-seconds", type=float, default=20.0, help="CPU seconds per world for the B1 path")
+    ap.add_argument("--b1-trials", type=int, default=0, help="the B1 path's trial budget (0: the seconds alone)")
     ap.add_argument("--out", type=Path, default=Path("bench_expert.json"))
     args = ap.parse_args()
     recs = {k: [one_env(i, k) for i in tqdm(range(args.envs), desc=f"test500 {k}")] for k in args.kinds} if args.envs else {}
     if args.pomdp_time > 0:
-        print("| model | CPU marks | ours: lower / upper at each mark | landed solver, same marks | SARSOP |")
+        print("| model | CPU marks | ours: lower / upper at each mark | earlier solver, same marks | SARSOP |")
         print("|---|---|---|---|---|")
     result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, one thread",
               "command": "python benchmarks/expert.py " + " ".join(
@@ -475,7 +479,8 @@ def main() -> None:
               "classic": classic(args.pomdp_time, args.nav_worlds, args.nav_time, not args.no_old, args.classic,
                                  args.shared, args.baseline_rev) if args.pomdp_time > 0 else {},
               "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds and not args.b1_run else {},
-              "b1_learned": b1_learned(args.b1_run, args.b1_worlds, args.b1_seconds) if args.b1_run else {},
+              "b1_learned": b1_learned(args.b1_run, args.b1_worlds, args.b1_seconds,
+                                                trials=args.b1_trials) if args.b1_run else {},
               "envs": recs}
     args.out.write_text(json.dumps(result, indent=1, default=float))
     if not recs:

@@ -2,7 +2,7 @@
 
     python benchmarks/gen.py [--envs 40] [--shard-envs 20] [--workers 1 2] [--solver search|rollout] [--out bench_gen.json]
 
-Claim (issue 5): `danctl gen --envs 10000` (10,000 train + 1,000 val + 500 test500 envs,
+Claim: `danctl gen --envs 10000` (10,000 train + 1,000 val + 500 test500 envs,
 5 trajectories each, about four million frames) takes <= 45 minutes on a 2-core machine, with
 peak RSS per worker <= 1 GiB. Each run builds a fresh dataset of ``--envs`` train envs (no
 val/test beyond one env each) in a temp dir; the time per env is split into the expert,

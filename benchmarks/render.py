@@ -2,7 +2,7 @@
 
     python benchmarks/render.py [--worlds 4] [--states 400] [--repeat 3] [--out bench_render.json]
 
-Claim (issue 3): on the same worlds and states, ``CameraRenderer`` renders >= 5x the frames/s
+Claim: on the same worlds and states, ``CameraRenderer`` renders >= 5x the frames/s
 of a naive ``mujoco.Renderer`` loop on the scene as MuJoCo's defaults would draw it (shadows
 off). Also measured: the tuned scene drawn by the same naive loop (what scene tuning alone
 gives), ours on one core (llvmpipe with one thread, pinned), ours with 2 processes (one per

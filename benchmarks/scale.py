@@ -1,4 +1,4 @@
-"""Scaling out (issue 15): `danctl gen` with the Ray executor vs the process pool, and DDP
+"""Scaling out: `danctl gen` with the Ray executor vs the process pool, and DDP
 training at 1 vs 2 processes, each pair in one run. One command for a quiet window (defaults:
 about 4 min wall on a quiet 2-core machine, README):
 

@@ -1,4 +1,4 @@
-"""`danctl train` speed (issue 11): trajectories/s of a full training step per task and regime,
+"""`danctl train` speed: trajectories/s of a full training step per task and regime,
 the loader alone beside it (it must not be the bottleneck), the wall time of one epoch, and the
 two e2e update schedules compared by validation loss per wall-clock minute.
 

@@ -2,7 +2,7 @@
 
     python benchmarks/worldgen.py [--n 2000] [--out bench_worldgen.json]
 
-Claim (issue 2): a 10,000-world split (world + POMDP tables) takes well under a minute on
+Claim: a 10,000-world split (world + POMDP tables) takes well under a minute on
 one core. Prints the measured rates and the extrapolated 10k wall time.
 """
 
