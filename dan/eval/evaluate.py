@@ -247,8 +247,12 @@ def _journal(cfg: EvalConfig, out: Path, wanted: set, restart: bool):
     """The eval's journal (``dan.eval.journal``); none with videos (they would not be resumed)."""
     if cfg.video:
         return contextlib.nullcontext(None)
-    files = {} if cfg.run is None else {"best.pt": Path(cfg.run) / "best.pt", "config.json": Path(cfg.run) / "config.json"}
-    ident = journal.identity(cfg.to_json(), files, getattr(dan, "__version__", None))
+    files, spec = {}, None
+    if cfg.run is not None:
+        from dan.eval.runs import open_run
+        files = {"best.pt": Path(cfg.run) / "best.pt", "config.json": Path(cfg.run) / "config.json"}
+        spec = open_run(cfg.run).spec.to_dict()   # as resolved now: defaults it takes from the code (sarsop_trials)
+    ident = journal.identity(cfg.to_json(), files, getattr(dan, "__version__", None), spec)
     return journal.open_journal(out, ident, wanted, restart)
 
 

@@ -2,8 +2,8 @@
 
 While ``danctl eval`` runs, ``.<out name>.partial/`` (beside ``out``) holds ``identity.json``
 (everything that decides an episode's outcome: the policy — a run's weights and config by
-digest, or a reference policy and its seed — the task, split, step limit, camera, scene, torch
-threads and danctl's version) and one ``part-NNNNN.json`` per finished batch of episodes, each
+digest and its architecture as resolved, or a reference policy and its seed — the task, split,
+step limit, camera, scene, torch threads and danctl's version) and one ``part-NNNNN.json`` per finished batch of episodes, each
 written whole (temp file, then rename). A rerun with the same identity evaluates only the
 episodes missing and publishes the whole set; ``--envs`` may grow or shrink (an episode is a
 pure function of (policy, env, episode), whatever the batch or the number of workers). The
@@ -51,12 +51,14 @@ def file_digest(path: Path, max_bytes: int = 4 << 30) -> str:
     return h.hexdigest()
 
 
-def identity(cfg_json: dict, files: dict[str, Path], version: str | None) -> dict:
+def identity(cfg_json: dict, files: dict[str, Path], version: str | None, spec: dict | None = None) -> dict:
     """What a journal must match: ``cfg_json`` less :data:`NOT_IDENTITY`, the digests of ``files``
-    (a run's best.pt and config.json), and danctl's version."""
+    (a run's best.pt and config.json), danctl's version and the run's architecture as resolved
+    (``spec``: a default filled in from the code, such as B1's trial budget, is part of it)."""
     ident = {k: v for k, v in cfg_json.items() if k not in NOT_IDENTITY}
     ident["files"] = {name: file_digest(p) for name, p in sorted(files.items())}
     ident["danctl_version"] = version
+    ident["arch"] = spec
     return json.loads(json.dumps(ident))          # as it reads back (tuples -> lists)
 
 

@@ -106,3 +106,29 @@ def test_the_identity_follows_the_weights_and_not_the_workers(tmp_path):
     assert identity({**cfg, "workers": 8, "batch": 3, "envs": 7}, {"best.pt": w}, "0.1.0") == a
     w.write_bytes(b"other weights")
     assert identity(cfg, {"best.pt": w}, "0.1.0") != a
+    # a default the row takes from the code (B1's trial budget) is part of it, not only the files
+    assert identity(cfg, {}, "0.1.0", {"sarsop_trials": 400}) != identity(cfg, {}, "0.1.0", {"sarsop_trials": 100})
+
+
+def test_a_run_s_eval_resumes_and_other_weights_are_refused(tmp_path, monkeypatch):
+    import shutil
+    from pathlib import Path
+
+    zoo = Path(__file__).resolve().parents[2] / "zoo"
+    run = tmp_path / "A4"
+    run.mkdir()
+    for f in ("config.json", "best.pt", "metrics.csv"):
+        shutil.copy(zoo / "A4" / f, run / f)
+    cfg = dict(run=run, envs=4, batch=2)
+    whole = evaluate(EvalConfig(**cfg, out=tmp_path / "whole"))
+    _failing_at(monkeypatch, 2)
+    with pytest.raises(RuntimeError):
+        evaluate(EvalConfig(**cfg))
+    monkeypatch.undo()
+    assert journal_dir(run / "eval_test500").is_dir()
+    shutil.copy(zoo / "A4__s1" / "best.pt", run / "best.pt")           # another model in the run
+    with pytest.raises(DanError, match="another policy or setting"):
+        evaluate(EvalConfig(**cfg))
+    shutil.copy(zoo / "A4" / "best.pt", run / "best.pt")
+    res = evaluate(EvalConfig(**cfg))
+    assert res.summary["resumed_episodes"] == 2 and res.rows == whole.rows
