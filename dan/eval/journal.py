@@ -169,9 +169,24 @@ def open_journal(out: Path, ident: dict, wanted: set[tuple[int, int]], restart: 
         os.close(fd)
 
 
+def episodes_done(out: Path) -> int:
+    """How many episodes a killed eval of ``out`` kept (0 without a journal); read-only, for plans.
+    A damaged journal counts as none (the eval itself will say what is wrong)."""
+    path = journal_dir(out)
+    if path.is_symlink() or not path.is_dir():
+        return 0
+    n = 0
+    try:
+        for p in path.glob("part-*.json"):
+            n += len(_check_part(p, read_json(p, "partial eval", MAX_PART_BYTES))[0])
+    except DanError:
+        return 0
+    return n
+
+
 def discard(out: Path) -> None:
     """Remove the journal of the eval that published ``out``."""
     shutil.rmtree(journal_dir(out), ignore_errors=True)
 
 
-__all__ = ["Journal", "open_journal", "discard", "identity", "journal_dir", "file_digest"]
+__all__ = ["Journal", "open_journal", "discard", "episodes_done", "identity", "journal_dir", "file_digest"]

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dan.errors import DanError
+from dan.eval.journal import episodes_done
 from dan.safeio import read_json
 from dan.sim import task_spec
 from dan.training.archs import DEFAULT_SARSOP_TRIALS
@@ -156,7 +157,7 @@ def estimate(step: Step, rates: dict[tuple[str, str], float], eval_envs: int) ->
             train += _grid_points(step) * sc.search_epochs * batches * rate
     obs = task_spec(spec.task).observation
     per_env, eval_src = EVAL_PER_ENV[obs]
-    ev = eval_envs * (per_env + _solve_seconds(spec))
+    ev = max(0, eval_envs - episodes_done(step.out / "eval_test500")) * (per_env + _solve_seconds(spec))
     if (step.out / "eval_test500" / "summary.json").is_file():
         ev = 0.0
     basis = "assumed" if "assumed" in bases else ("benchmark" if "benchmark" in bases else "measured")

@@ -11,7 +11,7 @@ import pytest
 import dan.eval.evaluate as ev
 from dan.errors import DanError
 from dan.eval.evaluate import EvalConfig, evaluate
-from dan.eval.journal import identity, journal_dir, open_journal
+from dan.eval.journal import episodes_done, identity, journal_dir, open_journal
 
 BASE = dict(policy="random", task="B", seed=3, episodes_per_env=2, batch=2)
 
@@ -38,6 +38,7 @@ def test_a_killed_eval_resumes_where_it_stopped_and_publishes_the_uninterrupted_
         evaluate(EvalConfig(**BASE, envs=6, out=out))
     assert not out.exists() and sorted(p.name for p in journal_dir(out).iterdir()) == \
         [".lock", "identity.json", "part-00000.json", "part-00001.json"]
+    assert episodes_done(out) == 8                                   # what reproduce's plan subtracts
     calls.clear()
     res = evaluate(EvalConfig(**BASE, envs=6, out=out))
     assert [p[0] for c in calls for p in c] == [4, 4, 5, 5]          # only the third batch ran again
