@@ -20,7 +20,8 @@ def eval_cmd(
     envs: Annotated[int, typer.Option(help="evaluate envs 0..N-1 of the split")] = _D.envs,
     episodes_per_env: Annotated[int, typer.Option(help="fixed episodes 0..K-1 of each env")] = _D.episodes_per_env,
     workers: Annotated[int, typer.Option(help="worker processes")] = _D.workers,
-    batch: Annotated[int, typer.Option(help="envs stepped in lockstep per process")] = _D.batch,
+    batch: Annotated[int | None, typer.Option(help="envs stepped in lockstep per process (default 50; "
+                                                  "5 for B1 and C1, which solve a POMDP per env)")] = _D.batch,
     video: Annotated[int, typer.Option(help="write the first K episodes as VP9 WebM videos (camera, belief map, action)")] = _D.video,
     out: Annotated[Path | None, typer.Option("-o", "--output", "--out",
                                              help="output directory (default <run>/eval_<split> or "

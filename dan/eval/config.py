@@ -15,6 +15,8 @@ from dan.sim import MAX_STEPS, task_spec
 
 # The reference rows (dan.eval.reference builds them).
 REFERENCE_POLICIES = ("expert", "optimal", "qmdp", "stay", "random")
+DEFAULT_BATCH = 50     # envs stepped in lockstep per process (memory: ~5 MB per env with images)
+SOLVING_BATCH = 5      # B1, C1 solve a POMDP per env (~1 min of CPU): a killed eval loses one batch at most
 
 
 @dataclass(frozen=True)
@@ -28,7 +30,7 @@ class EvalConfig:
     envs: int = 500                   # envs 0..envs-1 of the split
     episodes_per_env: int = 1         # fixed episodes 0..K-1 of each env (gen stores 5)
     workers: int = 1                  # processes
-    batch: int = 50                   # envs stepped in lockstep per process (memory: ~5 MB per env with images)
+    batch: int | None = None          # envs stepped in lockstep per process; None: DEFAULT_BATCH (SOLVING_BATCH for B1, C1)
     video: int = 0                    # write the first K episodes as VP9 WebM
     out: Path | None = None           # output dir (default: <run>/eval_<split>, or runs/ref_<policy>_<task>/eval_<split>)
     seed: int = 0                     # the random policy's seed
@@ -55,7 +57,7 @@ class EvalConfig:
             raise DanError(f"--episodes-per-env must be in 1..100, got {self.episodes_per_env}")
         if not 1 <= self.workers <= 64:
             raise DanError(f"--workers must be in 1..64, got {self.workers}")
-        if self.batch < 1:
+        if self.batch is not None and self.batch < 1:
             raise DanError(f"--batch must be >= 1, got {self.batch}")
         if not 0 <= self.video <= self.envs * self.episodes_per_env:
             raise DanError(f"--video must be in 0..{self.envs * self.episodes_per_env} (the episodes evaluated)")
@@ -77,10 +79,12 @@ class EvalConfig:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
 
     def resolved(self) -> "EvalConfig":
-        """The run's task, camera and scene filled in (a bad run directory is one line here)."""
+        """The run's task, camera and scene filled in, and the batch (a bad run directory is one
+        line here)."""
         if self.run is None:
-            return self
+            return self if self.batch is not None else dataclasses.replace(self, batch=DEFAULT_BATCH)
         from dan.eval.runs import open_run
         info = open_run(self.run, self.task)
+        batch = self.batch or (SOLVING_BATCH if info.spec.planner == "sarsop" else DEFAULT_BATCH)
         return dataclasses.replace(self, task=info.task, camera=self.camera or info.camera,
-                                   scene=self.scene or info.scene)
+                                   scene=self.scene or info.scene, batch=batch)

@@ -195,8 +195,8 @@ def evaluate(cfg: EvalConfig, progress: bool = False, restart: bool = False) -> 
     episodes are kept (``dan.eval.journal``) and a rerun with the same settings evaluates only the
     rest; ``restart`` discards them."""
     cfg.validate()
+    cfg = cfg.resolved()                          # a bad run dir fails before anything is written
     if cfg.run is not None:
-        cfg = cfg.resolved()                      # a bad run dir fails before anything is written
         _build_policy(cfg)                        # and so do weights that do not fit the row
     out = cfg.out_dir()
     order = [p for b in plan_batches(cfg) for p in b]
