@@ -133,3 +133,22 @@ def test_a_run_s_eval_resumes_and_other_weights_are_refused(tmp_path, monkeypatc
     shutil.copy(zoo / "A4" / "best.pt", run / "best.pt")
     res = evaluate(EvalConfig(**cfg))
     assert res.summary["resumed_episodes"] == 2 and res.rows == whole.rows
+
+
+def test_a_solving_row_evaluates_a_few_envs_a_batch(tmp_path):
+    """B1 and C1 spend ~a minute of solver time per env: the journal keeps 5 envs a batch, not 50."""
+    import shutil
+    from pathlib import Path
+
+    from dan.eval.config import DEFAULT_BATCH, SOLVING_BATCH
+    from dan.training.archs import ARCHS
+
+    zoo = Path(__file__).resolve().parents[2] / "zoo"
+    run = tmp_path / "B1"
+    shutil.copytree(zoo / "B3", run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["spec"] = ARCHS["B1"].to_dict()
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert EvalConfig(run=run).resolved().batch == SOLVING_BATCH < DEFAULT_BATCH
+    assert EvalConfig(run=zoo / "B3").resolved().batch == DEFAULT_BATCH
+    assert EvalConfig(run=run, batch=7).resolved().batch == 7
