@@ -158,7 +158,7 @@ def estimate(step: Step, rates: dict[tuple[str, str], float], eval_envs: int) ->
     obs = task_spec(spec.task).observation
     per_env, eval_src = EVAL_PER_ENV[obs]
     ev = max(0, eval_envs - episodes_done(step.out / "eval_test500")) * (per_env + _solve_seconds(spec))
-    if (step.out / "eval_test500" / "summary.json").is_file():
+    if (step.out / "eval_test500" / "summary.json").is_file() or not step.evaluated_here:
         ev = 0.0
     basis = "assumed" if "assumed" in bases else ("benchmark" if "benchmark" in bases else "measured")
     return Estimate(train, ev, basis, eval_src, sum(done.values()))

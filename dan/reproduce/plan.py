@@ -87,6 +87,12 @@ class Step:
         return self.spec.id
 
     @property
+    def evaluated_here(self) -> bool:
+        """A requested row is evaluated and tabulated; a prerequisite (B1 for C1, trained on C1's
+        dataset) is only trained: its row belongs to the plan that requests it."""
+        return self.why == "requested"
+
+    @property
     def regime(self) -> str:
         return admitted_regime(self.spec)
 

@@ -131,8 +131,9 @@ def evaluated(step: Step, eval_envs: int) -> bool:
 
 
 def status(step: Step, eval_envs: int) -> str:
-    """done | to evaluate | resumes | new (from the files alone; training decides the rest)."""
-    if evaluated(step, eval_envs):
+    """done | to evaluate | resumes | new (from the files alone; training decides the rest). A
+    prerequisite that is only trained is done once trained."""
+    if step.evaluated_here and evaluated(step, eval_envs):
         return "done"
     if (step.out / "config.json").is_file():
         log = step.out / "train.log"
@@ -140,7 +141,9 @@ def status(step: Step, eval_envs: int) -> str:
             complete = log.is_file() and "run complete" in log.read_text(errors="replace")[-4000:]
         except OSError:
             complete = False
-        return "to evaluate" if complete and (step.out / "best.pt").is_file() else "resumes"
+        if complete and (step.out / "best.pt").is_file():
+            return "to evaluate" if step.evaluated_here else "done"
+        return "resumes"
     return "new"
 
 
@@ -220,7 +223,7 @@ def reproduce(cfg: ReproduceConfig, log: Callable[[str], None] = print) -> list[
     from dan.training.train import train
     for i, st in enumerate(steps, 1):
         where = f"[{i}/{len(steps)}] {st.name}"
-        if evaluated(st, cfg.eval_envs):
+        if st.evaluated_here and evaluated(st, cfg.eval_envs):
             log(f"{where}: done (trained and evaluated), skipped")
             continue
         tc = train_config(cfg, st)
@@ -229,6 +232,9 @@ def reproduce(cfg: ReproduceConfig, log: Callable[[str], None] = print) -> list[
         s = train(tc)
         log(f"{where}: {'already trained' if s['already_complete'] else 'trained'}, "
             f"{s['epochs']} epochs, {(time.perf_counter() - t0) / 60:.1f} min")
+        if not st.evaluated_here:
+            log(f"{where}: {st.why}, not evaluated here")
+            continue
         res = evaluate(EvalConfig(run=st.out, split=SPLIT, envs=cfg.eval_envs, workers=cfg.eval_workers,
                                   threads=cfg.threads))
         v = res.summary["success_rate"]["value"]

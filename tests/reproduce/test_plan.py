@@ -58,6 +58,24 @@ def test_a_row_that_reuses_another_brings_it_in_first(tmp_path):
     assert steps[1].trains_vision and steps[2].trains_vision and not steps[3].trains_vision
 
 
+def test_a_prerequisite_is_trained_not_evaluated(tmp_path):
+    """B1 trained on C1's image dataset serves C1's models; its row belongs to a plan that asks for it."""
+    from dan.reproduce.run import status
+
+    b1, c1 = build_plan(["C1"], 1, tmp_path)
+    rates = measured_rates([ZOO])
+    assert not b1.evaluated_here and estimate(b1, rates, 500).eval_cpu_s == 0
+    assert c1.evaluated_here and estimate(c1, rates, 500).eval_cpu_s >= 500 * 60
+    for st in (b1, c1):
+        st.out.mkdir()
+        (st.out / "config.json").write_text("{}")
+        (st.out / "best.pt").write_bytes(b"")
+        (st.out / "train.log").write_text("... run complete\n")
+    assert status(b1, 500) == "done" and status(c1, 500) == "to evaluate"
+    requested = build_plan(["B1"], 1, tmp_path)[0]
+    assert requested.evaluated_here and status(requested, 500) == "to evaluate"
+
+
 def test_full_scale_trains_a_and_b_at_the_paper_s_scale_and_caps_image_rows_on_a_cpu(tmp_path):
     cpu = {s.row: s.scale for s in build_plan(parse_rows("all"), 1, tmp_path, "full", "cpu")}
     gpu = {s.row: s.scale for s in build_plan(parse_rows("all"), 1, tmp_path, "full", "cuda")}
