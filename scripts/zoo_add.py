@@ -5,7 +5,11 @@ test500 result, with the machine's absolute paths made relative (data/<dataset>,
     python scripts/zoo_add.py runs/A4__e2e__s1            # -> zoo/A4__s1 (another seed of the row)
 
 Refuses a run without eval_test500/ over all 500 test envs, and an existing zoo/<row> unless
---replace is given (the old one is then removed only after the new one is complete).
+--replace is given (the old one is then removed only after the new one is complete). Then
+rewrite what is built from zoo/ (tests check both):
+
+    danctl table 'zoo/*' --csv benchmarks/results/zoo.csv
+    danctl table 'zoo/*' --layout pairs --write README.md --block headline
 """
 
 from __future__ import annotations

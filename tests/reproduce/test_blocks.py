@@ -99,3 +99,16 @@ def test_the_readme_s_headline_is_the_table_of_the_shipped_runs(monkeypatch):
     monkeypatch.chdir(root)
     assert "<!-- danctl table headline: 'zoo/*' --layout pairs -->" in (root / "README.md").read_text()
     assert check_file(Path("README.md")) == []
+
+
+def test_the_shipped_runs_csv_is_their_table(monkeypatch, tmp_path, danctl):
+    # benchmarks/results/zoo.csv is `danctl table 'zoo/*' --csv`: a zoo run added or evaluated
+    # again fails here until the CSV is written again with that command.
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    monkeypatch.chdir(root)
+    code, _, err = danctl("table", *sorted(str(p) for p in Path("zoo").iterdir() if p.is_dir()),
+                          "--csv", str(tmp_path / "zoo.csv"))
+    assert code == 0, err
+    assert (tmp_path / "zoo.csv").read_text() == (root / "benchmarks" / "results" / "zoo.csv").read_text(), \
+        "rewrite it: danctl table 'zoo/*' --csv benchmarks/results/zoo.csv"
