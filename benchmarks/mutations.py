@@ -546,7 +546,7 @@ MUTATIONS: list[Mutation] = [
       "the shared vision CNN is trained once per task and seed, by the first run that needs it",
       ("tests/reproduce/test_plan.py::test_every_reused_run_comes_first_and_each_vision_cnn_is_trained_once_per_seed",)),
     M("reproduce", "finished-row-trained-again", "dan/reproduce/run.py",
-      "        if evaluated(st, cfg.eval_envs):\n            log(", "        if False:\n            log(",
+      "        if st.evaluated_here and evaluated(st, cfg.eval_envs):\n            log(", "        if False:\n            log(",
       "a row trained and evaluated in an earlier sitting is skipped",
       ("tests/cli/test_reproduce.py::test_a_plan_finished_over_two_sittings_skips_what_is_done",)),
     M("reproduce", "half-trained-row-not-resumed", "dan/reproduce/run.py",

@@ -54,7 +54,7 @@ CONFIGS = {
     ("gen",): ("dan.datasets.config", "GenConfig", {"output": "out", "gap": "solver.epsilon", "solver": "solver.solver"},
                {"epsilon", "progress"}),   # --epsilon: --gap's hidden old name; --progress: no config field
     ("train",): ("dan.training.config", "TrainConfig", {}, {"list_", "data", "config"}),  # --data is required; --config FILE
-    ("eval",): ("dan.eval.config", "EvalConfig", {}, {"progress"}),
+    ("eval",): ("dan.eval.config", "EvalConfig", {}, {"progress", "restart"}),  # --restart: what evaluate() does
     # the episode flags pick dan.sim.episode's arguments; SolverConfig holds the solver's
     ("expert", "solve"): ("dan.expert.trajectory", "SolverConfig", {"gap": "epsilon"},
                           {"split", "index", "episode", "belief", "seed", "expert", "as_json", "epsilon"}),
