@@ -52,9 +52,9 @@ PLANNERS: dict[str, tuple[str, int | str] | None] = {
 VI_IN_DAN, VI_INDEPENDENT = ("hom", 76), ("het", "converge")
 DEFAULT_TEMPERATURE = 0.1     # (ours) = dan.training.algorithms.SOFTMAX_TEMPERATURE (checked by a test)
 # (ours) B1/C1's solver budget per environment, in trials: the plan, and so every episode, is a
-# pure function of the weights on any machine. About what 60 s of CPU buys on the reference CPU
-# (docs/architectures.md); the time limit is only a bound (its hit is recorded in the solve's stats).
-DEFAULT_SARSOP_TRIALS = 400
+# pure function of the weights on any machine. Its bounds at b0 are those a 60-s time limit
+# reached (docs/architectures.md); the time limit is only a bound (its hit is recorded in the stats).
+DEFAULT_SARSOP_TRIALS = 1000
 DEFAULT_SARSOP_SECONDS = 600.0  # (ours) the CPU bound on one solve (a budget alone where sarsop_trials = 0)
 C1_THRESHOLD = 0.5            # (ours) C1 binarises the CNN's bits at 0.5
 
