@@ -30,7 +30,7 @@ from dan.safeio import read_json
 from dan.training.archs import admitted_regime, get_arch
 from dan.training.checkpoint import load_checkpoint
 from dan.training.config import parse_reuse, run_name
-from dan.training.rundir import BEST, CONFIG
+from dan.training.rundir import BEST, CONFIG, legacy_fingerprint
 
 # Per reusable part: its name in messages and the spec fields the reused run must share with ours.
 PART_FIELDS = {"C": ("controller", ("control", "control_training")),
@@ -57,7 +57,9 @@ def default_dir(row: str, out: Path, seed: int) -> Path:
 
 
 def resolve(cfg, spec, net, out: Path, fingerprint: str) -> list[Reused]:
-    """Find and validate every reused part of ``spec`` (nothing is written)."""
+    """Find and validate every reused part of ``spec`` (nothing is written). A reused run must have
+    been trained on this dataset: its recorded fingerprint is ``fingerprint`` or the dataset's
+    :func:`legacy_fingerprint`."""
     given: dict[str, Path] = {}
     for item in cfg.reuse:
         row, path = parse_reuse(item)
@@ -74,11 +76,12 @@ def resolve(cfg, spec, net, out: Path, fingerprint: str) -> list[Reused]:
         if part not in SUPPORTED_PARTS:
             raise DanError(f"{spec.id} reuses {part} from {row}; reusing part {part} is not implemented yet")
         path = given.get(row) or default_dir(row, out, cfg.seed)
-        out_list.append(_load(spec, net, part, row, path, fingerprint, row in given))
+        accepted = (fingerprint, legacy_fingerprint(cfg.data))
+        out_list.append(_load(spec, net, part, row, path, accepted, row in given))
     return out_list
 
 
-def _load(spec, net, part: str, row: str, path: Path, fingerprint: str, explicit: bool) -> Reused:
+def _load(spec, net, part: str, row: str, path: Path, fingerprints: tuple[str, ...], explicit: bool) -> Reused:
     how = "" if explicit else f" (the default place beside --out; or pass --reuse {row}=DIR)"
     what = f"{spec.id} reuses {part} from {row}"
     if not (path / CONFIG).is_file():
@@ -97,9 +100,9 @@ def _load(spec, net, part: str, row: str, path: Path, fingerprint: str, explicit
     for k in fields:
         if their.get(k) != getattr(spec, k):
             raise DanError(f"{what}: that run's {noun} has {k} {their.get(k)!r}, {spec.id} needs {getattr(spec, k)!r}")
-    if their_data != fingerprint:
+    if their_data not in fingerprints:
         raise DanError(f"{what}: {path} was trained on another dataset (fingerprint {their_data[:12]}, "
-                       f"ours {fingerprint[:12]})")
+                       f"ours {fingerprints[0][:12]})")
     best = path / BEST
     if not best.is_file():
         raise DanError(f"{what}: {path} has no {BEST}; finish training {row} first (--resume)")

@@ -1,7 +1,7 @@
 """The run directory ``runs/<arch>__<regime>__s<seed>/`` (STYLE.md) and its files.
 
     config.json   the architecture spec, the full TrainConfig, the derived values, the dataset
-                  path and fingerprint (sha256 of its meta/info.json), the scale, the device
+                  path and fingerprint (sha256 of its meta/info.json less the stats), the scale, the device
                   and the package version; written first, atomically
     metrics.csv   one row per epoch and stage/model (losses, action accuracy, lr, wall time);
                   rewritten whole from the checkpoint's rows, so it never runs ahead of it
@@ -55,13 +55,36 @@ METRIC_COLUMNS = ("stage", "epoch", "step", "train/loss", "val/loss", "train/acc
                   "epoch_s", "wall_s", "cpu_s", "train/skipped")
 
 
-def dataset_fingerprint(data: str | Path) -> str:
-    """sha256 of the dataset's manifest (it holds every shard's checksum)."""
+FINGERPRINT_OF = "meta/info.json less its stats"
+
+
+def _manifest(data: str | Path) -> bytes:
     p = Path(data) / "meta" / "info.json"
     try:
-        return hashlib.sha256(p.read_bytes()).hexdigest()
+        return p.read_bytes()
     except OSError:
         raise DanError(f"{data} is not a finished danctl dataset (cannot read meta/info.json)") from None
+
+
+def dataset_fingerprint(data: str | Path) -> str:
+    """sha256 of the dataset's manifest (its config and every shard's checksum) less its ``stats``:
+    those are the last gen run's timings and memory, which a rerun that keeps every shard rewrites,
+    so the same data generated again, or checked again, keeps its fingerprint."""
+    raw = _manifest(data)
+    try:
+        info = json.loads(raw)
+    except ValueError:
+        raise DanError(f"{data}: meta/info.json is damaged (not JSON)") from None
+    if not isinstance(info, dict):
+        raise DanError(f"{data}: meta/info.json is damaged (not an object)")
+    info.pop("stats", None)
+    return hashlib.sha256(json.dumps(info, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def legacy_fingerprint(data: str | Path) -> str:
+    """sha256 of the manifest's bytes, the fingerprint runs recorded before :func:`dataset_fingerprint`
+    left out the stats; a run that recorded it still resumes, and is still reused, on that dataset."""
+    return hashlib.sha256(_manifest(data)).hexdigest()
 
 
 def package_version() -> str:
@@ -83,8 +106,9 @@ class RunDir:
     Nothing is written until :meth:`start`.
     """
 
-    def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool):
+    def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool, data_aliases: tuple[str, ...] = ()):
         self.path = Path(path)
+        self.data_aliases = data_aliases
         self.identity = json.loads(json.dumps(identity))
         self.resume = resume
         cfg_file = self.path / CONFIG
@@ -97,7 +121,7 @@ class RunDir:
             if not cfg_file.is_file():
                 raise DanError(f"--resume: {self.path} holds no run (no {CONFIG}); start it without --resume")
             saved = self._read_config(cfg_file)
-            if not same_run(saved.get("identity"), self.identity):
+            if not same_run(saved.get("identity"), self.identity, data_aliases):
                 raise DanError(f"--resume: {self.path} holds a run of another configuration "
                                f"({_first_difference(saved.get('identity'), self.identity)}); "
                                f"resume with the same arguments or choose another --out")
@@ -107,7 +131,7 @@ class RunDir:
         elif existing:
             if cfg_file.is_file():
                 saved = self._read_config(cfg_file)
-                if same_run(saved.get("identity"), self.identity):
+                if same_run(saved.get("identity"), self.identity, data_aliases):
                     raise DanError(f"--out {self.path} already holds this run; pass --resume to continue it "
                                    f"or choose another --out")
                 raise DanError(f"--out {self.path} holds another run ({_first_difference(saved.get('identity'), self.identity)}); "
@@ -259,12 +283,15 @@ def read_metrics(path: str | Path) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(text, newline="")))
 
 
-def same_run(saved: Any, identity: dict[str, Any]) -> bool:
+def same_run(saved: Any, identity: dict[str, Any], data_aliases: tuple[str, ...] = ()) -> bool:
     """Whether a saved identity is this run's. The dataset enters as its fingerprint (the sha256 of
     a manifest that holds every shard's checksum), so the path it was given by (``d6``, its absolute
-    path, a path through another mount) does not matter."""
+    path, a path through another mount) does not matter; ``data_aliases``: other fingerprints of
+    the same dataset (:func:`legacy_fingerprint`)."""
     if not isinstance(saved, dict):
         return False
+    if data_aliases and saved.get("data_fingerprint") in data_aliases:
+        saved = {**saved, "data_fingerprint": identity.get("data_fingerprint")}
 
     def without_path(ident: dict) -> dict:
         if not ident.get("data_fingerprint") or not isinstance(ident.get("config"), dict):

@@ -34,7 +34,7 @@ from dan.training.distributed import LOCAL, Dist
 from dan.training.e2e import train_e2e
 from dan.training.harness import Run
 from dan.training.independent import independent_models, pretrained_vision, train_independent
-from dan.training.rundir import LAST, RunDir, dataset_fingerprint, package_version
+from dan.training.rundir import FINGERPRINT_OF, LAST, RunDir, dataset_fingerprint, legacy_fingerprint, package_version
 
 
 def load_spec(cfg: TrainConfig) -> ArchSpec:
@@ -105,14 +105,14 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None, dist: 
               + ([st.name for st in spec.curriculum] if spec.joint else []))
     # refuses a foreign --out before anything is written; a run with no checkpoint yet (C1 has no
     # phase: it checkpoints only when complete) starts again under --resume
-    rd = RunDir(d.out, identity, resume=cfg.resume)
+    rd = RunDir(d.out, identity, resume=cfg.resume, data_aliases=(legacy_fingerprint(cfg.data),))
     dist.barrier()  # every rank has checked --out before rank 0 writes into it
 
     splits = reader.info["splits"]
     record = {
         "spec": spec.to_dict(), "config": cfg.to_json(), "derived": d.to_json(),
         "data": {"path": str(cfg.data.resolve()), "fingerprint": fingerprint,
-                 "info_sha256_of": "meta/info.json"},
+                 "info_sha256_of": FINGERPRINT_OF},
         # what eval renders with (dan.eval.runs): the camera and scene of the dataset's images
         "camera": render.camera.as_dict(), "scene": render.scene.as_dict(),
         "scale": {"train_envs": cfg.envs or int(splits["train"]["n_envs"]),

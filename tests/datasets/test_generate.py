@@ -163,6 +163,8 @@ def torch_equal(a, b) -> bool:
 def test_workers_1_and_2_give_identical_bytes(noimg_w1, tmp_path):
     _gen(tmp_path / "w2", workers=2, images=False)
     assert _arrays_digest(noimg_w1) == _arrays_digest(tmp_path / "w2")
+    from dan.training.rundir import dataset_fingerprint
+    assert dataset_fingerprint(noimg_w1) == dataset_fingerprint(tmp_path / "w2"), "the same dataset to a run"
     info = json.loads((noimg_w1 / INFO_PATH).read_text())
     assert info["images"] is False and info["image_kinds"] == []
     assert "image" not in zarr.open_group(str(noimg_w1 / "shards/train/shard-00000.zarr"), mode="r")["BC/data"]

@@ -95,10 +95,16 @@ def test_empty_out_directory_is_accepted(tmp_path):
 
 
 def test_dataset_fingerprint(tmp_path):
-    (tmp_path / "meta").mkdir()
-    (tmp_path / "meta" / "info.json").write_text("{}")
+    info = tmp_path / "meta" / "info.json"
+    info.parent.mkdir()
+    info.write_text(json.dumps({"shards": {"a": "c0ffee"}, "stats": {"wall_s_last_run": 648.2}}))
     a = dataset_fingerprint(tmp_path)
-    (tmp_path / "meta" / "info.json").write_text("{ }")
-    assert a != dataset_fingerprint(tmp_path) and len(a) == 64
+    info.write_text(json.dumps({"stats": {"wall_s_last_run": 0.1}, "shards": {"a": "c0ffee"}}))
+    assert dataset_fingerprint(tmp_path) == a and len(a) == 64, "the stats and the key order do not enter"
+    info.write_text(json.dumps({"shards": {"a": "c0ffef"}, "stats": {"wall_s_last_run": 648.2}}))
+    assert dataset_fingerprint(tmp_path) != a
+    info.write_text("[1, 2]")
+    with pytest.raises(DanError, match="damaged"):
+        dataset_fingerprint(tmp_path)
     with pytest.raises(DanError, match="not a finished danctl dataset"):
         dataset_fingerprint(tmp_path / "nope")

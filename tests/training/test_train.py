@@ -53,6 +53,30 @@ def test_bad_inputs_are_refused_before_anything_is_written(toy_noimg_dataset, tm
     assert not out.exists()
 
 
+def test_a_regenerated_or_rechecked_dataset_keeps_its_runs(toy_noimg_dataset, tmp_path):
+    """Rerunning `danctl gen` on a finished dataset rewrites its manifest's stats (timings), not its
+    data: a run trained on it still resumes. So does a run that recorded the manifest's raw sha256."""
+    from dan.datasets import GenConfig, generate
+    from dan.training.rundir import dataset_fingerprint, legacy_fingerprint
+
+    data = tmp_path / "ds"
+    shutil.copytree(toy_noimg_dataset, data)
+    out = tmp_path / "run"
+    train(_cfg(data, out, max_epochs=1, epoch_batches=1))
+    fp, raw = dataset_fingerprint(data), legacy_fingerprint(data)
+    generate(GenConfig(envs=6, val=2, test=1, traj_per_env=5, out=data, workers=1, images=False, shard_envs=3))
+    assert legacy_fingerprint(data) != raw, "the rerun rewrote the manifest's stats"
+    assert dataset_fingerprint(data) == fp
+    assert train(_cfg(data, out, max_epochs=1, epoch_batches=1, resume=True))["already_complete"]
+    rec = json.loads((out / "config.json").read_text())
+    rec["identity"]["data_fingerprint"] = legacy_fingerprint(data)
+    (out / "config.json").write_text(json.dumps(rec))
+    assert train(_cfg(data, out, max_epochs=1, epoch_batches=1, resume=True))["already_complete"]
+    rec["identity"]["data_fingerprint"] = "0" * 64
+    (out / "config.json").write_text(json.dumps(rec))
+    _refused(_cfg(data, out, max_epochs=1, epoch_batches=1, resume=True), "another configuration .*data_fingerprint", out)
+
+
 def test_out_holding_another_run_and_damaged_checkpoints(toy_noimg_dataset, tmp_path):
     out = tmp_path / "run"
     train(_cfg(toy_noimg_dataset, out, max_epochs=1, epoch_batches=1))
