@@ -27,14 +27,16 @@ EVAL = ("episodes.csv", "summary.json")
 
 
 def _relative(node, paths: dict[str, str]):
-    """Every absolute path in a JSON tree made relative: those in ``paths`` to their given
-    replacement, anything else (an arch file, a vision run) to its file name."""
+    """Every path in ``paths`` (relative or absolute) to its replacement, and every other absolute
+    path in a JSON tree (an arch file, a vision run) to its file name."""
     if isinstance(node, dict):
         return {k: _relative(v, paths) for k, v in node.items()}
     if isinstance(node, list):
         return [_relative(v, paths) for v in node]
+    if isinstance(node, str) and node in paths:
+        return paths[node]
     if isinstance(node, str) and node.startswith("/"):
-        return paths.get(node, Path(node).name)
+        return Path(node).name
     return node
 
 
@@ -63,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
             shutil.copyfile(a.run / "eval_test500" / f, tmp / "eval_test500" / f)
         # the run under its default name, however its directory was spelled
         run = f"runs/{cfg.get('derived', {}).get('run_name') or Path(cfg['config']['out']).name}"
-        cfg = _relative(cfg, {cfg["config"]["data"]: f"data/{Path(cfg['config']['data']).name}",
-                              cfg["config"]["out"]: run})
+        # the dataset and the run as given (relative or absolute) and as resolved in the record
+        data = f"data/{Path(cfg['config']['data']).name}"
+        cfg = _relative(cfg, {cfg["config"]["data"]: data, cfg.get("data", {}).get("path"): data,
+                              cfg["config"]["out"]: run, cfg.get("derived", {}).get("out"): run})
         (tmp / "config.json").write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
         summary["run"] = run
         (tmp / "eval_test500" / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
