@@ -387,13 +387,16 @@ def b1_true_models(n_worlds: int, seconds: float) -> dict:
     return out
 
 
-def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",), trials: int = 0) -> dict:
+def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",), trials: int = 0,
+               sweeps: tuple[str, ...] = ("trials",)) -> dict:
     """The B1 row's planner path on learned models (``DAN.reset`` ->
     ``sarsop.solve_kernels_world`` on the run's learned T, Z, R, ``seconds`` of CPU per world,
     conversion and setup included; ``trials`` > 0: that trial budget within the bound, as the row
     runs) on the first ``n_worlds`` test500 worlds, its policy rolled
     out with its own filter from every start of b0 in the true world; beside it the same path on
-    the true models (``solve_world``, same limit) and the expert's success."""
+    the true models (``solve_world``, same limit) and the expert's success. ``sweeps``: the
+    solver's sweep work under the budget (``sarsop.SWEEP_WORK``, the row's: trials); with both,
+    each world is solved both ways and the CPU ratio printed."""
     import dataclasses
 
     import torch
@@ -403,6 +406,9 @@ def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",), tria
     from dan.sim import NavPOMDP, probe_episode
     from dan.training.policy import EpisodeContext, normalise_belief
 
+    from dan.training.algorithms import sarsop
+
+    row_sweeps = sarsop.SWEEP_WORK
     info = open_run(run, "B")
     if info.spec.planner != "sarsop":
         raise SystemExit(f"{run} is a run of {info.spec.id}, not a SARSOP row")
@@ -417,31 +423,41 @@ def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",), tria
             members = np.flatnonzero(mask)
             ctx = EpisodeContext(map=torch.from_numpy(world.occupied)[None], goal=torch.tensor([world.goal]),
                                  init_belief=normalise_belief(torch.from_numpy(mask).view(1, 4, 19, 19)), task="B")
-            c0 = time.process_time()
-            with torch.no_grad():
-                pol = net.reset(ctx).sarsop[0]
-            learned_cpu = time.process_time() - c0
-            runs = [rollout(pol, p, int(s)) for s in members]
+            per_mode = {}
+            for mode in sweeps:
+                sarsop.SWEEP_WORK = mode
+                c0 = time.process_time()
+                with torch.no_grad():
+                    pol = net.reset(ctx).sarsop[0]
+                learned_cpu = time.process_time() - c0
+                runs = [rollout(pol, p, int(s)) for s in members]
+                per_mode[mode] = {**pol.stats, "reset_cpu_s": learned_cpu,
+                                  "success": float(np.mean([x.success for x in runs])),
+                                  "collisions": int(sum(x.collisions for x in runs)),
+                                  "mean_steps": float(np.mean([x.steps for x in runs]))}
+            sarsop.SWEEP_WORK = row_sweeps
             true = solve_world(p.transition_dense(), p.observation_dense(), p.reward_dense(), mask.astype(float),
                                time_limit=seconds)
             truns = [rollout(true, p, int(s)) for s in members]
             cache = ExpertCache(world)
             ex_ok = np.mean([expert_trajectory(world, "BC", mask, int(s), cache=cache).success for s in members])
             r = out[f"{i} {kind}"] = {
-                "b0": len(members), "learned": {**pol.stats, "reset_cpu_s": learned_cpu,
-                                                "success": float(np.mean([x.success for x in runs])),
-                                                "collisions": int(sum(x.collisions for x in runs)),
-                                                "mean_steps": float(np.mean([x.steps for x in runs]))},
+                "b0": len(members), "learned": per_mode[sweeps[0]], "sweeps": per_mode,
                 "true": {**true.stats, "success": float(np.mean([x.success for x in truns])),
                          "collisions": int(sum(x.collisions for x in truns)),
                          "mean_steps": float(np.mean([x.steps for x in truns]))},
                 "expert_success": float(ex_ok)}
-            lr, tr = r["learned"], r["true"]
-            print(f"| B1, test500/{i} {kind} ({len(members)} starts) | learned: {lr['used_s']:.1f} s of {seconds:g}, "
-                  f"{lr['trials']} trials{f' of {trials}' if trials else ''}, "
-                  f"[{lr['lower_bound']:.2f}, {lr['upper_bound']:.2f}], success {100 * lr['success']:.0f} %, "
-                  f"{lr['collisions']} collisions | true: {tr['used_s']:.1f} s, [{tr['lower_bound']:.2f}, "
-                  f"{tr['upper_bound']:.2f}], success {100 * tr['success']:.0f} % | expert {100 * ex_ok:.0f} % |", flush=True)
+            tr = r["true"]
+            for mode, lr in per_mode.items():
+                print(f"| B1, test500/{i} {kind} ({len(members)} starts) | learned, {mode} sweeps: {lr['used_s']:.1f} s "
+                      f"of {seconds:g}, {lr['trials']} trials{f' of {trials}' if trials else ''}, "
+                      f"[{lr['lower_bound']:.2f}, {lr['upper_bound']:.2f}], success {100 * lr['success']:.1f} %, "
+                      f"{lr['collisions']} collisions | true: {tr['used_s']:.1f} s, [{tr['lower_bound']:.2f}, "
+                      f"{tr['upper_bound']:.2f}], success {100 * tr['success']:.0f} % | expert {100 * ex_ok:.0f} % |",
+                      flush=True)
+    if len(sweeps) == 2 and out:
+        a, b = (sum(r["sweeps"][m]["used_s"] for r in out.values()) for m in sweeps)
+        print(f"B1 solve CPU, {sweeps[0]} sweeps / {sweeps[1]} sweeps: {a:.1f} s / {b:.1f} s = {a / b:.2f}x", flush=True)
     return out
 
 
@@ -464,6 +480,8 @@ def main() -> None:
                     help="a trained B1 run (danctl train --regime independent --arch B1): its learned models")
     ap.add_argument("--b1-seconds", type=float, default=20.0, help="CPU seconds per world for the B1 path")
     ap.add_argument("--b1-trials", type=int, default=0, help="the B1 path's trial budget (0: the seconds alone)")
+    ap.add_argument("--b1-sweeps", nargs="+", default=["trials"], choices=["whole", "trials"],
+                    help="the solver's sweep work under the budget; 'whole trials' times both and prints the ratio")
     ap.add_argument("--out", type=Path, default=Path("bench_expert.json"))
     args = ap.parse_args()
     recs = {k: [one_env(i, k) for i in tqdm(range(args.envs), desc=f"test500 {k}")] for k in args.kinds} if args.envs else {}
@@ -480,7 +498,7 @@ def main() -> None:
                                  args.shared, args.baseline_rev) if args.pomdp_time > 0 else {},
               "b1_true_models": b1_true_models(args.b1_worlds, args.nav_time) if args.b1_worlds and not args.b1_run else {},
               "b1_learned": b1_learned(args.b1_run, args.b1_worlds, args.b1_seconds,
-                                                trials=args.b1_trials) if args.b1_run else {},
+                                                trials=args.b1_trials, sweeps=tuple(args.b1_sweeps)) if args.b1_run else {},
               "envs": recs}
     args.out.write_text(json.dumps(result, indent=1, default=float))
     if not recs:

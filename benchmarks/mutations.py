@@ -132,6 +132,10 @@ MUTATIONS: list[Mutation] = [
       ("tests/render/test_camera.py", "tests/render/test_camera_claims.py")),
 
     # --- expert: the expert (dan.expert, danctl expert) -----------------------------------------
+    M("expert", "sweeps-uncapped-under-budget", "dan/expert/pointbased/solver.py",
+      "max_backups=max(1, sv.backups - mark)", "max_backups=None",
+      "under a trial budget, B1/C1's sweeps back up at most the trials' work since the last sweep",
+      ("tests/expert/test_pointbased.py::test_trial_capped_sweeps_do_less_work_deterministically_and_keep_valid_bounds",)),
     M("expert", "expert-cli-gap-1pct", "dan/cli/expert.py", "_D = SolverConfig()", "_D = SolverConfig(epsilon=1e-2)",
       "danctl expert's default stopping gap 0.1 % -> 1 %",
       ("tests/cli/test_expert_claims.py",)),

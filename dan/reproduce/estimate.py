@@ -45,8 +45,8 @@ BENCHMARKS: dict[str, tuple[float, str]] = {
 EVAL_PER_ENV: dict[str, tuple[float, str]] = {"state": (0.02, "benchmark"), "bits": (0.02, "benchmark"),
                                               "image": (2.4, "benchmark")}   # image: D1-D6 on test500, 20-28 min
 # B1/C1's solve per test env at the default budget (DEFAULT_SARSOP_TRIALS): B1's learned model,
-# the mean over test500 worlds 0-4 (36-147 s; docs/architectures.md); other budgets scale it linearly.
-SARSOP_CPU_PER_ENV = 72.0
+# the mean over test500 worlds 0-4 (68-157 s; docs/architectures.md); other budgets scale it linearly.
+SARSOP_CPU_PER_ENV = 101.0
 
 
 @dataclass(frozen=True)

@@ -168,7 +168,7 @@ class DAN(Network):
                     solved[key], _ = sarsop.solve_kernels_world(K[u], Z[u], R[u], b,
                                                                 time_limit=self.spec.sarsop_seconds,
                                                                 max_trials=self.spec.sarsop_trials or None,
-                                                                terminal=term[u])
+                                                                sweep_work=sarsop.SWEEP_WORK, terminal=term[u])
                 out.append(solved[key])
         return tuple(out)
 

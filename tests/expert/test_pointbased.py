@@ -539,3 +539,18 @@ def test_solver_options_given_whole_or_by_name_are_the_same_solve():
         == (wins.lower_bound, wins.upper_bound)
     with pytest.raises(DanError, match="unknown solver option.*sweeps"):
         solve_pomdp(*args, sweeps=3)
+
+
+def test_trial_capped_sweeps_do_less_work_deterministically_and_keep_valid_bounds():
+    """sweep_work="trials" (B1/C1's): under a trial budget each sweep backs up at most the trials'
+    backups since the last one, not the whole tree; the solve stays a pure function of its inputs."""
+    m = read_pomdp(CLASSIC / "hallway2.pomdp.gz")
+    kw = dict(time_limit=1e9, max_trials=50)
+    whole = solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, **kw)
+    one, two = (solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, sweep_work="trials", **kw) for _ in range(2))
+    assert (one.lower_bound, one.upper_bound, one.backups) == (two.lower_bound, two.upper_bound, two.backups)
+    assert one.trials == whole.trials == 50 and one.backups < whole.backups, (one.backups, whole.backups)
+    # both bracket the same optimal value
+    assert one.lower_bound <= whole.upper_bound + 1e-9 and whole.lower_bound <= one.upper_bound + 1e-9
+    with pytest.raises(DanError, match="sweep_work must be whole or trials"):
+        solve_pomdp(m.T, m.Z, m.R, m.gamma, m.b0, sweep_work="half", **kw)

@@ -103,6 +103,7 @@ class SolverOptions:
     graph_iterations: int = 50
     native: bool = True                          # the C sawtooth kernel where it loads
     deep_every: int = 32                         # every this many trials aims deeper (0: never)
+    sweep_work: Literal["whole", "trials"] = "whole"   # under max_trials: whole sweeps, or the trials' backups
     deep_zeta: float = 0.5
 
 
@@ -116,7 +117,10 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     tree holds ``max_nodes`` nodes (memory: a node keeps its sparse belief, an expanded one its
     successors'; dense beliefs of noisy learned models cost up to ~S x 16 bytes each). Every
     ``sweep_every`` trials (and, under a time limit, every ``sweep_seconds`` of trials) a PBVI
-    sweep backs up all nodes.
+    sweep backs up all nodes: under a time limit for at most the time the trials since the last
+    one took; under ``max_trials`` a whole pass, or with ``sweep_work="trials"`` at most as many
+    backups as those trials did (the same balance counted in work, so still independent of the
+    machine; a cut sweep resumes next time).
 
     The time limit bounds the whole call, checks and setup included: the initial bounds
     (blind-policy α-vectors, the MDP and FIB upper bounds) stop after ``setup_share`` of it
@@ -146,7 +150,9 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
     sweep_every, zeta, trial_horizon, max_nodes, setup_share = (o.sweep_every, o.zeta, o.trial_horizon, o.max_nodes,
                                                                 o.setup_share)
     sweep_seconds, graph, graph_iterations, native = o.sweep_seconds, o.graph, o.graph_iterations, o.native
-    deep_every, deep_zeta = o.deep_every, o.deep_zeta
+    deep_every, deep_zeta, sweep_work = o.deep_every, o.deep_zeta, o.sweep_work
+    if sweep_work not in ("whole", "trials"):
+        raise DanError(f"sweep_work must be whole or trials, got {sweep_work!r}")
     w0, c0 = time.perf_counter(), time.process_time()
     now = (lambda: time.perf_counter() - w0) if clock == "wall" else (lambda: time.process_time() - c0)
     if clock not in ("wall", "cpu"):
@@ -181,7 +187,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
 
     record()
     setup = dict(sv.setup, wall_s=trace[0][0], cpu_s=trace[0][1])
-    trials, trial_time = 0, 0.0
+    trials, trial_time, mark = 0, 0.0, sv.backups     # mark: the backups count at the last sweep
     graph_backoff, sweep_backoff, sweeps = BackOff(31), BackOff(15), 0
     pass_low = sv.nL.a[root]
     # Adaptive precision (ours): each trial aims to shrink the gap at b0 by (1 - zeta); at
@@ -210,6 +216,9 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 # converged (network) they only took time from the trials that lower the upper one.
                 if max_trials is None:
                     done = sweeper.sweep(min(time_limit, now() + trial_time), now)
+                elif sweep_work == "trials":
+                    # the time limit's balance counted in work: at most the trials' backups since the last sweep
+                    done = sweeper.sweep(np.inf, now, max_backups=max(1, sv.backups - mark))
                 else:
                     while not sweeper.sweep(np.inf, now):
                         pass
@@ -229,7 +238,7 @@ def solve_pomdp(T: np.ndarray, Z: np.ndarray, R: np.ndarray, gamma: float, b0: n
                 pg.improve(root, lim, clk, cap)
                 graph_backoff.record(sv.nL.a[root] - before >= 0.02 * gap)
             sv.refresh_self(root)
-            trial_time = 0.0
+            trial_time, mark = 0.0, sv.backups
         if trace[-1][0] + 0.05 <= time.perf_counter() - w0:
             record()
     sv.refresh_self(root)

@@ -52,16 +52,19 @@ class Sweeps:
         self.order: list[int] = []
         self.pos = 0
 
-    def sweep(self, limit: float, clock) -> bool:
-        """Back up until the clock reaches ``limit``; True when a whole pass is done."""
+    def sweep(self, limit: float, clock, max_backups: int | None = None) -> bool:
+        """Back up until the clock reaches ``limit`` (or ``max_backups`` backups are done); True
+        when a whole pass is done."""
         sv = self.sv
         if not self.order:
             self.order = [nd.id for nd in sorted((nd for nd in sv.nodes if nd.kids is not None),
                                                  key=lambda nd: -nd.depth)]
             self.pos = 0
+        done = 0
         while self.pos < len(self.order):
-            if clock() >= limit:
+            if clock() >= limit or (max_backups is not None and done >= max_backups):
                 return False
+            done += 1
             sv.backup(self.order[self.pos], upper=False)
             self.pos += 1
         self.order = []

@@ -27,6 +27,11 @@ from dan.expert.learned import BeliefPolicy, solve_world
 from dan.expert.pointbased import PomdpSolution, solve_pomdp
 from dan.sim import GAMMA, N_ACTIONS
 
+# (ours) Under B1/C1's trial budget each PBVI sweep backs up at most as many nodes as the trials
+# since the last one did (the time limit's balance, counted in work), not the whole tree: on B1's
+# learned models a whole sweep grows with the tree and took most of the solve (docs/architectures.md).
+SWEEP_WORK = "trials"
+
 
 def _sparsify(P: np.ndarray, prune: float, top_k: int | None) -> np.ndarray:
     """Rows (last axis) normalised, cut to their ``top_k`` largest entries and those >= ``prune``
@@ -166,5 +171,5 @@ def action_values(solution: PomdpSolution, belief: np.ndarray) -> np.ndarray:
         if mine.any():
             out[..., a] = vals[..., mine].max(-1)
     return out
-__all__ = ["kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels",
+__all__ = ["SWEEP_WORK", "kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels",
            "solve_kernels_world", "action_values"]
