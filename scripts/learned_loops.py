@@ -12,25 +12,32 @@ that collects a reward the world does not pay is what its robot drives.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import torch
 
 import dan.training.algorithms.sarsop as sarsop
-from dan.eval.runs import RunInfo, load_policy, open_run
+from dan.eval.runs import load_policy, open_run
 from dan.sim import GAMMA, NavPOMDP, probe_episode
 from dan.training.policy import EpisodeContext, normalise_belief
 
 
-def values(T: np.ndarray, R: np.ndarray, term: np.ndarray, iters: int = 3000) -> tuple[np.ndarray, np.ndarray]:
-    """V (S,), Q (S, A) of the MDP (T, R), ``term`` absorbing with value 0."""
-    V = np.zeros(T.shape[1])
+def values(T: np.ndarray, R: np.ndarray, term: np.ndarray, tol: float = 1e-4,
+           iters: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
+    """V (S,), Q (S, A) of the MDP (T, R), ``term`` absorbing with value 0 (value iteration to a
+    change below ``tol``)."""
+    A, S, _ = T.shape
+    flat = T.reshape(A * S, S)
+    V = np.zeros(S)
     for _ in range(iters):
-        Q = R + GAMMA * np.einsum("ast,t->sa", T, V)
-        V = Q.max(1)
-        V[term] = 0.0
+        Q = R + GAMMA * (flat @ V).reshape(A, S).T
+        new = Q.max(1)
+        new[term] = 0.0
+        done = np.abs(new - V).max() < tol
+        V = new
+        if done:
+            break
     return V, Q
 
 
@@ -39,9 +46,12 @@ def learned_model(net, world, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     seen = {}
     solve = sarsop.solve_kernels_world
 
-    def grab(K, Z, R, b, **kw):
+    class Captured(Exception):
+        pass
+
+    def grab(K, Z, R, b, **kw):          # the model the solver would be given, not the plan
         seen.update(K=K, R=R, term=kw["terminal"])
-        return solve(K, Z, R, b, **dict(kw, max_trials=1))       # the model, not the plan
+        raise Captured
     sarsop.solve_kernels_world = grab
     try:
         ctx = EpisodeContext(map=torch.from_numpy(world.occupied)[None], goal=torch.tensor([world.goal]),
@@ -49,6 +59,8 @@ def learned_model(net, world, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]
                              task="B")
         with torch.no_grad():
             net.reset(ctx)
+    except Captured:
+        pass
     finally:
         sarsop.solve_kernels_world = solve
     T, R = sarsop.kernels_to_dense(seen["K"]), sarsop.reward_to_dense(seen["R"])
@@ -67,7 +79,7 @@ def main() -> None:
     info = open_run(a.run, "B")
     if info.spec.planner != "sarsop":
         raise SystemExit(f"learned_loops: error: {a.run} is a run of {info.spec.id}, not a SARSOP row")
-    net = load_policy(RunInfo(info.path, info.record, dataclasses.replace(info.spec, sarsop_trials=1)))
+    net = load_policy(info)
     for i in (int(w) for w in a.worlds.split(",")):
         ep = probe_episode("test500", i, "subset")
         world, mask = ep.world, ep.belief

@@ -1,0 +1,48 @@
+"""scripts/learned_loops.py: the learned and the true MDP's values of a SARSOP row's model."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "learned_loops.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("learned_loops", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_values_are_the_mdp_values_a_reward_loop_included():
+    from dan.sim import GAMMA
+    # state 0 -> 1 -> 0 pays 1 a step (a loop); state 2 -> goal 3 pays 20 once; 3 is terminal (values
+    # stop at a change below 1e-4, so V is within ~0.01 of 1 / (1 - gamma))
+    T = np.zeros((1, 4, 4))
+    T[0, 0, 1] = T[0, 1, 0] = T[0, 2, 3] = T[0, 3, 3] = 1.0
+    R = np.array([[1.0], [1.0], [20.0], [5.0]])
+    V, Q = _module().values(T, R, np.array([3]))
+    assert V[0] == pytest.approx(1 / (1 - GAMMA), rel=1e-3) and V[2] == pytest.approx(20.0) and V[3] == 0.0
+    assert Q.shape == (4, 1)
+
+
+def test_the_script_reads_a_trained_b1_and_refuses_another_row(gen_dataset, b4_run, tmp_path, monkeypatch, capsys):
+    from dan.training.config import TrainConfig
+    from dan.training.train import train
+
+    train(TrainConfig(arch="B1", regime="independent", data=gen_dataset, out=tmp_path / "B1", max_epochs=1,
+                      epoch_batches=1, ind_batch_size=32, progress=False))
+    mod = _module()
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "argv", ["learned_loops.py", str(tmp_path / "B1"), "--worlds", "0"])
+    mod.main()
+    out = capsys.readouterr().out
+    assert out.startswith("test500/0 (goal ") and "in the learned model" in out
+    monkeypatch.setattr(sys, "argv", ["learned_loops.py", str(b4_run)])
+    with pytest.raises(SystemExit, match="not a SARSOP row"):
+        mod.main()
