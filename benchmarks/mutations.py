@@ -132,6 +132,10 @@ MUTATIONS: list[Mutation] = [
       ("tests/render/test_camera.py", "tests/render/test_camera_claims.py")),
 
     # --- expert: the expert (dan.expert, danctl expert) -----------------------------------------
+    M("expert", "learned-loops-action-axis", "scripts/learned_loops.py",
+      "Q = R + GAMMA * (flat @ V).reshape(A, S).T", "Q = R + GAMMA * (flat @ V).reshape(S, A)",
+      "the learned and true MDP values that explain a SARSOP row's failure are each action's own",
+      ("tests/test_learned_loops.py::test_values_are_the_mdp_values_a_reward_loop_included",)),
     M("expert", "sweeps-uncapped-under-budget", "dan/expert/pointbased/solver.py",
       "max_backups=max(1, sv.backups - mark)", "max_backups=None",
       "under a trial budget, B1/C1's sweeps back up at most the trials' work since the last sweep",

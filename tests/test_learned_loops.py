@@ -21,14 +21,16 @@ def _module():
 
 def test_values_are_the_mdp_values_a_reward_loop_included():
     from dan.sim import GAMMA
-    # state 0 -> 1 -> 0 pays 1 a step (a loop); state 2 -> goal 3 pays 20 once; 3 is terminal (values
-    # stop at a change below 1e-4, so V is within ~0.01 of 1 / (1 - gamma))
-    T = np.zeros((1, 4, 4))
+    # action 0: 0 -> 1 -> 0 pays 1 a step (a loop), 2 -> goal 3 pays 20 once; action 1: 0 -> 2 pays 0,
+    # 1 and 2 stay (1 pays -1); 3 is terminal. Values stop at a change below 1e-4, so V is within
+    # ~0.01 of 1 / (1 - gamma).
+    T = np.zeros((2, 4, 4))
     T[0, 0, 1] = T[0, 1, 0] = T[0, 2, 3] = T[0, 3, 3] = 1.0
-    R = np.array([[1.0], [1.0], [20.0], [5.0]])
+    T[1, 0, 2] = T[1, 1, 1] = T[1, 2, 2] = T[1, 3, 3] = 1.0
+    R = np.array([[1.0, 0.0], [1.0, -1.0], [20.0, 0.0], [5.0, 5.0]])
     V, Q = _module().values(T, R, np.array([3]))
     assert V[0] == pytest.approx(1 / (1 - GAMMA), rel=1e-3) and V[2] == pytest.approx(20.0) and V[3] == 0.0
-    assert Q.shape == (4, 1)
+    assert Q.shape == (4, 2) and Q[0, 1] == pytest.approx(GAMMA * 20.0) and Q[2, 1] == pytest.approx(GAMMA * 20.0)
 
 
 def test_the_script_reads_a_trained_b1_and_refuses_another_row(gen_dataset, b4_run, tmp_path, monkeypatch, capsys):
