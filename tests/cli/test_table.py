@@ -4,6 +4,7 @@ bad paths as one line. (How rows are merged: tests/eval/test_table.py.)"""
 from __future__ import annotations
 
 import csv
+import re
 
 from dan.eval.evaluate import EvalConfig, evaluate
 from tests.conftest import one_error_line
@@ -34,7 +35,9 @@ def test_table_of_the_zoo_prints_every_shipped_row(danctl):
     code, out, err = danctl("table", *zoo)
     assert code == 0, err
     ids = [ln.split(" | ")[3] for ln in out.splitlines()[2:] if ln.startswith("| ")]   # past header and rule
-    rows = list(dict.fromkeys(p.name.split("__")[0] for p in zoo))             # a row's seeds are one table row
+    # a row's seeds are one table row; rows by task, then by number (D2 before D10)
+    rows = sorted(dict.fromkeys(p.name.split("__")[0] for p in zoo),
+                  key=lambda r: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", r)])
     assert ids == rows and "| A4 | DAN(P) |" in out and "test500 500 envs × 1" in out
 
 
