@@ -521,7 +521,7 @@ MUTATIONS: list[Mutation] = [
       ("tests/training/test_rundir.py::test_dataset_fingerprint",
        "tests/training/test_train.py::test_a_regenerated_or_rechecked_dataset_keeps_its_runs")),
     M("training", "legacy-fingerprint-refused", "dan/training/runner.py",
-      "data_aliases=(legacy_fingerprint(cfg.data),)", "data_aliases=()",
+      "data_aliases=(legacy,)", "data_aliases=()",
       "a run that recorded the manifest's raw sha256 still resumes on its dataset",
       ("tests/training/test_train.py::test_a_regenerated_or_rechecked_dataset_keeps_its_runs",)),
     M("eval", "journal-not-resumed", "dan/eval/evaluate.py",

@@ -42,7 +42,8 @@ def values(T: np.ndarray, R: np.ndarray, term: np.ndarray, tol: float = 1e-4,
 
 
 def learned_model(net, world, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The dense T, R and goal states the row's solver is given for this world."""
+    """The dense T, R the row's solver is given for this world, and its goal states' marks (the
+    solver makes them absorbing: :func:`sarsop.absorbing`)."""
     seen = {}
     solve = sarsop.solve_kernels_world
 
@@ -63,12 +64,7 @@ def learned_model(net, world, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         pass
     finally:
         sarsop.solve_kernels_world = solve
-    T, R = sarsop.kernels_to_dense(seen["K"]), sarsop.reward_to_dense(seen["R"])
-    term = np.flatnonzero(np.asarray(seen["term"]).ravel())
-    T[:, term, :] = 0.0
-    T[:, term, term] = 1.0
-    R[term] = 0.0
-    return T, R, term
+    return sarsop.kernels_to_dense(seen["K"]), sarsop.reward_to_dense(seen["R"]), seen["term"]
 
 
 def main() -> None:
@@ -83,12 +79,11 @@ def main() -> None:
     for i in (int(w) for w in a.worlds.split(",")):
         ep = probe_episode("test500", i, "subset")
         world, mask = ep.world, ep.belief
-        T, R, term = learned_model(net, world, mask)
+        T, R, goal = learned_model(net, world, mask)
         p = NavPOMDP.from_world(world)
         Tt, Rt = p.transition_dense().astype(np.float64), p.reward_dense().copy()
-        Tt[:, term, :] = 0.0
-        Tt[:, term, term] = 1.0
-        Rt[term] = 0.0
+        term = sarsop.absorbing(T, R, goal)
+        sarsop.absorbing(Tt, Rt, goal)
         Vl, Ql = values(T, R, term)
         Vt, _ = values(Tt, Rt, term)
         starts = np.flatnonzero(mask.ravel())

@@ -30,7 +30,7 @@ from dan.safeio import read_json
 from dan.training.archs import admitted_regime, get_arch
 from dan.training.checkpoint import load_checkpoint
 from dan.training.config import parse_reuse, run_name
-from dan.training.rundir import BEST, CONFIG, legacy_fingerprint
+from dan.training.rundir import BEST, CONFIG
 
 # Per reusable part: its name in messages and the spec fields the reused run must share with ours.
 PART_FIELDS = {"C": ("controller", ("control", "control_training")),
@@ -56,10 +56,10 @@ def default_dir(row: str, out: Path, seed: int) -> Path:
     return Path(out).parent / run_name(row, admitted_regime(get_arch(row)), seed)
 
 
-def resolve(cfg, spec, net, out: Path, fingerprint: str) -> list[Reused]:
+def resolve(cfg, spec, net, out: Path, fingerprints: tuple[str, ...]) -> list[Reused]:
     """Find and validate every reused part of ``spec`` (nothing is written). A reused run must have
-    been trained on this dataset: its recorded fingerprint is ``fingerprint`` or the dataset's
-    :func:`legacy_fingerprint`."""
+    been trained on this dataset: its recorded fingerprint is one of ``fingerprints`` (the
+    dataset's, then its :func:`~dan.training.rundir.legacy_fingerprint`)."""
     given: dict[str, Path] = {}
     for item in cfg.reuse:
         row, path = parse_reuse(item)
@@ -76,8 +76,7 @@ def resolve(cfg, spec, net, out: Path, fingerprint: str) -> list[Reused]:
         if part not in SUPPORTED_PARTS:
             raise DanError(f"{spec.id} reuses {part} from {row}; reusing part {part} is not implemented yet")
         path = given.get(row) or default_dir(row, out, cfg.seed)
-        accepted = (fingerprint, legacy_fingerprint(cfg.data))
-        out_list.append(_load(spec, net, part, row, path, accepted, row in given))
+        out_list.append(_load(spec, net, part, row, path, fingerprints, row in given))
     return out_list
 
 

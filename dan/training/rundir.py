@@ -108,7 +108,6 @@ class RunDir:
 
     def __init__(self, path: str | Path, identity: dict[str, Any], resume: bool, data_aliases: tuple[str, ...] = ()):
         self.path = Path(path)
-        self.data_aliases = data_aliases
         self.identity = json.loads(json.dumps(identity))
         self.resume = resume
         cfg_file = self.path / CONFIG

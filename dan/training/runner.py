@@ -92,8 +92,8 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None, dist: 
     ctrl_phase = controller_phase(net)
     needs_vision = "vision" in net.models and "V" in spec.pretrained
     _check_dataset(reader, cfg, spec, needs_vision)
-    fingerprint = dataset_fingerprint(cfg.data)
-    reused = reuse.resolve(cfg, spec, net, d.out, fingerprint)  # refuses a missing or foreign reused run
+    fingerprint, legacy = dataset_fingerprint(cfg.data), legacy_fingerprint(cfg.data)
+    reused = reuse.resolve(cfg, spec, net, d.out, (fingerprint, legacy))  # refuses a missing or foreign reused run
     reuse.apply(net, reused)
     identity = {"spec": spec.to_dict(), "config": config_identity(cfg), "derived": d.to_json() | {"out": None},
                 "data_fingerprint": fingerprint}
@@ -105,7 +105,7 @@ def prepare(cfg: TrainConfig, spec, search: dict[str, Any] | None = None, dist: 
               + ([st.name for st in spec.curriculum] if spec.joint else []))
     # refuses a foreign --out before anything is written; a run with no checkpoint yet (C1 has no
     # phase: it checkpoints only when complete) starts again under --resume
-    rd = RunDir(d.out, identity, resume=cfg.resume, data_aliases=(legacy_fingerprint(cfg.data),))
+    rd = RunDir(d.out, identity, resume=cfg.resume, data_aliases=(legacy,))
     dist.barrier()  # every rank has checked --out before rank 0 writes into it
 
     splits = reader.info["splits"]

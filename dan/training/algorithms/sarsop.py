@@ -127,6 +127,19 @@ def solve_kernels(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, t
 
 
 
+def absorbing(T: np.ndarray, R: np.ndarray, terminal: np.ndarray) -> np.ndarray:
+    """Make the states ``terminal`` marks ((4, n, n) or (S,) bool) absorbing with reward 0 in
+    dense T (A, S, S) and R (S, A), in place, as the domain and VI treat the goal. Returns their
+    indices."""
+    term = np.flatnonzero(np.asarray(terminal, bool).ravel())
+    if np.asarray(terminal).size != R.shape[0]:
+        raise DanError(f"terminal must mark {R.shape[0]} states, got {np.asarray(terminal).shape}")
+    T[:, term, :] = 0.0
+    T[:, term, term] = 1.0
+    R[term] = 0.0
+    return term
+
+
 def solve_kernels_world(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndarray, time_limit: float,
                         gamma: float = GAMMA, prune: float = 1e-4, top_k: tuple[int | None, int | None] = (6, 4),
                         terminal: np.ndarray | None = None, **solver_options) -> tuple[BeliefPolicy, dict]:
@@ -150,12 +163,7 @@ def solve_kernels_world(K: np.ndarray, Z: np.ndarray, R: np.ndarray, b0: np.ndar
     t0 = tick()
     T, Zd, Rd = kernels_to_dense(K, prune, top_k[0]), observation_to_dense(Z, prune, top_k[1]), reward_to_dense(R)
     if terminal is not None:
-        term = np.flatnonzero(np.asarray(terminal, bool).ravel())
-        if np.asarray(terminal).size != Rd.shape[0]:
-            raise DanError(f"terminal must mark {Rd.shape[0]} states, got {np.asarray(terminal).shape}")
-        T[:, term, :] = 0.0
-        T[:, term, term] = 1.0
-        Rd[term] = 0.0
+        absorbing(T, Rd, terminal)
     policy = solve_world(T, Zd, Rd, b0, time_limit, gamma, spent=tick() - t0, **solver_options)
     return policy, policy.stats
 
@@ -171,5 +179,5 @@ def action_values(solution: PomdpSolution, belief: np.ndarray) -> np.ndarray:
         if mine.any():
             out[..., a] = vals[..., mine].max(-1)
     return out
-__all__ = ["SWEEP_WORK", "kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels",
+__all__ = ["SWEEP_WORK", "absorbing", "kernels_to_dense", "observation_to_dense", "reward_to_dense", "solve_learned", "solve_kernels",
            "solve_kernels_world", "action_values"]
