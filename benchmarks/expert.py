@@ -426,16 +426,18 @@ def b1_learned(run: Path, n_worlds: int, seconds: float, kinds=("subset",), tria
             per_mode = {}
             for mode in sweeps:
                 sarsop.SWEEP_WORK = mode
-                c0 = time.process_time()
-                with torch.no_grad():
-                    pol = net.reset(ctx).sarsop[0]
-                learned_cpu = time.process_time() - c0
+                try:
+                    c0 = time.process_time()
+                    with torch.no_grad():
+                        pol = net.reset(ctx).sarsop[0]
+                    learned_cpu = time.process_time() - c0
+                finally:        # the module's default comes back even when a solve fails
+                    sarsop.SWEEP_WORK = row_sweeps
                 runs = [rollout(pol, p, int(s)) for s in members]
                 per_mode[mode] = {**pol.stats, "reset_cpu_s": learned_cpu,
                                   "success": float(np.mean([x.success for x in runs])),
                                   "collisions": int(sum(x.collisions for x in runs)),
                                   "mean_steps": float(np.mean([x.steps for x in runs]))}
-            sarsop.SWEEP_WORK = row_sweeps
             true = solve_world(p.transition_dense(), p.observation_dense(), p.reward_dense(), mask.astype(float),
                                time_limit=seconds)
             truns = [rollout(true, p, int(s)) for s in members]
