@@ -37,7 +37,7 @@ BENCHMARKS: dict[str, tuple[float, str]] = {
     "alone": (0.14, "benchmark"),             # T, R, Z: zoo/B3's 13-15 CPU s per epoch of 100 batches
     "controller": (0.42, "assumed"),          # C / C* alone: an LSTM over bits, as the segment loop
     "vision": (3.0, "assumed"),               # the shared CNN, 256 images a batch
-    "unstructured-state": (1.0, "assumed"),   # U-A re-encodes the map every step
+    "unstructured-state": (40.0, "assumed"),  # U-A re-encodes the map every step: 35-45 s at N = 3 (a probe)
     "unstructured-bits": (0.5, "assumed"),
     "unstructured-image": (10.2, "assumed"),  # as C5's image stage
 }
@@ -70,12 +70,16 @@ class Estimate:
 
 def phases(step: Step) -> list[Phase]:
     """The phases a step trains, in order, named as its ``metrics.csv`` names them."""
-    spec = step.spec
+    return spec_phases(step.spec, step.trains_vision)
+
+
+def spec_phases(spec, trains_vision: bool = False) -> list[Phase]:
+    """The phases a row of ``spec`` trains (the shared vision CNN first when ``trains_vision``)."""
     obs = task_spec(spec.task).observation
     reused = {p for p, _ in spec.reused}
     pre = spec.pretrained - reused
     out: list[Phase] = []
-    if step.trains_vision:
+    if trains_vision:
         out.append(Phase("vision-pretraining", "vision"))
     if "P" in pre:
         out += [Phase("T", "alone"), Phase("R", "alone")]
@@ -98,10 +102,13 @@ def phases(step: Step) -> list[Phase]:
     return out
 
 
-def measured_rates(dirs: list[Path]) -> dict[tuple[str, str], float]:
-    """(task, phase name) -> median CPU s per training batch over the runs in ``dirs`` (each a run
-    directory or a directory of them) that hold config.json and metrics.csv."""
-    samples: dict[tuple[str, str], list[float]] = {}
+def measured_rates(dirs: list[Path]) -> dict[tuple[str, str, str], float]:
+    """(task, phase kind, phase name) -> median CPU s per training batch over the runs in ``dirs``
+    (each a run directory or a directory of them) that hold config.json and metrics.csv. The kind
+    (a key of :data:`BENCHMARKS`) keeps rows apart whose stages share a name but not a cost (U-A's
+    stage "full" and A4's)."""
+    from dan.training.archs import spec_from_dict
+    samples: dict[tuple[str, str, str], list[float]] = {}
     runs: list[Path] = []
     for d in dirs:
         d = Path(d)
@@ -115,9 +122,11 @@ def measured_rates(dirs: list[Path]) -> dict[tuple[str, str], float]:
             rows = read_metrics(run) if (run / "metrics.csv").is_file() else []
             if rec.get("kind") == "shared vision pre-training":
                 task, rename = rec.get("task"), {"vision": "vision-pretraining"}
+                kinds = {"vision-pretraining": "vision"}
                 batches, world = int(rec["identity"]["vision"]["epoch_batches"]), 1
             else:
                 task, rename = rec["spec"]["task"], {}
+                kinds = {ph.name: ph.kind for ph in spec_phases(spec_from_dict(rec["spec"]))}
                 batches, world = int(rec["scale"]["epoch_batches"]), int(rec.get("world_size", 1))
         except (DanError, KeyError, TypeError, ValueError, AttributeError):
             continue   # not a run this can read: no measurement from it
@@ -129,8 +138,9 @@ def measured_rates(dirs: list[Path]) -> dict[tuple[str, str], float]:
                 cpu = float(r["cpu_s"])
             except (KeyError, TypeError, ValueError):
                 break
-            if cpu > prev and math.isfinite(cpu):
-                samples.setdefault((task, rename.get(r["stage"], r["stage"])), []).append((cpu - prev) * world / batches)
+            name = rename.get(r["stage"], r["stage"])
+            if cpu > prev and math.isfinite(cpu) and name in kinds:
+                samples.setdefault((task, kinds[name], name), []).append((cpu - prev) * world / batches)
             prev = cpu
     return {k: statistics.median(v) for k, v in samples.items()}
 
@@ -141,7 +151,7 @@ def estimate(step: Step, rates: dict[tuple[str, str], float], eval_envs: int) ->
     done = _epochs_done(step.out)
     train, bases = 0.0, set()
     for ph in phases(step):
-        rate = rates.get((spec.task, ph.name))
+        rate = rates.get((spec.task, ph.kind, ph.name))
         if rate is not None:
             bases.add("measured")
         else:
@@ -197,4 +207,5 @@ def _epochs_done(out: Path) -> dict[str, int]:
     return done
 
 
-__all__ = ["EARLY_STOP_EPOCHS", "BENCHMARKS", "Estimate", "Phase", "phases", "measured_rates", "estimate"]
+__all__ = ["EARLY_STOP_EPOCHS", "BENCHMARKS", "Estimate", "Phase", "phases", "spec_phases", "measured_rates",
+           "estimate"]

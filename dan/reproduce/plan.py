@@ -48,9 +48,13 @@ class RowScale:
 # image rows (C, D) on a CPU capped at 10 epochs of 20 batches a stage (an image batch is 10-16
 # CPU s, an early stop at least 17 CPU hours a row: docs/training.md), at the paper's scale on a
 # GPU; the unstructured search on 8 of its 27 points, 5 epochs each, on at most 1,000 envs (the
-# chosen point is then retrained like the DAN rows). "reduced": a tenth of the data and short
-# stages everywhere (the scale of docs/results.md's ablation).
+# chosen point is then retrained like the DAN rows). U-A on a CPU as the image rows: its CNN
+# re-encodes the map at every step (the location is one of its channels), 35-45 CPU s a batch of
+# 64 trajectories at N = 3, so an early stop is weeks of CPU; its search then on the 4 points of
+# N = 3 (N = 5 doubles the cost), one epoch each. "reduced": a tenth of the data and short stages
+# everywhere (the scale of docs/results.md's ablation).
 _GRID8 = "3,5:128,512:512,2048"
+_GRID4 = "3:128,512:512,2048"
 # (ours) Independently trained T, R and Z never reach their early stop at full scale: their
 # validation NLL keeps halving (T's 5e-5 at epoch 30), so patience never runs out and a row would
 # train for days; 30 epochs a model is what the shipped zoo's independent rows had.
@@ -60,12 +64,16 @@ PROFILES: dict[tuple[str, str], RowScale] = {
     ("full", "image-cpu"): RowScale(None, 10, epoch_batches=20, val_envs=50, search_epochs=3, search_envs=200,
                                     search_grid=_GRID8),
     ("full", "image-gpu"): RowScale(None, None, search_epochs=5, search_envs=1000, search_grid=_GRID8),
+    ("full", "per-step-map-cpu"): RowScale(None, 10, epoch_batches=20, val_envs=50, search_epochs=1,
+                                           search_envs=1000, search_grid=_GRID4),
     ("reduced", "nonimage"): RowScale(1000, 30, epoch_batches=20, val_envs=100, search_epochs=3, search_envs=200,
                                       search_grid="3:128,512:512"),
     ("reduced", "image-cpu"): RowScale(200, 3, epoch_batches=5, val_envs=20, search_epochs=1, search_envs=50,
                                        search_grid="3:128:512"),
     ("reduced", "image-gpu"): RowScale(1000, 10, epoch_batches=20, val_envs=50, search_epochs=3, search_envs=200,
                                        search_grid="3:128,512:512"),
+    ("reduced", "per-step-map-cpu"): RowScale(1000, 3, epoch_batches=5, val_envs=20, search_epochs=1,
+                                              search_envs=200, search_grid="3:128:512"),
 }
 
 
@@ -126,14 +134,27 @@ def needs_images(spec: ArchSpec) -> bool:
     return task_spec(spec.task).observation == "image"
 
 
+def encodes_map_per_step(spec: ArchSpec) -> bool:
+    """U-A: its CNN reads the observed location as a channel, so the map is encoded every step."""
+    return spec.unstructured is not None and task_spec(spec.task).observation == "state"
+
+
+def profile_kind(spec: ArchSpec, device: str) -> str:
+    """The key of :data:`PROFILES` a row trains under on ``device``, beside the scale."""
+    if needs_images(spec):
+        return "image-gpu" if device == "cuda" else "image-cpu"
+    if encodes_map_per_step(spec) and device != "cuda":
+        return "per-step-map-cpu"
+    return "nonimage"
+
+
 def row_scale(spec: ArchSpec, scale: str, device: str, overrides: dict | None = None,
               train_envs: int | None = None) -> RowScale:
     """The profile of ``spec`` (``PROFILES``), the overrides (flag -> value, None left out) and the
     dataset's size applied."""
     if scale not in SCALES:
         raise DanError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
-    kind = "nonimage" if not needs_images(spec) else ("image-gpu" if device == "cuda" else "image-cpu")
-    s = PROFILES[(scale, kind)]
+    s = PROFILES[(scale, profile_kind(spec, device))]
     if s.max_epochs is None and admitted_regime(spec) == "independent":
         s = dataclasses.replace(s, max_epochs=INDEPENDENT_CAP)
     s = dataclasses.replace(s, **{k: v for k, v in (overrides or {}).items() if v is not None})
@@ -192,4 +213,4 @@ def build_plan(rows: list[str], seeds: int, out: Path, scale: str = "full", devi
 
 
 __all__ = ["BLOCKS", "INDEPENDENT_CAP", "PROFILES", "RowScale", "Step", "Scale", "SCALES", "parse_rows", "build_plan", "row_scale",
-           "vision_dir", "needs_images"]
+           "vision_dir", "needs_images", "encodes_map_per_step", "profile_kind"]

@@ -107,15 +107,27 @@ def test_phases_are_the_ones_training_runs_for_every_row(tmp_path):
 
 def test_estimates_use_the_throughput_measured_in_run_directories(tmp_path):
     rates = measured_rates([ZOO])
-    assert ("B", "subsets") in rates and 0 < rates[("B", "subsets")] < 10
+    assert ("B", "e2e-bits", "subsets") in rates and 0 < rates[("B", "e2e-bits", "subsets")] < 10
     steps = {s.row: s for s in build_plan(["A4", "B4"], 1, tmp_path, overrides={"max_epochs": 2})}
     b4, a4 = estimate(steps["B4"], rates, 500), estimate(steps["A4"], rates, 500)
     assert b4.basis == "measured" and a4.basis == "measured"            # zoo/ holds both
     without_a = {k: v for k, v in rates.items() if k[0] != "A"}
     assert estimate(steps["A4"], without_a, 500).basis == "benchmark"  # no A run measured: the benchmark's
-    per_epoch = sum(rates[("B", st)] for st in ("observed", "certain", "subsets")) * 100
+    per_epoch = sum(rates[("B", "e2e-bits", st)] for st in ("observed", "certain", "subsets")) * 100
     assert b4.train_cpu_s == pytest.approx(2 * per_epoch)
     assert estimate(build_plan(["B1"], 1, tmp_path)[0], rates, 500).eval_cpu_s >= 500 * 60  # SARSOP's minute a world
+    ua = build_plan(["U-A"], 1, tmp_path)[0]        # its stage is named "full" as A4's, at 400x A4's cost a batch
+    assert ("A", "e2e-state", "full") in rates and estimate(ua, rates, 500).basis != "measured"
+    assert estimate(ua, rates, 500).train_cpu_s > 3600              # A4's rate would make it minutes
+
+
+def test_u_a_trains_capped_on_a_cpu_as_the_image_rows_and_to_its_early_stop_on_a_gpu(tmp_path):
+    cpu = build_plan(["U-A", "U-B"], 1, tmp_path, "full", "cpu")
+    gpu = build_plan(["U-A"], 1, tmp_path, "full", "cuda")
+    ua, ub = cpu
+    assert (ua.scale.max_epochs, ua.scale.epoch_batches, ua.scale.search_epochs) == (10, 20, 1)
+    assert ua.scale.search_grid == "3:128,512:512,2048"           # N = 3 only: N = 5 doubles the cost
+    assert ub.scale.max_epochs is None and gpu[0].scale.max_epochs is None
 
 
 def _envs(successes: list[int]) -> dict[int, list[bool]]:
