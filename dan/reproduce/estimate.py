@@ -38,7 +38,7 @@ BENCHMARKS: dict[str, tuple[float, str]] = {
     "controller": (0.42, "assumed"),          # C / C* alone: an LSTM over bits, as the segment loop
     "vision": (3.0, "assumed"),               # the shared CNN, 256 images a batch
     "unstructured-state": (40.0, "assumed"),  # U-A re-encodes the map every step: 35-45 s at N = 3 (a probe)
-    "unstructured-bits": (0.5, "assumed"),
+    "unstructured-bits": (1.4, "assumed"),    # U-B, its map encoded once a trajectory: 7.5 s for 5 batches (a probe)
     "unstructured-image": (10.2, "assumed"),  # as C5's image stage
 }
 # Eval CPU s per test environment (one episode): (figure, source); SARSOP rows add their solve time.
