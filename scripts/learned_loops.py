@@ -44,27 +44,11 @@ def values(T: np.ndarray, R: np.ndarray, term: np.ndarray, tol: float = 1e-4,
 def learned_model(net, world, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The dense T, R the row's solver is given for this world, and its goal states' marks (the
     solver makes them absorbing: :func:`sarsop.absorbing`)."""
-    seen = {}
-    solve = sarsop.solve_kernels_world
-
-    class Captured(Exception):
-        pass
-
-    def grab(K, Z, R, b, **kw):          # the model the solver would be given, not the plan
-        seen.update(K=K, R=R, term=kw["terminal"])
-        raise Captured
-    sarsop.solve_kernels_world = grab
-    try:
-        ctx = EpisodeContext(map=torch.from_numpy(world.occupied)[None], goal=torch.tensor([world.goal]),
-                             init_belief=normalise_belief(torch.from_numpy(mask).view(1, 4, *world.occupied.shape)),
-                             task="B")
-        with torch.no_grad():
-            net.reset(ctx)
-    except Captured:
-        pass
-    finally:
-        sarsop.solve_kernels_world = solve
-    return sarsop.kernels_to_dense(seen["K"]), sarsop.reward_to_dense(seen["R"]), seen["term"]
+    ctx = EpisodeContext(map=torch.from_numpy(world.occupied)[None], goal=torch.tensor([world.goal]),
+                         init_belief=normalise_belief(torch.from_numpy(mask).view(1, 4, *world.occupied.shape)),
+                         task="B")
+    K, _, R, term = net.learned_pomdp(ctx)
+    return sarsop.kernels_to_dense(K[0]), sarsop.reward_to_dense(R[0]), term[0]
 
 
 def main() -> None:

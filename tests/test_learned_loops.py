@@ -48,3 +48,32 @@ def test_the_script_reads_a_trained_b1_and_refuses_another_row(gen_dataset, b4_r
     monkeypatch.setattr(sys, "argv", ["learned_loops.py", str(b4_run)])
     with pytest.raises(SystemExit, match="not a SARSOP row"):
         mod.main()
+
+
+def test_a_sarsop_row_hands_its_solver_the_model_it_shows(monkeypatch):
+    """DAN.learned_pomdp is what B1's reset solves: the solver is called on exactly those arrays."""
+    import torch
+
+    from dan.errors import DanError
+    from dan.sim import probe_episode
+    from dan.training import dan as dan_module
+    from dan.training.algorithms import sarsop
+    from dan.training.policy import EpisodeContext, normalise_belief
+
+    net = dan_module.build(dan_module.get_arch("B1"), seed=0)
+    ep = probe_episode("test500", 0, "subset")
+    ctx = EpisodeContext(map=torch.from_numpy(ep.world.occupied)[None], goal=torch.tensor([ep.world.goal]),
+                         init_belief=normalise_belief(torch.from_numpy(ep.belief).view(1, 4, 19, 19)), task="B")
+    K, Z, R, term = net.learned_pomdp(ctx)
+    given = {}
+
+    def record(k, z, r, b, **kw):
+        given.update(K=k, Z=z, R=r, term=kw["terminal"])
+        raise KeyboardInterrupt        # the model is what is compared, not the plan
+    monkeypatch.setattr(sarsop, "solve_kernels_world", record)
+    with pytest.raises(KeyboardInterrupt):
+        net.reset(ctx)
+    for a, b in ((K[0], given["K"]), (Z[0], given["Z"]), (R[0], given["R"]), (term[0], given["term"])):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(DanError, match="not SARSOP"):
+        dan_module.build(dan_module.get_arch("B4"), seed=0).learned_pomdp(ctx)

@@ -106,6 +106,13 @@ class DAN(Network):
 
     # --- episode start ---------------------------------------------------------------------------
     def reset(self, ctx: EpisodeContext) -> DANState:
+        state = self._initial(ctx)
+        if self.spec.planner == "sarsop":
+            state = replace(state, sarsop=self._solve_sarsop(state))
+        return state
+
+    def _initial(self, ctx: EpisodeContext) -> DANState:
+        """The episode batch's state before any solve: models read from the maps (:meth:`refresh`)."""
         s, m, dev = self.spec, self.models, self.device
         st = self._start(ctx)
         B, env_index, map_u, goal_u, b0 = ctx.batch, st.env_index, st.map_u, st.goal_u, st.init_belief
@@ -116,10 +123,7 @@ class DAN(Network):
         state = DANState(None if task_spec(s.task).observation == "state" else b0, lstm, None, env_index.clone(),
                          env_index, {"map_u": map_u, "goal_u": goal_u}, st.map, st.goal, b0,
                          torch.full((B,), -1, device=dev, dtype=torch.long))
-        state = self.refresh(state)
-        if s.planner == "sarsop":
-            state = replace(state, sarsop=self._solve_sarsop(state.features, map_u, goal_u, env_index, b0))
-        return state
+        return self.refresh(state)
 
     def refresh(self, state: DANState) -> DANState:
         """Recompute everything that depends on the parameters and the given maps only (Z's map
@@ -146,30 +150,44 @@ class DAN(Network):
         return alg.value_iteration(R, K, terminal, self.horizon, backup=self.spec.backup,
                                    temperature=self.spec.temperature)
 
-    def _solve_sarsop(self, feats, map_u, goal_u, env_index, b0) -> tuple:
-        """B1/C1: the point-based solver on each row's learned T, Z, R, from its initial belief
-        (rows of one env with the same b0 share a solve). Not differentiable."""
-        from dan.training.algorithms import sarsop
+    def learned_pomdp(self, ctx: EpisodeContext) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """B1/C1: the learned model its solver is given, per distinct env of ``ctx``: kernels K (U, A,
+        4, n, n, 4, 3, 3), Z (U, 8, 4, n, n), R (U, A, 4, n, n) and the goal states' marks (U, 4, n,
+        n), which the solver makes terminal. Nothing is solved."""
+        if self.spec.planner != "sarsop":
+            raise DanError(f"{self.spec.id} plans with {self.spec.planner}, not SARSOP: it has no POMDP to solve")
+        return self._sarsop_inputs(self._initial(ctx))
+
+    def _sarsop_inputs(self, state: DANState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        feats = state.features
+        map_u, goal_u = feats["map_u"], feats["goal_u"]
         with torch.no_grad():
             R = self.models["reward"](map_u, goal_u).cpu().numpy()          # (U, A, 4, n, n)
             Z = feats["z"].exp().permute(0, 4, 1, 2, 3).cpu().numpy()      # (U, 8, 4, n, n)
             K = feats["kernels"].cpu().numpy()                             # (U, A, 4, n, n, 4, 3, 3)
             # The goal is terminal, as the domain defines it and as VI treats it (_plan).
             term = goal_channel(goal_u, map_u.shape[-1]).bool().unsqueeze(1).expand(-1, 4, -1, -1).cpu().numpy()
-            solved: dict[tuple, object] = {}
-            out = []
-            for i in range(b0.shape[0]):
-                u = int(env_index[i])
-                b = b0[i].flatten().cpu().numpy().astype(np.float64)
-                key = (u, b.tobytes())
-                if key not in solved:
-                    # Observe-first (the robot sees o_0 before acting, as the experts do); the policy's
-                    # α-vectors are read at this DAN's own belief (step), so it stays a value.
-                    solved[key], _ = sarsop.solve_kernels_world(K[u], Z[u], R[u], b,
-                                                                time_limit=self.spec.sarsop_seconds,
-                                                                max_trials=self.spec.sarsop_trials or None,
-                                                                sweep_work=sarsop.SWEEP_WORK, terminal=term[u])
-                out.append(solved[key])
+        return K, Z, R, term
+
+    def _solve_sarsop(self, state: DANState) -> tuple:
+        """B1/C1: the point-based solver on each row's learned T, Z, R, from its initial belief
+        (rows of one env with the same b0 share a solve). Not differentiable."""
+        from dan.training.algorithms import sarsop
+        K, Z, R, term = self._sarsop_inputs(state)
+        solved: dict[tuple, object] = {}
+        out = []
+        for i in range(state.init_belief.shape[0]):
+            u = int(state.env_index[i])
+            b = state.init_belief[i].flatten().cpu().numpy().astype(np.float64)
+            key = (u, b.tobytes())
+            if key not in solved:
+                # Observe-first (the robot sees o_0 before acting, as the experts do); the policy's
+                # α-vectors are read at this DAN's own belief (step), so it stays a value.
+                solved[key], _ = sarsop.solve_kernels_world(K[u], Z[u], R[u], b,
+                                                            time_limit=self.spec.sarsop_seconds,
+                                                            max_trials=self.spec.sarsop_trials or None,
+                                                            sweep_work=sarsop.SWEEP_WORK, terminal=term[u])
+            out.append(solved[key])
         return tuple(out)
 
     # --- one step --------------------------------------------------------------------------------
