@@ -55,6 +55,9 @@ class Phase:
     kind: str            # a key of BENCHMARKS
 
 
+VISION = Phase("vision-pretraining", "vision")   # the shared CNN, as its own run's metrics name it "vision"
+
+
 @dataclass(frozen=True)
 class Estimate:
     train_cpu_s: float
@@ -80,7 +83,7 @@ def spec_phases(spec, trains_vision: bool = False) -> list[Phase]:
     pre = spec.pretrained - reused
     out: list[Phase] = []
     if trains_vision:
-        out.append(Phase("vision-pretraining", "vision"))
+        out.append(VISION)
     if "P" in pre:
         out += [Phase("T", "alone"), Phase("R", "alone")]
     if "F" in pre or ("P" in pre and spec.planner == "sarsop"):
@@ -121,8 +124,8 @@ def measured_rates(dirs: list[Path]) -> dict[tuple[str, str, str], float]:
             rec = read_json(run / "config.json", "run config")
             rows = read_metrics(run) if (run / "metrics.csv").is_file() else []
             if rec.get("kind") == "shared vision pre-training":
-                task, rename = rec.get("task"), {"vision": "vision-pretraining"}
-                kinds = {"vision-pretraining": "vision"}
+                task, rename = rec.get("task"), {"vision": VISION.name}
+                kinds = {VISION.name: VISION.kind}
                 batches, world = int(rec["identity"]["vision"]["epoch_batches"]), 1
             else:
                 task, rename = rec["spec"]["task"], {}
@@ -158,8 +161,8 @@ def estimate(step: Step, rates: dict[tuple[str, str], float], eval_envs: int) ->
             rate, src = BENCHMARKS[ph.kind]
             bases.add(src)
         epochs = sc.max_epochs if sc.max_epochs is not None else EARLY_STOP_EPOCHS
-        left = max(0, epochs - done.get(ph.name, 0)) if ph.name != "vision-pretraining" else epochs
-        if ph.name == "vision-pretraining" and step.vision is not None and (step.vision / "complete").is_file():
+        left = max(0, epochs - done.get(ph.name, 0)) if ph != VISION else epochs
+        if ph == VISION and step.vision is not None and (step.vision / "complete").is_file():
             left = 0
         batches = sc.epoch_batches or 100
         train += left * batches * rate
